@@ -1,0 +1,70 @@
+"""Scene folders: read any supported layout with :func:`load_scene`, write the samv3d layout
+with :func:`save_scene`.
+
+Layouts (see :func:`detect_layout`): ``samv3d`` (:mod:`samv3d.io.samv3d_layout`), ``images``
+(plain folder, :mod:`samv3d.io.plain`), ``scannet`` (:mod:`samv3d.io.scannet`), ``tum``
+(:mod:`samv3d.io.tum`), ``7scenes`` (:mod:`samv3d.io.sevenscenes`), ``iggt``
+(:mod:`samv3d.io.iggt`). Formats that store camera-to-world poses (ScanNet, TUM, 7-Scenes) are
+inverted on load, so every ``Scene`` carries OpenCV camera-from-world extrinsics.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from pathlib import Path
+
+from samv3d.errors import InputError
+from samv3d.io.detect import LAYOUTS, detect_layout
+from samv3d.io.samv3d_layout import save_scene, write_samv3d_layout
+from samv3d.scene import Scene
+
+__all__ = ["load_scene", "save_scene", "detect_layout", "write_samv3d_layout", "LAYOUTS"]
+
+_LOADERS = {
+    "samv3d": ("samv3d.io.samv3d_layout", "load_samv3d"),
+    "images": ("samv3d.io.plain", "load_images"),
+    "scannet": ("samv3d.io.scannet", "load_scannet"),
+    "tum": ("samv3d.io.tum", "load_tum"),
+    "7scenes": ("samv3d.io.sevenscenes", "load_7scenes"),
+    "iggt": ("samv3d.io.iggt", "load_iggt"),
+}
+
+
+def load_scene(
+    path: str | Path,
+    layout: str | None = None,
+    *,
+    stride: int = 1,
+    max_frames: int | None = None,
+    progress: bool | None = None,
+    **options,
+) -> Scene:
+    """Read a scene folder of any supported layout into a :class:`~samv3d.scene.Scene`.
+
+    Parameters
+    ----------
+    path : scene folder
+    layout : one of ``LAYOUTS``; detected with :func:`detect_layout` when None
+    stride, max_frames : keep every ``stride``-th frame, then at most ``max_frames`` (long
+        sequences); frames are selected before any file is read
+    progress : tqdm progress bar (None: only for long sequences on a terminal)
+    **options : layout-specific options (e.g. ``K=`` for TUM, see each loader)
+
+    Camera-to-world poses (ScanNet, TUM, 7-Scenes) are inverted on load; near-rigid poses are
+    re-orthonormalised, non-finite or clearly non-rigid ones raise. Bad input raises
+    :class:`samv3d.errors.InputError` naming the file and the problem.
+    """
+    p = Path(path)
+    if layout is None:
+        layout = detect_layout(p)
+    elif layout not in _LOADERS:
+        raise InputError(f"unknown scene layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+    elif not p.is_dir():
+        raise InputError(f"{p}: scene folder does not exist" if not p.exists() else f"{p}: expected a scene folder, got a file")
+    mod_name, fn_name = _LOADERS[layout]
+    fn = getattr(importlib.import_module(mod_name), fn_name)
+    bad = sorted(set(options) - set(inspect.signature(fn).parameters))
+    if bad:
+        raise InputError(f"{p}: option(s) {', '.join(bad)} not supported by the {layout} layout")
+    return fn(p, stride=stride, max_frames=max_frames, progress=progress, **options)
