@@ -33,6 +33,7 @@ __all__ = [
     "SynthScene",
     "make_scene",
     "write_synth",
+    "load_gt",
     "look_at",
     "intrinsics_from_fov",
     "sample_surface",
@@ -759,22 +760,42 @@ def make_scene(
 # --------------------------------------------------------------------------------------------
 
 
-def write_synth(synth: SynthScene, out_dir: str | Path, depth_format: str = "png") -> Path:
+def write_synth(
+    synth: SynthScene,
+    out_dir: str | Path,
+    depth_format: str = "png",
+    *,
+    overwrite: bool = True,
+    progress: bool | None = None,
+) -> Path:
     """Write a synthetic scene in the samv3d layout plus its ground truth, atomically.
 
-    Layout: what ``samv3d.io.save_scene`` writes (``images/``, ``depth/``, ``labels/``,
-    ``cameras.json``) plus ``gt/objects.json`` (ids, shapes, dims, colours, poses, contacts,
-    table, generator parameters), ``gt/meshes/<id>.ply`` (world coordinates) and
-    ``gt/depth_clean.npy`` (noise-free depth, (N, H, W) float32 metres).
+    Layout: what ``samv3d.io.save_scene`` writes (``images/``, ``depth/`` (uint16 PNG mm, or
+    float32 ``.npy`` with ``depth_format="npy"``), ``labels/`` (uint16 PNG), ``cameras.json``)
+    plus ``gt/objects.json`` (ids, shapes, dims, colours, poses, contacts, table, generator
+    parameters), ``gt/meshes/<id:03d>.ply`` (world coordinates, metres) and
+    ``gt/depth_clean.npy`` (noise-free depth, (N, H, W) float32 metres). Everything appears at
+    ``out_dir`` only when complete. An existing non-empty folder that is not a samv3d scene is
+    never replaced (``InputError``); an existing scene is replaced when ``overwrite``.
     """
     import open3d as o3d
 
-    from samv3d.io import save_scene
-    from samv3d.io.atomic import atomic_dir
+    from samv3d.errors import InputError
+    from samv3d.io.atomic import atomic_dir, check_writable
+    from samv3d.io.samv3d_layout import CAMERAS_FILE, write_samv3d_layout
 
     out_dir = Path(out_dir)
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise InputError(f"{out_dir}: exists and is not a folder; refusing to replace it with a scene")
+        if any(out_dir.iterdir()):
+            if not (out_dir / CAMERAS_FILE).is_file():
+                raise InputError(f"{out_dir}: folder exists, is not empty and is not a samv3d scene; refusing to replace it")
+            if not overwrite:
+                raise InputError(f"{out_dir}: scene folder exists (pass overwrite=True to replace it)")
+    check_writable(out_dir)
     with atomic_dir(out_dir) as tmp:
-        save_scene(synth.scene, tmp, depth_format=depth_format)
+        write_samv3d_layout(synth.scene, tmp, depth_format=depth_format, progress=progress)
         gt = tmp / "gt"
         (gt / "meshes").mkdir(parents=True, exist_ok=True)
         for oid, m in synth.meshes.items():
@@ -785,9 +806,41 @@ def write_synth(synth: SynthScene, out_dir: str | Path, depth_format: str = "png
         doc = {
             "generator": "samv3d.synth.make_scene",
             "params": synth.params,
-            "conventions": "world z-up, table top z=0, metres; label 0 = table/floor/background",
+            "conventions": "world z-up, table top z=0, metres; OpenCV camera-from-world; label 0 = table/floor/background",
+            "object_ids": [int(i) for i in synth.object_ids],
             "table": synth.table,
             "objects": [dict(o.to_json(), mesh=f"gt/meshes/{o.id:03d}.ply") for o in synth.objects],
         }
         (gt / "objects.json").write_text(json.dumps(doc, indent=1))
     return out_dir
+
+
+def load_gt(scene_dir: str | Path) -> dict:
+    """Read ``gt/objects.json`` and the GT meshes of a folder written by :func:`write_synth`.
+
+    Returns ``{"objects": [...json dicts...], "table": {...}, "params": {...},
+    "meshes": {id: open3d.geometry.TriangleMesh}, "depth_clean": (N, H, W) float32 or None}``.
+    """
+    import open3d as o3d
+
+    from samv3d.errors import InputError
+
+    root = Path(scene_dir)
+    fn = root / "gt" / "objects.json"
+    if not fn.is_file():
+        raise InputError(f"{fn}: no ground truth (not written by samv3d synth)")
+    try:
+        doc = json.loads(fn.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"{fn}: cannot read ground truth ({e})") from e
+    meshes = {}
+    for o in doc.get("objects", []):
+        mf = root / o["mesh"]
+        m = o3d.io.read_triangle_mesh(str(mf))
+        if len(m.triangles) == 0:
+            raise InputError(f"{mf}: missing or empty ground-truth mesh")
+        meshes[int(o["id"])] = m
+    dc = root / "gt" / "depth_clean.npy"
+    doc["meshes"] = meshes
+    doc["depth_clean"] = np.load(dc) if dc.is_file() else None
+    return doc
