@@ -28,3 +28,35 @@ def golden_dir() -> Path:
     if not GOLDEN.is_dir():
         pytest.skip(f"golden data not found at {GOLDEN} (set SAMV3D_GOLDEN)")
     return GOLDEN
+
+
+# --------------------------------------------------------------------------------------------
+# synthetic scenes (samv3d.synth): small, deterministic, shared by the whole session
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def synth_small():
+    """A 4-view 160x120 synthetic tabletop with 5 objects (``samv3d.synth.SynthScene``).
+
+    Session-scoped and shared: do not modify it (``.scene.replace(...)`` / copies instead).
+    """
+    from samv3d.synth import make_scene
+
+    return make_scene(views=4, objects=5, seed=0, size=(160, 120))
+
+
+@pytest.fixture(scope="session")
+def synth_hard():
+    """A 4-view 160x120 scene with touching and thin objects and low (occluding) cameras."""
+    from samv3d.synth import make_scene
+
+    return make_scene(views=4, objects=6, seed=1, size=(160, 120), touching=True, thin=True, occlusion=True)
+
+
+@pytest.fixture(scope="session")
+def synth_scene_dir(tmp_path_factory, synth_small):
+    """``synth_small`` written with ``samv3d.synth.write_synth`` (samv3d layout + ``gt/``)."""
+    from samv3d.synth import write_synth
+
+    return write_synth(synth_small, tmp_path_factory.mktemp("synth") / "scene")
