@@ -104,7 +104,7 @@ def read_depth_png(path: str | Path, depth_scale: float, invalid: Iterable[int] 
     if not (depth_scale > 0 and np.isfinite(depth_scale)):
         raise InputError(f"{path}: depth_scale must be a positive number, got {depth_scale}")
     raw = _read_single_channel_u16(path, "depth", allow_u8=False)
-    depth = raw.astype(np.float32) * np.float32(1.0 / depth_scale)
+    depth = raw.astype(np.float32) / np.float32(depth_scale)
     inv = list(invalid)
     if inv:
         depth[np.isin(raw, np.asarray(inv, dtype=np.uint16))] = 0.0

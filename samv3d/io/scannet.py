@@ -1,0 +1,148 @@
+"""ScanNet exported frames (the output of ScanNet's ``SensReader``).
+
+Layout::
+
+    scene0000_00/
+      color/0.jpg 1.jpg ...            RGB, 1296x968 in ScanNet
+      depth/0.png ...                  uint16 millimetres, 0 = invalid, 640x480 in ScanNet
+      pose/0.txt ...                   4x4 camera-to-world (inverted on load)
+      intrinsic/intrinsic_color.txt    4x4 (top-left 3x3 = K of the colour images)
+      intrinsic/intrinsic_depth.txt    4x4 (top-left 3x3 = K of the depth images)
+
+Resolution: colour and depth differ in size in ScanNet. With ``resolution="depth"`` (default,
+what most RGB-D mapping code does) the colour image is resized to the depth size (INTER_AREA)
+and ``K`` is ``intrinsic_depth`` (or ``intrinsic_color`` rescaled to the depth size when
+``intrinsic_depth.txt`` is missing). With ``resolution="color"`` depth is upsampled to the
+colour size by nearest neighbour and ``K`` is ``intrinsic_color``.
+
+Invalid poses: ScanNet marks frames where tracking failed with ``-inf`` poses; those frames are
+skipped with a warning (an error when all are). Finite but clearly non-rigid poses raise
+:class:`InputError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from samv3d.errors import InputError
+from samv3d.io.assemble import (
+    FrameRecord,
+    assemble_scene,
+    cam_from_world_from_c2w,
+    check_K,
+    natural_key,
+    read_matrix_txt,
+    select_frames,
+)
+from samv3d.io.images import IMAGE_EXTENSIONS, read_depth_png
+from samv3d.scene import Scene
+
+__all__ = ["load_scannet"]
+
+log = logging.getLogger("samv3d.io")
+
+
+def _read_K(path: Path) -> np.ndarray:
+    M = read_matrix_txt(path, (4, 4), "intrinsics")
+    return check_K(M[:3, :3], str(path))
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    from samv3d.io.images import read_rgb
+
+    return read_rgb(path).shape[:2]  # type: ignore[return-value]
+
+
+def load_scannet(
+    path: str | Path,
+    *,
+    resolution: str = "depth",
+    depth_scale: float = 1000.0,
+    stride: int = 1,
+    max_frames: int | None = None,
+    progress: bool | None = None,
+) -> Scene:
+    """Load ScanNet exported frames (see the module docstring for layout and resolution).
+
+    Poses in ``pose/*.txt`` are camera-to-world and are **inverted** on load (after
+    re-orthonormalising near-rigid rotation blocks); depth is ``value / depth_scale`` metres.
+    """
+    root = Path(path)
+    if resolution not in ("depth", "color"):
+        raise InputError(f"resolution must be 'depth' or 'color', got {resolution!r}")
+    for sub in ("color", "depth", "pose"):
+        if not (root / sub).is_dir():
+            raise InputError(f"{root}: ScanNet folder has no {sub}/ sub-folder")
+    colors = sorted(
+        (p for p in (root / "color").iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")),
+        key=lambda p: natural_key(p.stem),
+    )
+    if not colors:
+        raise InputError(f"{root / 'color'}: no colour images found")
+    colors = select_frames(colors, stride, max_frames)
+    intr = root / "intrinsic"
+    K_color = _read_K(intr / "intrinsic_color.txt") if (intr / "intrinsic_color.txt").is_file() else None
+    K_depth = _read_K(intr / "intrinsic_depth.txt") if (intr / "intrinsic_depth.txt").is_file() else None
+    if K_color is None and K_depth is None:
+        raise InputError(f"{intr}: ScanNet folder needs intrinsic/intrinsic_depth.txt or intrinsic/intrinsic_color.txt")
+
+    records: list[FrameRecord] = []
+    skipped: list[str] = []
+    for c in colors:
+        d = root / "depth" / f"{c.stem}.png"
+        p = root / "pose" / f"{c.stem}.txt"
+        if not d.is_file():
+            raise InputError(f"{d}: depth image of frame {c.name} does not exist")
+        T = read_matrix_txt(p, (4, 4), "pose")
+        if not np.all(np.isfinite(T)):
+            skipped.append(c.stem)
+            continue
+        records.append(FrameRecord(name=c.stem, image=c, depth=d, cam_from_world=cam_from_world_from_c2w(T, str(p))))
+    if skipped:
+        msg = (
+            f"{root}: skipped {len(skipped)} ScanNet frame(s) with invalid (non-finite) poses: "
+            + ", ".join(skipped[:10])
+            + (", ..." if len(skipped) > 10 else "")
+        )
+        if not records:
+            raise InputError(msg + "; no frame with a valid pose is left")
+        warnings.warn(msg, stacklevel=2)
+        log.warning(msg)
+
+    K_size = None
+    if resolution == "depth":
+        if K_depth is not None:
+            K = K_depth
+        else:
+            # rescale the colour intrinsics from the colour size to the depth size (done by
+            # assemble_scene once the sizes are known)
+            K = K_color
+            K_size = _image_size(records[0].image)
+        read_depth = lambda q: read_depth_png(q, depth_scale, invalid=(0,))  # noqa: E731
+    else:
+        if K_color is None:
+            raise InputError(f"{intr / 'intrinsic_color.txt'}: needed for resolution='color' but does not exist")
+        K = K_color
+        Hc, Wc = _image_size(records[0].image)
+
+        def read_depth(q: Path) -> np.ndarray:
+            dm = read_depth_png(q, depth_scale, invalid=(0,))
+            return cv2.resize(dm, (Wc, Hc), interpolation=cv2.INTER_NEAREST) if dm.shape != (Hc, Wc) else dm
+
+    for r in records:
+        r.K = K
+    return assemble_scene(
+        records,
+        root=root,
+        layout="scannet",
+        read_depth=read_depth,
+        resize_color_to_depth=(resolution == "depth"),
+        K_size=K_size,
+        meta={"skipped_frames": skipped, "resolution": resolution},
+        progress=progress,
+    )
