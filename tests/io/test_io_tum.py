@@ -1,0 +1,124 @@
+"""TUM RGB-D: association, Freiburg intrinsics, inverted quaternion poses, depth / 5000."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from io_fixtures import inv, write_color, write_depth_u16
+from samv3d.errors import InputError
+from samv3d.io import detect_layout, load_scene
+from samv3d.io.tum import associate
+
+H, W = 24, 32
+
+
+def quat_to_R(qx, qy, qz, qw):
+    # Hamilton convention, written out independently of scipy
+    return np.array(
+        [
+            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+        ]
+    )
+
+
+def make(root, seed=0):
+    rng = np.random.default_rng(seed)
+    t_rgb = np.array([10.0, 10.033, 10.066, 10.1])
+    t_dep = t_rgb + np.array([0.004, -0.006, 0.011, 0.05])  # last one too far: dropped
+    rgb_lines, dep_lines = ["# color images", "# timestamp filename"], ["# depth images"]
+    raws = []
+    for i, (tr, td) in enumerate(zip(t_rgb, t_dep)):
+        write_color(root / "rgb" / f"{tr:.6f}.png", H, W, i)
+        raw = rng.integers(1000, 30000, (H, W)).astype(np.uint16)
+        raw[2, 2] = 0
+        write_depth_u16(root / "depth" / f"{td:.6f}.png", raw)
+        raws.append(raw)
+        rgb_lines.append(f"{tr:.6f} rgb/{tr:.6f}.png")
+        dep_lines.append(f"{td:.6f} depth/{td:.6f}.png")
+    (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+    (root / "depth.txt").write_text("\n".join(dep_lines) + "\n")
+    gt = ["# timestamp tx ty tz qx qy qz qw"]
+    c2w = []
+    t_gt = np.concatenate([[9.5], t_rgb + 0.003, [11.0]])
+    for t in t_gt:
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        tr = rng.uniform(-1, 1, 3)
+        T = np.eye(4)
+        T[:3, :3] = quat_to_R(*q)
+        T[:3, 3] = tr
+        c2w.append(T)
+        gt.append(f"{t:.4f} " + " ".join(f"{v:.9f}" for v in [*tr, *q]))
+    (root / "groundtruth.txt").write_text("\n".join(gt) + "\n")
+    return raws, c2w[1:-1]
+
+
+def test_tum_loader(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg1_xyz"
+    raws, c2w = make(root)
+    assert detect_layout(root) == "tum"
+    sc = load_scene(root)
+    assert sc.layout == "tum" and len(sc) == 3  # frame 3 has no depth within 0.02 s
+    assert sc.frames.names == ["10.000000", "10.033000", "10.066000"]
+    g = sc.geometry
+    np.testing.assert_allclose(g.cameras.K[0], [[517.3, 0, 318.6], [0, 516.5, 255.3], [0, 0, 1]])
+    for i in range(3):
+        np.testing.assert_allclose(g.cameras.cam_from_world[i], inv(c2w[i]), atol=1e-7)
+        np.testing.assert_allclose(g.depth[i], raws[i].astype(np.float64) / 5000.0, rtol=1e-6)
+    assert g.depth[0, 2, 2] == 0
+    assert sc.meta["dropped_frames"] == 1
+    assert load_scene(root, max_frames=2, stride=2).frames.names == ["10.000000", "10.066000"]
+
+
+def test_tum_intrinsics_by_name_default_and_override(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg3_office"
+    make(root)
+    assert load_scene(root).cameras.K[0, 0, 0] == 535.4
+    other = tmp_path / "my_capture"
+    make(other)
+    with pytest.warns(UserWarning, match="ROS default"):
+        assert load_scene(other).cameras.K[0, 0, 0] == 525.0
+    sc = load_scene(other, K=(300.0, 301.0, 15.5, 11.5))
+    np.testing.assert_allclose(sc.cameras.K[0], [[300, 0, 15.5], [0, 301, 11.5], [0, 0, 1]])
+
+
+def test_associate_one_to_one():
+    a = np.array([0.0, 0.01, 0.5])
+    b = np.array([0.012, 0.2])
+    np.testing.assert_array_equal(associate(a, b, 0.02), [-1, 0, -1])
+
+
+def test_tum_bad_poses(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg2_desk"
+    make(root)
+    lines = (root / "groundtruth.txt").read_text().splitlines()
+    good = list(lines)
+    f = lines[2].split()
+    f[5] = "nan"
+    lines[2] = " ".join(f)
+    (root / "groundtruth.txt").write_text("\n".join(lines))
+    with pytest.raises(InputError, match=r"groundtruth\.txt: line 3: pose has non-finite entries"):
+        load_scene(root)
+    f = good[3].split()
+    f[4:8] = ["0.5", "0.5", "0.5", "0.9"]
+    good[3] = " ".join(f)
+    (root / "groundtruth.txt").write_text("\n".join(good))
+    with pytest.raises(InputError, match=r"groundtruth\.txt: line 4: quaternion norm 1\.2.* not rigid"):
+        load_scene(root)
+    (root / "groundtruth.txt").unlink()
+    with pytest.raises(InputError, match=r"groundtruth\.txt: does not exist"):
+        load_scene(root)
+
+
+def test_tum_missing_files_and_no_association(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg1_desk"
+    make(root)
+    (root / "rgb" / "10.033000.png").unlink()
+    with pytest.raises(InputError, match=r"rgb\.txt: lists rgb/10\.033000\.png, which does not exist"):
+        load_scene(root)
+    make(root)
+    with pytest.raises(InputError, match="no colour frame has both a depth frame and a ground-truth pose within 0.001 s"):
+        load_scene(root, max_dt=0.001)
