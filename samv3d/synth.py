@@ -35,6 +35,7 @@ __all__ = [
     "write_synth",
     "load_gt",
     "look_at",
+    "camera_rays",
     "intrinsics_from_fov",
     "sample_surface",
     "SHAPES",
@@ -368,6 +369,24 @@ class SynthScene:
 # --------------------------------------------------------------------------------------------
 
 
+def camera_rays(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """World-space rays of every pixel: origin (3,) and (H, W, 3) directions.
+
+    Directions are ``R_wc K^-1 [u, v, 1]`` (not normalised: their camera-frame z is 1), so a
+    ray parameter ``t`` is the z-depth of the hit. Conventions: integer (u, v) are pixel
+    centres (unlike Open3D's ``create_rays_pinhole``, which shoots through ``u + 0.5``);
+    OpenCV camera-from-world.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    check_shape("K", K, (3, 3))
+    check_shape("cam_from_world", np.asarray(cam_from_world), (4, 4))
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pix = np.stack([u, v, np.ones_like(u)], axis=-1)
+    d_cam = pix @ np.linalg.inv(K).T  # z component exactly 1
+    Twc = invert_pose(cam_from_world)
+    return Twc[:3, 3].copy(), d_cam @ Twc[:3, :3].T
+
+
 class _Renderer:
     """Ray caster over table + floor + objects (one Open3D RaycastingScene)."""
 
@@ -423,7 +442,7 @@ class _Renderer:
 
     def render(self, K: np.ndarray, cam_from_world: np.ndarray, W: int, H: int) -> dict:
         o3d = self.o3d
-        origin, dirs = self.rays(K, cam_from_world, W, H)
+        origin, dirs = camera_rays(K, cam_from_world, W, H)
         rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1).astype(np.float32)
         ans = self.rs.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
         t = ans["t_hit"].numpy().astype(np.float64)
