@@ -240,15 +240,23 @@ def _samv3d_home() -> Path:
     return Path(os.environ.get("SAMV3D_HOME", Path.home() / ".cache" / "samv3d")).expanduser()
 
 
+def _weights_module():
+    """The project-wide checkpoint module (registry, safe loading), when present."""
+    try:
+        from ... import weights
+    except ImportError:  # pragma: no cover - only while the module does not exist
+        return None
+    return weights
+
+
 def _resolve_checkpoint(path: str | os.PathLike | None, variant: str) -> Path:
     fname, url = SAM_CHECKPOINTS[variant]
-    try:
-        from ... import weights as _weights  # the project-wide lookup, when present
-    except ImportError:
-        _weights = None
-    if _weights is not None and hasattr(_weights, "find_weights"):
-        return Path(_weights.find_weights(fname, path))
+    w = _weights_module()
+    if w is not None and f"sam_{variant}" in getattr(w, "CHECKPOINTS", {}):
+        return Path(w.find_weights(f"sam_{variant}", path))
     p = Path(path).expanduser() if path is not None else _samv3d_home() / fname
+    if p.is_dir():
+        p = p / fname
     if not p.is_file():
         raise MissingWeightsError(
             f"SAM {variant} checkpoint not found: {p} (download {fname} from {url}"
@@ -309,24 +317,30 @@ def load_sam(
     path: str | os.PathLike | None = None,
     variant: str = "vit_h",
     device: str | torch.device = "cpu",
+    config: Mapping[str, Any] | None = None,
 ) -> Sam:
     """Build ``variant`` and load the official checkpoint at ``path`` strictly.
 
     ``path=None`` looks for the released file name (e.g. ``sam_vit_h_4b8939.pth``) in
     ``$SAMV3D_HOME`` (default ``~/.cache/samv3d``). Raises ``MissingWeightsError`` when the file
     is absent and ``InputError`` (listing the mismatched keys) for a wrong or truncated file.
-    The model is returned in ``eval()`` mode, float32, on ``device``.
+    The model is returned in ``eval()`` mode, float32, on ``device``. ``config`` (official
+    layout, see :func:`build_sam_from_config`) builds a custom size instead of ``variant``.
     """
     variant = _check_variant(variant)
     ckpt = _resolve_checkpoint(path, variant)
     state_dict = load_sam_state_dict(ckpt)
     with torch.device("meta"):
-        sam = build_sam(variant)
-    _check_keys(sam, state_dict, f"{ckpt} (SAM {variant})")
+        sam = build_sam_from_config(config) if config is not None else build_sam(variant)
+    what = f"{ckpt} (SAM {'custom config' if config is not None else variant})"
+    _check_keys(sam, state_dict, what)
     sam.load_state_dict(state_dict, strict=True, assign=True)
     # Non-persistent buffers were built on meta: recreate them for real.
-    sam.pixel_mean = torch.tensor(PIXEL_MEAN, dtype=torch.float32).view(-1, 1, 1)
-    sam.pixel_std = torch.tensor(PIXEL_STD, dtype=torch.float32).view(-1, 1, 1)
+    sam_cfg = (config or {}).get("sam", {}) or {}
+    mean = sam_cfg.get("pixel_mean", PIXEL_MEAN)
+    std = sam_cfg.get("pixel_std", PIXEL_STD)
+    sam.pixel_mean = torch.tensor(mean, dtype=torch.float32).view(-1, 1, 1)
+    sam.pixel_std = torch.tensor(std, dtype=torch.float32).view(-1, 1, 1)
     left = [n for n, t in list(sam.named_parameters()) + list(sam.named_buffers()) if t.is_meta]
     if left:
         raise RuntimeError(f"tensors left unloaded after loading {ckpt}: {left[:10]}")
