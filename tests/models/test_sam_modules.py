@@ -89,6 +89,17 @@ def test_global_attention_with_rel_pos_matches_explicit_formula():
 
 
 @torch.no_grad()
+def test_attention_chunking_bounds_memory_without_changing_results(monkeypatch):
+    torch.manual_seed(4)
+    attn = Attention(16, num_heads=2, use_rel_pos=True, input_size=(4, 6))
+    _randomize(attn, 4)
+    x = torch.randn(5, 4, 6, 16)
+    full = attn(x)
+    monkeypatch.setattr(Attention, "max_bias_bytes", 2 * 24 * 24 * 4 * 2)  # 2 items per chunk
+    torch.testing.assert_close(attn(x), full, rtol=1e-6, atol=1e-6)
+
+
+@torch.no_grad()
 def test_window_block_pads_with_unmasked_zero_tokens():
     """Grid 10 with window 4: padded to 12, the zero tokens act as keys (through qkv bias)."""
     torch.manual_seed(2)

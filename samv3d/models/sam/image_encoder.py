@@ -146,19 +146,33 @@ class Attention(nn.Module):
             self.rel_pos_h = nn.Parameter(torch.zeros(2 * input_size[0] - 1, head_dim))
             self.rel_pos_w = nn.Parameter(torch.zeros(2 * input_size[1] - 1, head_dim))
 
+    #: Upper bound on one rel-pos bias tensor; larger batches are attended in chunks (same
+    #: result). ViT-H global attention needs 16 x 4096^2 x 4 B = 1 GiB per image in fp32.
+    max_bias_bytes: int = 1 << 30
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         B, H, W, C = x.shape
         nh = self.num_heads
         qkv = self.qkv(x).reshape(B, H * W, 3, nh, C // nh).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)  # (B, nh, N, hd)
-        bias = None
         if self.use_rel_pos:
-            bias = decomposed_rel_pos_bias(
-                q.reshape(B * nh, H * W, -1), self.rel_pos_h, self.rel_pos_w, (H, W), (H, W)
-            ).view(B, nh, H * W, H * W)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=self.scale)
+            per_item = nh * (H * W) ** 2 * q.element_size()
+            chunk = max(1, self.max_bias_bytes // per_item)
+            out = torch.cat(
+                [self._attend(q[i : i + chunk], k[i : i + chunk], v[i : i + chunk], H, W)
+                 for i in range(0, B, chunk)]
+            ) if B > chunk else self._attend(q, k, v, H, W)
+        else:
+            out = F.scaled_dot_product_attention(q, k, v, scale=self.scale)
         out = out.transpose(1, 2).reshape(B, H, W, C)
         return self.proj(out)
+
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, H: int, W: int) -> torch.Tensor:
+        b, nh, N, hd = q.shape
+        bias = decomposed_rel_pos_bias(
+            q.reshape(b * nh, N, hd), self.rel_pos_h, self.rel_pos_w, (H, W), (H, W)
+        ).view(b, nh, N, N)
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=bias, scale=self.scale)
 
 
 class Block(nn.Module):

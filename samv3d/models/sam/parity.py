@@ -131,7 +131,10 @@ def compare(ours: Mapping[str, Any], golden: Mapping[str, Any]) -> dict[str, flo
 
 
 def manifest(variant: str) -> dict[str, Any]:
-    """State-dict layout of the full-size ``variant`` (built on the meta device)."""
+    """State-dict layout of the full-size ``variant`` (``vit_b`` or ``sam_vit_b``, ...), built on
+    the meta device."""
+    if variant.startswith("sam_"):
+        variant = variant[len("sam_"):]
     with torch.device("meta"):
         sam = build_sam(variant)
     sd = sam.state_dict()
@@ -139,5 +142,7 @@ def manifest(variant: str) -> dict[str, Any]:
         "dtype": "float32",
         "num_tensors": len(sd),
         "num_elements": int(sum(t.numel() for t in sd.values())),
+        "non_persistent_buffers_not_in_state_dict": ["pixel_mean [3,1,1]", "pixel_std [3,1,1]"],
+        "persistent_buffers_in_state_dict": ["prompt_encoder.pe_layer.positional_encoding_gaussian_matrix"],
         "keys": {k: list(t.shape) for k, t in sd.items()},
     }
