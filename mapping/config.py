@@ -1,0 +1,198 @@
+"""Configuration of the mapping stages: one frozen dataclass per stage, every knob documented.
+
+``LiftConfig`` controls how pixels become points (``mapping.lift``); ``FuseConfig`` controls how
+points become a voxel map with instance labels (``mapping.fuse``). Both map one-to-one onto the
+``lift`` / ``fuse`` sections of a config file and onto CLI flags; ``from_dict`` rejects unknown
+keys so a typo in a config file is an error, not a silently ignored setting.
+
+>>> from mapping.config import LiftConfig, FuseConfig
+>>> LiftConfig(depth_max=3.0, conf_min=2.0)            # doctest: +ELLIPSIS
+LiftConfig(depth_min=0.0, depth_max=3.0, conf_min=2.0, ...)
+>>> FuseConfig.from_dict({"voxel_size": 0.01}).voxel_size
+0.01
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+__all__ = ["LiftConfig", "FuseConfig", "config_from_dict"]
+
+
+def config_from_dict(cls, data: Mapping[str, Any] | None, where: str = ""):
+    """Build dataclass ``cls`` from ``data``; unknown keys raise ``ValueError`` listing them."""
+    data = dict(data or {})
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(
+            f"{where or cls.__name__}: unknown key(s) {unknown}; valid keys are {sorted(names)}"
+        )
+    return cls(**data)
+
+
+@dataclass(frozen=True)
+class LiftConfig:
+    """How depth pixels are lifted to world points (``mapping.lift``).
+
+    Every filter removes points for one named reason and ``LiftedPoints.report`` counts them
+    under that name (``invalid_depth``, ``depth_range``, ``confidence``,
+    ``confidence_percentile``, ``flying_pixel``, ``mask_boundary``). Filters run in that order;
+    a point is counted by the first filter that removes it.
+
+    Attributes
+    ----------
+    depth_min, depth_max : float
+        Keep points with ``depth_min <= z <= depth_max`` (z-depth, the geometry's units: metres
+        when metric). Defaults keep everything positive.
+    conf_min : float
+        Absolute depth-confidence threshold: drop pixels with ``confidence < conf_min``
+        (VGGT's ``depth_conf`` is >= 1, so VGGT's ``demo_colmap`` value 5.0 means "confident";
+        sensor depth has confidence 1). 0 disables.
+    conf_drop_percentile : float
+        Relative threshold in percent (0-100): drop the *lowest* ``conf_drop_percentile`` % of
+        each frame's remaining confidences (VGGT's demo ``conf_thres`` semantics, default 50
+        there). Applied per frame so frames stream. 0 disables.
+    flying_pixel_jump : float
+        Drop "flying pixels" at depth discontinuities: a pixel whose depth differs from a valid
+        4-neighbour by more than ``flying_pixel_jump * z`` (relative jump). 0.05 drops the one-
+        pixel ring of interpolated depth between a foreground edge and the background; 0 disables.
+    boundary_erosion_px : int
+        Mask-boundary erosion radius in pixels: pixels within this Chebyshev distance of a
+        boundary between two different labels (object/object or object/background) carry no
+        mask evidence (SAM masks are least reliable there). 0 disables.
+    boundary_mode : {"abstain", "drop"}
+        What boundary pixels become: ``"abstain"`` keeps them as geometry that casts no
+        instance vote (the default; the scene cloud has no holes at object edges), ``"drop"``
+        removes the points entirely.
+    pixel_stride : int
+        Lift every ``pixel_stride``-th pixel in u and v (1 = all). A speed knob for previews.
+    """
+
+    depth_min: float = 0.0
+    depth_max: float = math.inf
+    conf_min: float = 0.0
+    conf_drop_percentile: float = 0.0
+    flying_pixel_jump: float = 0.05
+    boundary_erosion_px: int = 0
+    boundary_mode: str = "abstain"
+    pixel_stride: int = 1
+
+    def __post_init__(self) -> None:
+        if not (self.depth_min >= 0 and self.depth_max > self.depth_min):
+            raise ValueError(f"LiftConfig: need 0 <= depth_min < depth_max, got {self.depth_min}, {self.depth_max}")
+        if self.conf_min < 0:
+            raise ValueError(f"LiftConfig.conf_min must be >= 0, got {self.conf_min}")
+        if not 0.0 <= self.conf_drop_percentile < 100.0:
+            raise ValueError(f"LiftConfig.conf_drop_percentile must be in [0, 100), got {self.conf_drop_percentile}")
+        if self.flying_pixel_jump < 0:
+            raise ValueError(f"LiftConfig.flying_pixel_jump must be >= 0, got {self.flying_pixel_jump}")
+        if int(self.boundary_erosion_px) != self.boundary_erosion_px or self.boundary_erosion_px < 0:
+            raise ValueError(f"LiftConfig.boundary_erosion_px must be a non-negative integer, got {self.boundary_erosion_px}")
+        if self.boundary_mode not in ("abstain", "drop"):
+            raise ValueError(f"LiftConfig.boundary_mode must be 'abstain' or 'drop', got {self.boundary_mode!r}")
+        if int(self.pixel_stride) != self.pixel_stride or self.pixel_stride < 1:
+            raise ValueError(f"LiftConfig.pixel_stride must be a positive integer, got {self.pixel_stride}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> "LiftConfig":
+        return config_from_dict(cls, data, "lift config")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **kw) -> "LiftConfig":
+        return dataclasses.replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class FuseConfig:
+    """How lifted points become a labelled voxel map (``mapping.fuse``).
+
+    Attributes
+    ----------
+    voxel_size : float or None
+        Voxel edge length (geometry units: metres when metric). ``None`` derives it from the
+        data (:func:`mapping.fuse.auto_voxel_size`): ``max(diagonal / 256, 2 x median pixel
+        footprint)`` over a sample of frames, so non-metric (VGGT) scenes get a sensible size.
+    use_confidence : bool
+        Weight every vote by the point's depth confidence (vote weight = confidence x mask
+        score). False: weight = mask score.
+    background_weight : float
+        Score of the "no mask here" evidence: a lifted pixel covered by no mask votes
+        ``confidence x background_weight`` for background. 0 = masks only (absence of a mask
+        is not evidence).
+    vote_threshold : float
+        A voxel takes the winning instance only when that instance's share of the voxel's total
+        vote weight (background included) is >= this; otherwise it is unassigned (-1). Exact
+        ties between the top two labels are always unassigned.
+    merge_overlap : float or None
+        Merge two instances when their 3D support overlap ``|A & B| / min(|A|, |B|)`` is >= this
+        (support = voxels where the instance has >= ``support_share`` of the votes). ``None``
+        disables merging.
+    support_share : float
+        Vote share that puts a voxel in an instance's support set (for merging).
+    split_gap_voxels : int
+        Connectivity used to split each instance into 3D-connected parts: voxels are connected
+        when they touch on the grid coarsened by this factor (1 = 26-neighbourhood of voxels,
+        2 = gaps up to one voxel are bridged). The largest part keeps the id; the other parts
+        become unassigned and are reported. 0 disables splitting.
+    min_object_voxels : int
+        Instances with fewer voxels (after splitting) are dissolved into unassigned.
+    associate_overlap : float
+        Per-view masks only (``Tracks.consistent == False``): two masks of different frames are
+        linked when their voxel overlap ``|A & B| / min(|A|, |B|)`` is >= this.
+    associate_voxel_factor : int
+        Per-view masks only: overlaps are measured on the voxel grid coarsened by this factor
+        (tolerates small pose or depth error).
+    max_pairs : int
+        Bound on the number of voxel co-occurrence pairs enumerated for merging/association;
+        beyond it voxels are subsampled deterministically (ratios stay unbiased).
+    """
+
+    voxel_size: float | None = None
+    use_confidence: bool = True
+    background_weight: float = 1.0
+    vote_threshold: float = 0.5
+    merge_overlap: float | None = 0.8
+    support_share: float = 0.3
+    split_gap_voxels: int = 2
+    min_object_voxels: int = 3
+    associate_overlap: float = 0.5
+    associate_voxel_factor: int = 1
+    max_pairs: int = 20_000_000
+
+    def __post_init__(self) -> None:
+        if self.voxel_size is not None and not (self.voxel_size > 0 and math.isfinite(self.voxel_size)):
+            raise ValueError(f"FuseConfig.voxel_size must be positive (or None = auto), got {self.voxel_size}")
+        if self.background_weight < 0:
+            raise ValueError(f"FuseConfig.background_weight must be >= 0, got {self.background_weight}")
+        if not 0.0 <= self.vote_threshold <= 1.0:
+            raise ValueError(f"FuseConfig.vote_threshold must be in [0, 1], got {self.vote_threshold}")
+        if self.merge_overlap is not None and not 0.0 < self.merge_overlap <= 1.0:
+            raise ValueError(f"FuseConfig.merge_overlap must be in (0, 1] or None, got {self.merge_overlap}")
+        if not 0.0 <= self.support_share <= 1.0:
+            raise ValueError(f"FuseConfig.support_share must be in [0, 1], got {self.support_share}")
+        for name in ("split_gap_voxels", "min_object_voxels"):
+            v = getattr(self, name)
+            if int(v) != v or v < 0:
+                raise ValueError(f"FuseConfig.{name} must be a non-negative integer, got {v}")
+        if not 0.0 < self.associate_overlap <= 1.0:
+            raise ValueError(f"FuseConfig.associate_overlap must be in (0, 1], got {self.associate_overlap}")
+        if int(self.associate_voxel_factor) != self.associate_voxel_factor or self.associate_voxel_factor < 1:
+            raise ValueError(f"FuseConfig.associate_voxel_factor must be a positive integer, got {self.associate_voxel_factor}")
+        if self.max_pairs < 1000:
+            raise ValueError(f"FuseConfig.max_pairs must be >= 1000, got {self.max_pairs}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any] | None) -> "FuseConfig":
+        return config_from_dict(cls, data, "fuse config")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **kw) -> "FuseConfig":
+        return dataclasses.replace(self, **kw)

@@ -1,0 +1,368 @@
+"""Instance-map files: ``scene.ply`` plus the ``scene.map/`` bundle next to it, written atomically.
+
+``save_map(m, "out/scene.ply")`` writes
+
+- ``out/scene.ply``: binary little-endian PLY, one vertex per map point with ``float x, y, z``,
+  ``uchar red, green, blue``, ``int instance`` (-1 = unassigned) and ``float score``. No float64
+  and no int64, so Open3D's tensor reader (``o3d.t.io.read_point_cloud``: ``instance`` / ``score``
+  come back as (N, 1) Int32 / Float32 attributes), trimesh, plyfile, PCL and CloudCompare read it.
+- ``out/scene.map/``:
+  - ``map.json``: ``schema_version``, ``units``, ``metric``, ``frame_convention``, ``voxel_size``,
+    and every object with all its fields (id, source_id, n_points, score, centroid, aabb, obb
+    with R and quaternion, frames with pixel counts, meta); floats are written unrounded
+    (shortest round-trip repr).
+  - ``objects/<id>.ply``: each object's points (float x y z, uchar red green blue).
+  - ``scene.npz``: the packed arrays ``xyz, rgb, instance, score, offsets, object_ids`` and the
+    extra per-point arrays (``attr_<name>``).
+  - ``cameras.json``: the cameras (``Cameras.to_json``), when the map has them.
+  - any ``extra_files`` a later stage adds (``consistency.json``, ``meshes/``, ``renders/``...).
+
+Atomicity: ``scene.map/`` is assembled in a hidden temporary folder and renamed into place
+(``samv3d.io.atomic.atomic_dir``), then ``scene.ply`` is renamed from its temporary file. An
+interrupted run leaves only hidden ``.*.partial`` names, never a complete-looking file.
+
+>>> save_map(m, "out/scene.ply", extra_files={"consistency.json": lambda p: p.write_text("{}")})  # doctest: +SKIP
+>>> m2 = load_map("out/scene.ply")        # or load_map("out/scene.map")                      # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from mapping.instance_map import InstanceMap, ObjectInstance, OrientedBox
+from samv3d.scene import Cameras
+
+__all__ = ["save_map", "load_map", "write_map_dir", "map_dir_for", "write_ply", "read_ply", "SCHEMA_VERSION"]
+
+SCHEMA_VERSION = 1
+FRAME_CONVENTION = "OpenCV camera-from-world (x right, y down, z forward); world = first camera or the input's world"
+
+ExtraWriter = Callable[[Path], None]
+
+_PLY_TYPES = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "<i2", "int16": "<i2", "ushort": "<u2", "uint16": "<u2",
+    "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+    "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8",
+}
+_NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint", "f4": "float", "f8": "double"}
+
+
+# --------------------------------------------------------------------------------------------
+# PLY
+# --------------------------------------------------------------------------------------------
+
+
+def write_ply(path: str | Path, fields: Mapping[str, np.ndarray], comments: tuple[str, ...] = ()) -> None:
+    """Write one ``vertex`` element with scalar ``fields`` (name -> (N,) array) as binary LE PLY.
+
+    int64/float64 inputs must be cast by the caller (PCL and Open3D's tensor reader want 32-bit).
+    Writes directly to ``path`` (callers wrap it in ``atomic_path``).
+    """
+    names = list(fields)
+    arrays = [np.asarray(fields[n]) for n in names]
+    n = len(arrays[0]) if arrays else 0
+    dt = []
+    for name, a in zip(names, arrays):
+        if a.shape != (n,):
+            raise ValueError(f"write_ply: field {name!r} must have shape ({n},), got {a.shape}")
+        code = a.dtype.str.lstrip("<>|=")
+        if code not in _NP_TO_PLY:
+            raise ValueError(f"write_ply: field {name!r} has unsupported dtype {a.dtype}")
+        dt.append((name, "<" + code if a.dtype.itemsize > 1 else code))
+    rec = np.empty(n, dtype=dt)
+    for name, a in zip(names, arrays):
+        rec[name] = a
+    header = ["ply", "format binary_little_endian 1.0"]
+    header += [f"comment {c}" for c in comments]
+    header.append(f"element vertex {n}")
+    header += [f"property {_NP_TO_PLY[d.lstrip('<')]} {name}" for name, d in dt]
+    header.append("end_header")
+    with open(path, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(rec.tobytes())
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """Read the ``vertex`` element of a binary little-endian or ASCII PLY with scalar properties.
+
+    Returns ``{property: (N,) array}``. Raises ``ValueError`` naming the file on anything else.
+    """
+    path = Path(path)
+    with open(path, "rb") as fh:
+        first = fh.readline()
+        if first.strip() != b"ply":
+            raise ValueError(f"{path}: not a PLY file")
+        fmt = None
+        elements: list[tuple[str, int, list[tuple[str, str]]]] = []
+        while True:
+            line = fh.readline()
+            if not line:
+                raise ValueError(f"{path}: PLY header has no end_header")
+            parts = line.decode("ascii", "replace").split()
+            if not parts or parts[0] in ("comment", "obj_info"):
+                continue
+            if parts[0] == "format":
+                fmt = parts[1]
+            elif parts[0] == "element":
+                elements.append((parts[1], int(parts[2]), []))
+            elif parts[0] == "property":
+                if parts[1] == "list":
+                    if elements and elements[-1][0] == "vertex":
+                        raise ValueError(f"{path}: list properties in the vertex element are not supported")
+                    elements[-1][2].append((parts[-1], "list"))
+                    continue
+                if parts[1] not in _PLY_TYPES:
+                    raise ValueError(f"{path}: unknown PLY property type {parts[1]!r}")
+                elements[-1][2].append((parts[2], _PLY_TYPES[parts[1]]))
+            elif parts[0] == "end_header":
+                break
+        if not elements or elements[0][0] != "vertex":
+            raise ValueError(f"{path}: the first PLY element must be 'vertex'")
+        name, n, props = elements[0]
+        dt = np.dtype([(p, t) for p, t in props])
+        if fmt == "binary_little_endian":
+            buf = fh.read(n * dt.itemsize)
+            if len(buf) != n * dt.itemsize:
+                raise ValueError(f"{path}: truncated PLY ({len(buf)} of {n * dt.itemsize} vertex bytes)")
+            rec = np.frombuffer(buf, dtype=dt, count=n)
+        elif fmt == "ascii":
+            vals = np.loadtxt(fh, max_rows=n, ndmin=2) if n else np.zeros((0, len(props)))
+            rec = np.empty(n, dtype=dt)
+            for j, (p, _) in enumerate(props):
+                rec[p] = vals[:, j]
+        else:
+            raise ValueError(f"{path}: unsupported PLY format {fmt!r} (binary_little_endian or ascii)")
+    return {p: np.array(rec[p]) for p, _ in props}
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+# --------------------------------------------------------------------------------------------
+
+
+def map_dir_for(path: str | Path) -> Path:
+    """``scene.ply`` -> ``scene.map`` (the bundle folder next to it)."""
+    path = Path(path)
+    return path.with_suffix(".map") if path.suffix.lower() == ".ply" else path
+
+
+def _scene_ply_fields(m: InstanceMap) -> dict:
+    return {
+        "x": m.xyz[:, 0], "y": m.xyz[:, 1], "z": m.xyz[:, 2],
+        "red": m.rgb[:, 0], "green": m.rgb[:, 1], "blue": m.rgb[:, 2],
+        "instance": m.instance.astype(np.int32), "score": m.score.astype(np.float32),
+    }
+
+
+def map_json(m: InstanceMap) -> dict:
+    """The ``map.json`` document of a map."""
+    from samv3d._version import __version__
+    from mapping.instance_map import _jsonable
+
+    metric = m.metric
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "generator": f"samv3d {__version__}",
+        "units": "m" if metric else "arbitrary (non-metric reconstruction)",
+        "metric": metric,
+        "frame_convention": FRAME_CONVENTION,
+        "pixel_convention": "(u, v) = (x, y), integer coordinates are pixel centres",
+        "voxel_size": float(m.voxel_size),
+        "n_points": int(m.n_points),
+        "n_unassigned": int(m.n_unassigned),
+        "n_objects": int(m.n_objects),
+        "point_fields": {
+            "x, y, z": "float32 world coordinates",
+            "red, green, blue": "uint8 colour",
+            "instance": "int32 object id, -1 = unassigned / background",
+            "score": "float32 vote share of the point's label",
+        },
+        "frame_names": list(m.frame_names),
+        "files": {
+            "scene_npz": "scene.npz",
+            "cameras": "cameras.json" if m.cameras is not None else None,
+            "objects": "objects/<id>.ply",
+        },
+        "objects": [dict(o.to_json(m.frame_names), ply=f"objects/{o.id}.ply") for o in m.objects],
+        "meta": _jsonable(m.meta),
+    }
+
+
+def write_map_dir(m: InstanceMap, out_dir: str | Path, extra_files: Mapping[str, ExtraWriter] | None = None) -> None:
+    """Write the ``scene.map/`` contents into an existing (temporary) folder ``out_dir``.
+
+    ``extra_files`` maps a relative path (``"consistency.json"``, ``"meshes"``...) to a callable
+    that writes it given the absolute path (parent folders are created first).
+    """
+    out = Path(out_dir)
+    (out / "objects").mkdir(parents=True, exist_ok=True)
+    for o in m.objects:
+        write_ply(
+            out / "objects" / f"{o.id}.ply",
+            {"x": o.points[:, 0], "y": o.points[:, 1], "z": o.points[:, 2],
+             "red": o.colors[:, 0], "green": o.colors[:, 1], "blue": o.colors[:, 2]},
+            comments=(f"samv3d object {o.id}",),
+        )
+    arrays = {
+        "xyz": m.xyz, "rgb": m.rgb, "instance": m.instance, "score": m.score,
+        "offsets": m.offsets, "object_ids": m.ids,
+    }
+    for k, a in m.point_attrs.items():
+        arrays[f"attr_{k}"] = np.asarray(a)
+    with open(out / "scene.npz", "wb") as fh:
+        np.savez(fh, **arrays)
+    if m.cameras is not None:
+        names = m.frame_names if len(m.frame_names) == len(m.cameras) else None
+        (out / "cameras.json").write_text(json.dumps(m.cameras.to_json(names), indent=1))
+    (out / "map.json").write_text(json.dumps(map_json(m), indent=1, allow_nan=False))
+    for rel, writer in (extra_files or {}).items():
+        rel_path = Path(rel)
+        if rel_path.is_absolute() or ".." in rel_path.parts:
+            raise ValueError(f"extra_files: {rel!r} must be a relative path inside the map folder")
+        target = out / rel_path
+        target.parent.mkdir(parents=True, exist_ok=True)
+        writer(target)
+
+
+def save_map(
+    m: InstanceMap,
+    path: str | Path,
+    extra_files: Mapping[str, ExtraWriter] | None = None,
+    write_bundle: bool = True,
+) -> Path:
+    """Write ``scene.ply`` and (``write_bundle``) ``scene.map/`` next to it, atomically.
+
+    ``path`` ends in ``.ply`` (both are written) or ``.map`` (the folder only). Returns the
+    path of the PLY (or of the folder). See the module docstring for the file contents.
+    """
+    from samv3d.io.atomic import atomic_dir, atomic_path, check_writable
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".ply", ".map"):
+        raise ValueError(f"{path}: the map path must end in .ply (scene cloud + bundle) or .map (bundle only)")
+    check_writable(path)
+    mdir = map_dir_for(path)
+    comments = (f"samv3d instance map, voxel_size {m.voxel_size!r}", "instance -1 = unassigned")
+    if suffix == ".map":
+        with atomic_dir(mdir) as tmp:
+            write_map_dir(m, tmp, extra_files)
+        return mdir
+    with atomic_path(path) as tmp_ply:
+        write_ply(tmp_ply, _scene_ply_fields(m), comments)
+        if write_bundle:
+            with atomic_dir(mdir) as tmp:
+                write_map_dir(m, tmp, extra_files)
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+# --------------------------------------------------------------------------------------------
+
+
+def _load_dir(d: Path) -> InstanceMap:
+    from samv3d.errors import InputError
+
+    mj = d / "map.json"
+    npz = d / "scene.npz"
+    for p in (mj, npz):
+        if not p.is_file():
+            raise InputError(f"{d}: not a samv3d map folder ({p.name} is missing)")
+    try:
+        doc = json.loads(mj.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"{mj}: invalid JSON ({e})") from e
+    ver = doc.get("schema_version")
+    if ver != SCHEMA_VERSION:
+        raise InputError(f"{mj}: schema_version {ver!r} is not supported (expected {SCHEMA_VERSION})")
+    try:
+        with np.load(npz) as z:
+            a = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise InputError(f"{npz}: cannot read ({e})") from e
+    for k in ("xyz", "rgb", "instance", "score", "offsets", "object_ids"):
+        if k not in a:
+            raise InputError(f"{npz}: missing array {k!r}")
+    cameras = None
+    cj = d / "cameras.json"
+    if cj.is_file():
+        cameras = Cameras.from_json(json.loads(cj.read_text()))
+    xyz, rgb, inst, score, off = a["xyz"], a["rgb"], a["instance"], a["score"], a["offsets"]
+    recs = {int(o["id"]): o for o in doc.get("objects", [])}
+    objects = []
+    for i, oid in enumerate(a["object_ids"].tolist()):
+        if oid not in recs:
+            raise InputError(f"{mj}: object {oid} of scene.npz has no record")
+        r = recs[oid]
+        s, e = int(off[i]), int(off[i + 1])
+        objects.append(
+            ObjectInstance(
+                id=int(oid), points=xyz[s:e], colors=rgb[s:e],
+                centroid=np.array(r["centroid"], np.float64),
+                aabb=(np.array(r["aabb"]["min"], np.float64), np.array(r["aabb"]["max"], np.float64)),
+                obb=OrientedBox.from_json(r["obb"]), n_points=int(r["n_points"]),
+                frames={int(x["frame"]): int(x["pixels"]) for x in r.get("frames", [])},
+                score=float(r["score"]), source_id=r.get("source_id"), offset=s, meta=dict(r.get("meta", {})),
+            )
+        )
+    attrs = {k[5:]: v for k, v in a.items() if k.startswith("attr_")}
+    return InstanceMap(xyz, rgb, inst.astype(np.int32), score, off.astype(np.int64), objects,
+                       float(doc["voxel_size"]), cameras, doc.get("frame_names", []), attrs, doc.get("meta", {}))
+
+
+def _load_ply_only(path: Path) -> InstanceMap:
+    from samv3d.errors import InputError
+
+    try:
+        f = read_ply(path)
+    except ValueError as e:
+        raise InputError(str(e)) from e
+    for k in ("x", "y", "z", "instance"):
+        if k not in f:
+            raise InputError(f"{path}: PLY has no {k!r} property (not a samv3d scene.ply?)")
+    xyz = np.stack([f["x"], f["y"], f["z"]], axis=1).astype(np.float32)
+    if all(c in f for c in ("red", "green", "blue")):
+        rgb = np.stack([f["red"], f["green"], f["blue"]], axis=1).astype(np.uint8)
+    else:
+        rgb = np.full((len(xyz), 3), 128, np.uint8)
+    score = f.get("score")
+    vs = 0.0
+    with open(path, "rb") as fh:
+        for line in fh:
+            if line.startswith(b"comment samv3d instance map, voxel_size"):
+                try:
+                    vs = float(line.split()[-1])
+                except ValueError:
+                    pass
+            if line.startswith(b"end_header"):
+                break
+    return InstanceMap.from_points(xyz, rgb, f["instance"].astype(np.int64), score, vs,
+                                   meta={"loaded_from": str(path), "bundle": False})
+
+
+def load_map(path: str | Path) -> InstanceMap:
+    """Load an :class:`InstanceMap` from ``scene.ply`` or ``scene.map/``.
+
+    With ``scene.ply`` the bundle ``scene.map/`` next to it is used when present (full fidelity:
+    cameras, frames, scores, provenance); a lone PLY is rebuilt from its ``instance`` field
+    (boxes recomputed, no cameras). Raises ``samv3d.errors.InputError`` naming the file.
+    """
+    from samv3d.errors import InputError
+
+    path = Path(path)
+    if path.is_dir():
+        return _load_dir(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if path.suffix.lower() == ".ply":
+        d = map_dir_for(path)
+        if d.is_dir():
+            return _load_dir(d)
+        return _load_ply_only(path)
+    raise InputError(f"{path}: expected a scene.ply file or a scene.map folder")

@@ -1,0 +1,506 @@
+"""Lifting: depth pixels (and the masks covering them) -> world points, one vectorised pass per frame.
+
+This is the one lifting code path of samv3d: fusion (``mapping.fuse``), the Point-SAM-style
+baseline and the geometric segmenter all call :func:`lift` / :func:`lift_frames`. With
+``tracks=None`` every valid pixel is lifted with no mask evidence.
+
+Conventions: pixel (u, v) = (x, y), integer coordinates are pixel centres; ``K`` in pixels;
+OpenCV camera-from-world extrinsics; depth is z along the optical axis (0 / non-finite =
+invalid); world points in the geometry's units (metres when ``Geometry.metric``).
+
+>>> pts = lift(scene.geometry, scene.label_tracks(), scene.frames)      # doctest: +SKIP
+>>> pts.report                                                          # doctest: +SKIP
+{'invalid_depth': 1203, 'depth_range': 0, 'confidence': 0, ...}
+>>> idx = pts.pixel_index(0)      # (H, W) point index per pixel of frame 0, -1 = none   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from mapping.config import LiftConfig
+from samv3d.scene import Frames, Geometry, Tracks
+
+__all__ = ["LiftedPoints", "lift", "lift_frames", "FILTERS", "frame_masks_index"]
+
+#: Filter names in the order they run; ``LiftedPoints.report`` has one count per name.
+FILTERS = ("invalid_depth", "depth_range", "confidence", "confidence_percentile", "flying_pixel", "mask_boundary")
+
+
+@dataclass
+class LiftedPoints:
+    """Points lifted from depth pixels, with the masks that cover each one.
+
+    Attributes
+    ----------
+    xyz : (M, 3) float32
+        World points.
+    rgb : (M, 3) uint8
+        Colour of the source pixel (128 grey when no frames were given).
+    frame : (M,) int32
+        Source frame index (into the geometry).
+    pixel : (M, 2) int32
+        Source pixel ``(u, v)`` at the geometry's resolution.
+    depth : (M,) float32
+        z-depth of the source pixel.
+    conf : (M,) float32
+        Depth confidence of the source pixel (1 when the geometry has none).
+    labelled : (M,) bool
+        True when the point carries mask evidence: its mask set below (possibly empty = "no
+        object here") is meaningful. False for ``tracks=None`` and for pixels near mask
+        boundaries with ``boundary_mode="abstain"`` (geometry only, no vote).
+    mask_ptr : (M + 1,) int64
+        CSR row pointer: the masks covering point ``i`` are entries ``mask_ptr[i]:mask_ptr[i+1]``
+        of ``mask_track`` / ``mask_score`` (masks may overlap).
+    mask_track : (nnz,) int32
+        Track *index* (into ``track_ids``) of each covering mask.
+    mask_score : (nnz,) float32
+        Score of that mask (the track's score).
+    primary_track : (M,) int32
+        The highest-scoring covering mask's track index (ties: lower index), -1 when none.
+    primary_score : (M,) float32
+        Its score (0 when none).
+    track_ids : (K,) int64
+        Ids of the tracks (``Tracks.ids``); empty without tracks.
+    sizes : (N, 2) int64
+        (H, W) of every frame of the geometry (for :meth:`pixel_index`).
+    report : dict str -> int
+        Points removed per filter (see :data:`FILTERS`); ``mask_boundary`` counts pixels whose
+        mask evidence was removed (points kept as geometry in ``"abstain"`` mode). Also
+        ``"pixels"`` (pixels considered) and ``"points"`` (points kept).
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    frame: np.ndarray
+    pixel: np.ndarray
+    depth: np.ndarray
+    conf: np.ndarray
+    labelled: np.ndarray
+    mask_ptr: np.ndarray
+    mask_track: np.ndarray
+    mask_score: np.ndarray
+    primary_track: np.ndarray
+    primary_score: np.ndarray
+    track_ids: np.ndarray
+    sizes: np.ndarray
+    report: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def n_points(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def mask_id(self) -> np.ndarray:
+        """(nnz,) int64 track ids of the covering masks (CSR values, see ``mask_ptr``)."""
+        return self.track_ids[self.mask_track]
+
+    @property
+    def primary_id(self) -> np.ndarray:
+        """(M,) int64 id of the primary mask, 0 where no mask covers the point."""
+        out = np.zeros(len(self.xyz), dtype=np.int64)
+        has = self.primary_track >= 0
+        out[has] = self.track_ids[self.primary_track[has]]
+        return out
+
+    @property
+    def n_masks(self) -> np.ndarray:
+        """(M,) int64 number of masks covering each point."""
+        return np.diff(self.mask_ptr)
+
+    def masks_of(self, i: int) -> np.ndarray:
+        """Track indices of the masks covering point ``i``."""
+        return self.mask_track[self.mask_ptr[i] : self.mask_ptr[i + 1]]
+
+    # -- inverse index: (frame, u, v) -> point ------------------------------------------------
+    def pixel_index(self, frame: int) -> np.ndarray:
+        """(H, W) int64 map of point indices for ``frame`` (-1 where no point was lifted).
+
+        Conventions: indexed ``[v, u]``, geometry resolution.
+        """
+        H, W = (int(x) for x in self.sizes[frame])
+        out = np.full((H, W), -1, dtype=np.int64)
+        sel = np.flatnonzero(self.frame == frame)
+        out[self.pixel[sel, 1], self.pixel[sel, 0]] = sel
+        return out
+
+    def point_at(self, frame: int | np.ndarray, u, v) -> np.ndarray:
+        """Point index of pixel(s) ``(frame, u, v)`` (-1 where none); vectorised over arrays.
+
+        Pixels are integer pixel centres (floats are rounded to the nearest centre).
+        """
+        f = np.asarray(frame, dtype=np.int64)
+        uu = np.rint(np.asarray(u, dtype=np.float64)).astype(np.int64)
+        vv = np.rint(np.asarray(v, dtype=np.float64)).astype(np.int64)
+        f, uu, vv = np.broadcast_arrays(f, uu, vv)
+        out = np.full(f.shape, -1, dtype=np.int64)
+        if len(self.xyz) == 0:
+            return out
+        # packed (frame, v, u) keys, sorted once
+        Wmax = int(self.sizes[:, 1].max()) + 1
+        Hmax = int(self.sizes[:, 0].max()) + 1
+        key = (self.frame.astype(np.int64) * Hmax + self.pixel[:, 1]) * Wmax + self.pixel[:, 0]
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        inb = (uu >= 0) & (vv >= 0) & (uu < Wmax) & (vv < Hmax)
+        q = (f * Hmax + vv) * Wmax + uu
+        pos = np.clip(np.searchsorted(ks, q), 0, len(ks) - 1)
+        hit = inb & (ks[pos] == q)
+        out[hit] = order[pos[hit]]
+        return out
+
+    # -- combining ---------------------------------------------------------------------------
+    @classmethod
+    def concatenate(cls, parts: Sequence["LiftedPoints"], sizes: np.ndarray | None = None,
+                    track_ids: np.ndarray | None = None) -> "LiftedPoints":
+        """Concatenate per-frame results (same tracks) into one ``LiftedPoints``."""
+        parts = list(parts)
+        if not parts:
+            if sizes is None:
+                raise ValueError("concatenate: no parts and no sizes")
+            return _empty(np.asarray(sizes), np.zeros(0, np.int64) if track_ids is None else track_ids)
+        nn = np.array([len(p.mask_track) for p in parts], dtype=np.int64)
+        base = np.concatenate([[0], np.cumsum(nn)])
+        ptr = [parts[0].mask_ptr[:1]] + [p.mask_ptr[1:] + base[i] for i, p in enumerate(parts)]
+        report: dict[str, int] = {}
+        for p in parts:
+            for k, v in p.report.items():
+                report[k] = report.get(k, 0) + int(v)
+        return cls(
+            xyz=np.concatenate([p.xyz for p in parts]),
+            rgb=np.concatenate([p.rgb for p in parts]),
+            frame=np.concatenate([p.frame for p in parts]),
+            pixel=np.concatenate([p.pixel for p in parts]),
+            depth=np.concatenate([p.depth for p in parts]),
+            conf=np.concatenate([p.conf for p in parts]),
+            labelled=np.concatenate([p.labelled for p in parts]),
+            mask_ptr=np.concatenate(ptr).astype(np.int64),
+            mask_track=np.concatenate([p.mask_track for p in parts]),
+            mask_score=np.concatenate([p.mask_score for p in parts]),
+            primary_track=np.concatenate([p.primary_track for p in parts]),
+            primary_score=np.concatenate([p.primary_score for p in parts]),
+            track_ids=parts[0].track_ids,
+            sizes=parts[0].sizes,
+            report=report,
+        )
+
+
+def _empty(sizes: np.ndarray, track_ids: np.ndarray) -> LiftedPoints:
+    return LiftedPoints(
+        xyz=np.zeros((0, 3), np.float32), rgb=np.zeros((0, 3), np.uint8), frame=np.zeros(0, np.int32),
+        pixel=np.zeros((0, 2), np.int32), depth=np.zeros(0, np.float32), conf=np.zeros(0, np.float32),
+        labelled=np.zeros(0, bool), mask_ptr=np.zeros(1, np.int64), mask_track=np.zeros(0, np.int32),
+        mask_score=np.zeros(0, np.float32), primary_track=np.zeros(0, np.int32),
+        primary_score=np.zeros(0, np.float32), track_ids=np.asarray(track_ids, np.int64),
+        sizes=np.asarray(sizes, np.int64), report={k: 0 for k in FILTERS} | {"pixels": 0, "points": 0},
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# inputs
+# --------------------------------------------------------------------------------------------
+
+
+def frame_masks_index(tracks: Tracks) -> dict[int, list[tuple[int, int, int, np.ndarray]]]:
+    """``{frame: [(k, y0, x0, crop), ...]}`` over all stored masks (built once, O(#masks))."""
+    out: dict[int, list] = {}
+    for k, f, y0, x0, crop in tracks.items():
+        out.setdefault(int(f), []).append((int(k), int(y0), int(x0), crop))
+    return out
+
+
+def _check_inputs(geometry: Geometry, tracks: Tracks | None, frames: Frames | None) -> None:
+    if not isinstance(geometry, Geometry):
+        raise TypeError(f"lift: geometry must be a samv3d.scene.Geometry, got {type(geometry).__name__}")
+    n = len(geometry)
+    if tracks is not None:
+        if not isinstance(tracks, Tracks):
+            raise TypeError(f"lift: tracks must be samv3d.scene.Tracks or None, got {type(tracks).__name__}")
+        if tracks.n_frames != n:
+            raise ValueError(f"lift: tracks cover {tracks.n_frames} frames but the geometry has {n}")
+    if frames is not None and len(frames) != n:
+        raise ValueError(f"lift: {len(frames)} frames but the geometry has {n} depth maps")
+
+
+def _frame_rgb(frames: Frames | None, f: int, H: int, W: int) -> np.ndarray | None:
+    if frames is None:
+        return None
+    im = frames.images[f]
+    if im.shape[:2] != (H, W):
+        import cv2
+
+        im = cv2.resize(im, (W, H), interpolation=cv2.INTER_AREA)
+    return im
+
+
+def _resize_nearest_index(n_src: int, n_dst: int) -> np.ndarray:
+    """Nearest source index of each destination pixel centre (pixel-centre convention)."""
+    return np.minimum(((np.arange(n_dst) + 0.5) * (n_src / n_dst)).astype(np.int64), n_src - 1)
+
+
+def _mask_pixels(masks, mask_size: tuple[int, int], H: int, W: int):
+    """Flat pixel indices (geometry resolution) and track indices of every mask of one frame."""
+    flats, ks = [], []
+    Hm, Wm = mask_size
+    resize = (Hm, Wm) != (H, W)
+    if resize:
+        ri = _resize_nearest_index(Hm, H)
+        ci = _resize_nearest_index(Wm, W)
+    for k, y0, x0, crop in masks:
+        if resize:
+            full = np.zeros((Hm, Wm), dtype=bool)
+            full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] = crop
+            flat = np.flatnonzero(full[ri][:, ci])
+        else:
+            yy, xx = np.nonzero(crop)
+            flat = (yy + y0).astype(np.int64) * W + (xx + x0)
+        flats.append(flat)
+        ks.append(np.full(len(flat), k, dtype=np.int32))
+    if not flats:
+        return np.zeros(0, np.int64), np.zeros(0, np.int32)
+    return np.concatenate(flats), np.concatenate(ks)
+
+
+def _closer_neighbour(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+    """(H, W) bool: a valid 4-neighbour is closer than ``(1 - jump) * d`` (far side of an edge)."""
+    big = np.where(valid, d, np.inf).astype(np.float32)
+    nmin = np.full(d.shape, np.inf, dtype=np.float32)
+    np.minimum(nmin[:, 1:], big[:, :-1], out=nmin[:, 1:])
+    np.minimum(nmin[:, :-1], big[:, 1:], out=nmin[:, :-1])
+    np.minimum(nmin[1:, :], big[:-1, :], out=nmin[1:, :])
+    np.minimum(nmin[:-1, :], big[1:, :], out=nmin[:-1, :])
+    with np.errstate(invalid="ignore"):
+        return valid & (nmin < d * (1.0 - jump))
+
+
+def _boundary(code_map: np.ndarray, r: int) -> np.ndarray:
+    """(H, W) bool: pixels within Chebyshev distance ``r`` of a change of label."""
+    import cv2
+
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    hi = cv2.dilate(code_map, kernel, borderType=cv2.BORDER_REPLICATE)
+    lo = cv2.erode(code_map, kernel, borderType=cv2.BORDER_REPLICATE)
+    return hi != lo
+
+
+# --------------------------------------------------------------------------------------------
+# lifting
+# --------------------------------------------------------------------------------------------
+
+
+def _lift_one(
+    geometry: Geometry,
+    f: int,
+    masks: list | None,
+    mask_size: tuple[int, int] | None,
+    scores: np.ndarray | None,
+    track_ids: np.ndarray,
+    frames: Frames | None,
+    cfg: LiftConfig,
+) -> LiftedPoints:
+    H, W = geometry.size
+    d = geometry.depth[f]
+    conf_full = geometry.confidence_or_ones(f)
+    report = {k: 0 for k in FILTERS}
+    s = int(cfg.pixel_stride)
+    grid = np.zeros((H, W), dtype=bool)
+    grid[::s, ::s] = True
+    report["pixels"] = int(grid.sum())
+
+    valid = np.isfinite(d) & (d > 0)
+    keep = grid & valid
+    report["invalid_depth"] = int(report["pixels"] - keep.sum())
+
+    with np.errstate(invalid="ignore"):
+        rng = (d >= cfg.depth_min) & (d <= cfg.depth_max)
+    n0 = int(keep.sum())
+    keep &= rng
+    report["depth_range"] = n0 - int(keep.sum())
+
+    if cfg.conf_min > 0:
+        n0 = int(keep.sum())
+        keep &= conf_full >= cfg.conf_min
+        report["confidence"] = n0 - int(keep.sum())
+
+    if cfg.conf_drop_percentile > 0 and keep.any():
+        thr = np.percentile(conf_full[keep], cfg.conf_drop_percentile)
+        n0 = int(keep.sum())
+        keep &= conf_full >= thr
+        report["confidence_percentile"] = n0 - int(keep.sum())
+
+    if cfg.flying_pixel_jump > 0:
+        n0 = int(keep.sum())
+        keep &= ~_closer_neighbour(d, valid & rng, float(cfg.flying_pixel_jump))
+        report["flying_pixel"] = n0 - int(keep.sum())
+
+    # masks of this frame -> (pixel, track) pairs
+    labelled_full = None
+    if masks is not None:
+        mpix, mk = _mask_pixels(masks, mask_size, H, W)
+        labelled_full = np.ones((H, W), dtype=bool)
+        if cfg.boundary_erosion_px > 0:
+            # exclusive code map, best score on top (as Tracks.label_map), local codes 1..n
+            code = np.zeros(H * W, dtype=np.uint16 if len(masks) < 65535 else np.int32)
+            if len(mpix):
+                prio = np.lexsort((-mk, scores[mk]))  # ascending score, then higher index first
+                uk, local = np.unique(mk, return_inverse=True)
+                code[mpix[prio]] = (local[prio] + 1).astype(code.dtype)
+            code = code.reshape(H, W)
+            if code.dtype != np.uint16:
+                code = code.astype(np.float32)
+            bnd = _boundary(code, int(cfg.boundary_erosion_px))
+            n_b = int((keep & bnd).sum())
+            report["mask_boundary"] = n_b
+            if cfg.boundary_mode == "drop":
+                keep &= ~bnd
+            labelled_full = ~bnd
+
+    flat = np.flatnonzero(keep)
+    v = (flat // W).astype(np.int64)
+    u = (flat % W).astype(np.int64)
+    z = d.reshape(-1)[flat].astype(np.float64)
+    Kf = geometry.cameras.K[f]
+    yn = (v - Kf[1, 2]) / Kf[1, 1]
+    xn = (u - Kf[0, 2] - Kf[0, 1] * yn) / Kf[0, 0]
+    Twc = geometry.cameras.world_from_cam[f]
+    R = Twc[:3, :3]
+    t = Twc[:3, 3]
+    xyz = np.empty((len(flat), 3), dtype=np.float32)
+    for i in range(3):
+        xyz[:, i] = (R[i, 0] * xn + R[i, 1] * yn + R[i, 2]) * z + t[i]
+
+    im = _frame_rgb(frames, f, H, W)
+    if im is None:
+        rgb = np.full((len(flat), 3), 128, dtype=np.uint8)
+    else:
+        rgb = im.reshape(-1, 3)[flat]
+
+    M = len(flat)
+    if masks is None:
+        labelled = np.zeros(M, dtype=bool)
+        ptr = np.zeros(M + 1, np.int64)
+        mtrack = np.zeros(0, np.int32)
+        mscore = np.zeros(0, np.float32)
+        ptrack = np.full(M, -1, np.int32)
+        pscore = np.zeros(M, np.float32)
+    else:
+        labelled = labelled_full.reshape(-1)[flat]
+        pt_of_pix = np.full(H * W, -1, dtype=np.int64)
+        pt_of_pix[flat] = np.arange(M)
+        pidx = pt_of_pix[mpix]
+        ok = pidx >= 0
+        ok[ok] &= labelled[pidx[ok]]
+        pidx = pidx[ok]
+        mtrack = mk[ok]
+        order = np.lexsort((mtrack, pidx))
+        pidx = pidx[order]
+        mtrack = mtrack[order].astype(np.int32)
+        mscore = scores[mtrack].astype(np.float32)
+        counts = np.bincount(pidx, minlength=M)
+        ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        ptrack = np.full(M, -1, np.int32)
+        pscore = np.zeros(M, np.float32)
+        if len(pidx):
+            # primary = highest score, ties -> lower index: sort by (point, -score, track)
+            o2 = np.lexsort((mtrack, -mscore, pidx))
+            first = np.ones(len(o2), dtype=bool)
+            first[1:] = pidx[o2][1:] != pidx[o2][:-1]
+            sel = o2[first]
+            ptrack[pidx[sel]] = mtrack[sel]
+            pscore[pidx[sel]] = mscore[sel]
+
+    report["points"] = M
+    return LiftedPoints(
+        xyz=xyz,
+        rgb=np.ascontiguousarray(rgb, dtype=np.uint8),
+        frame=np.full(M, f, dtype=np.int32),
+        pixel=np.stack([u, v], axis=1).astype(np.int32),
+        depth=z.astype(np.float32),
+        conf=conf_full.reshape(-1)[flat].astype(np.float32),
+        labelled=labelled,
+        mask_ptr=ptr,
+        mask_track=mtrack,
+        mask_score=mscore,
+        primary_track=ptrack,
+        primary_score=pscore,
+        track_ids=track_ids,
+        sizes=geometry.cameras.sizes,
+        report=report,
+    )
+
+
+def lift_frames(
+    geometry: Geometry,
+    tracks: Tracks | None,
+    frames: Frames | None = None,
+    config: LiftConfig = LiftConfig(),
+    frame_indices: Sequence[int] | None = None,
+    progress: bool = False,
+) -> Iterator[LiftedPoints]:
+    """Lift frame by frame (memory bounded by one frame): yields one ``LiftedPoints`` per frame.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Depth (N, H, W), optional confidence, cameras.
+    tracks : Tracks or None
+        Masks over the same N frames (any resolution; resized to the depth's by nearest pixel
+        centre). ``None`` lifts every valid pixel with no mask evidence.
+    frames : Frames or None
+        RGB for point colours (resized to the depth's resolution when it differs).
+    config : LiftConfig
+        Filters (see :class:`mapping.config.LiftConfig`).
+    frame_indices : sequence of int, optional
+        Frames to lift (default all, in order).
+    progress : bool
+        Show a tqdm progress bar.
+
+    Conventions: integer (u, v) pixel centres, OpenCV camera-from-world, z-depth.
+    """
+    _check_inputs(geometry, tracks, frames)
+    if not isinstance(config, LiftConfig):
+        raise TypeError(f"lift: config must be a LiftConfig, got {type(config).__name__}")
+    n = len(geometry)
+    idx = range(n) if frame_indices is None else [int(i) for i in frame_indices]
+    for i in idx:
+        if not 0 <= i < n:
+            raise IndexError(f"lift: frame index {i} out of range [0, {n})")
+    index = frame_masks_index(tracks) if tracks is not None else None
+    scores = tracks.scores.astype(np.float32) if tracks is not None else None
+    track_ids = tracks.ids.astype(np.int64) if tracks is not None else np.zeros(0, np.int64)
+    it = idx
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(idx, desc="lift", unit="frame")
+    for f in it:
+        masks = None
+        msize = None
+        if tracks is not None:
+            masks = index.get(f, [])
+            msize = (int(tracks.frame_sizes[f][0]), int(tracks.frame_sizes[f][1]))
+        yield _lift_one(geometry, f, masks, msize, scores, track_ids, frames, config)
+
+
+def lift(
+    geometry: Geometry,
+    tracks: Tracks | None,
+    frames: Frames | None = None,
+    config: LiftConfig = LiftConfig(),
+    frame_indices: Sequence[int] | None = None,
+    progress: bool = False,
+) -> LiftedPoints:
+    """Lift all (or the given) frames into one ``LiftedPoints`` (see :func:`lift_frames`).
+
+    Conventions: integer (u, v) pixel centres, OpenCV camera-from-world, z-depth; output points
+    in world coordinates.
+    """
+    parts = list(lift_frames(geometry, tracks, frames, config, frame_indices, progress))
+    ids = tracks.ids.astype(np.int64) if tracks is not None else np.zeros(0, np.int64)
+    return LiftedPoints.concatenate(parts, sizes=geometry.cameras.sizes, track_ids=ids)
