@@ -9,7 +9,9 @@ camera-from-world ones, re-orthonormalising near-rigid poses and rejecting the r
 from __future__ import annotations
 
 import logging
+import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -166,10 +168,9 @@ def assemble_scene(
     if any(has_K) != any(has_pose):
         raise InputError(f"{root}: frames need both K and cam_from_world, or neither")
 
-    images, depths, labels, confs = [], [], [], []
-    bar = tqdm(records, desc=f"reading {layout} scene", unit="frame", disable=(not progress) if progress is not None else (n < 64 or None), leave=False)
-    for r in bar:
+    def read_one(r: FrameRecord):
         img = read_rgb(r.image)
+        d = c = lab = None
         if r.depth is not None:
             d = read_depth(r.depth)  # type: ignore[misc]
             if d.shape != img.shape[:2]:
@@ -180,17 +181,10 @@ def assemble_scene(
                         f"{r.depth}: depth is {_size_str(d.shape)} but its image {r.image.name} is "
                         f"{_size_str(img.shape)} (W x H); depth and image must have the same size"
                     )
-            if depths and d.shape != depths[0].shape:
-                raise InputError(
-                    f"{r.depth}: depth is {_size_str(d.shape)} but {records[0].depth.name} is "  # type: ignore[union-attr]
-                    f"{_size_str(depths[0].shape)}; frames with depth must all have one size"
-                )
-            depths.append(d)
             if r.confidence is not None:
                 c = read_confidence(r.confidence)  # type: ignore[misc]
                 if c.shape != d.shape:
                     raise InputError(f"{r.confidence}: confidence is {_size_str(c.shape)} but depth is {_size_str(d.shape)}")
-                confs.append(c)
         if r.labels is not None:
             lab = read_labels(r.labels)  # type: ignore[misc]
             if lab.shape != img.shape[:2]:
@@ -204,8 +198,32 @@ def assemble_scene(
                         f"{r.labels}: label map is {_size_str(lab.shape)} but its image {r.image.name} is "
                         f"{_size_str(img.shape)} (W x H); labels and image must have the same size"
                     )
-            labels.append(lab)
-        images.append(img)
+        return img, d, c, lab
+
+    images, depths, labels, confs = [], [], [], []
+    disable = (not progress) if progress is not None else (n < 64 or None)
+    # decoding (cv2, numpy IO) releases the GIL: a few threads read frames in parallel; results
+    # come back in order, and the first bad frame in order raises
+    workers = max(1, min(4, os.cpu_count() or 1, n))
+    pool = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
+    try:
+        results = pool.map(read_one, records) if pool is not None else map(read_one, records)
+        for r, (img, d, c, lab) in zip(records, tqdm(results, total=n, desc=f"reading {layout} scene", unit="frame", disable=disable, leave=False)):
+            if d is not None:
+                if depths and d.shape != depths[0].shape:
+                    raise InputError(
+                        f"{r.depth}: depth is {_size_str(d.shape)} but {records[0].depth.name} is "  # type: ignore[union-attr]
+                        f"{_size_str(depths[0].shape)}; frames with depth must all have one size"
+                    )
+                depths.append(d)
+                if c is not None:
+                    confs.append(c)
+            if lab is not None:
+                labels.append(lab)
+            images.append(img)
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)  # on an error: drop frames not started yet
     if confs and len(confs) != len(depths):
         raise InputError(f"{root}: some frames have a confidence map and others do not (all or none)")
 
