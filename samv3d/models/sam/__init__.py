@@ -2,12 +2,14 @@
 
 Modules: ``image_encoder`` (ViT), ``prompt_encoder``, ``two_way_transformer``, ``mask_decoder``,
 ``common`` (LayerNorm2d, MLPs), ``transforms`` (resize / preprocess / postprocess), ``model``
-(the ``Sam`` wrapper, builders, ``load_sam``), ``parity`` (golden-case runner).
+(the ``Sam`` wrapper, builders, ``load_sam``), ``predictor`` (encode once, prompt many),
+``parity`` (golden-case runner).
 """
 
 from .image_encoder import ImageEncoderViT
 from .mask_decoder import MaskDecoder
 from .model import SAM_CHECKPOINTS, SAM_VARIANTS, Sam, build_sam, build_sam_from_config, load_sam, sam_config
+from .predictor import SamPredictor
 from .prompt_encoder import PositionEmbeddingRandom, PromptEncoder
 from .transforms import ResizeLongestSide, postprocess_masks, preprocess
 from .two_way_transformer import TwoWayTransformer
@@ -19,6 +21,7 @@ __all__ = [
     "TwoWayTransformer",
     "MaskDecoder",
     "Sam",
+    "SamPredictor",
     "SAM_VARIANTS",
     "SAM_CHECKPOINTS",
     "sam_config",

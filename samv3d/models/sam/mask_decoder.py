@@ -110,7 +110,7 @@ class MaskDecoder(nn.Module):
             )
         B = sparse_prompt_embeddings.shape[0]
         out_tokens = torch.cat([self.iou_token.weight, self.mask_tokens.weight], dim=0)
-        out_tokens = out_tokens.unsqueeze(0).expand(B, -1, -1).to(sparse_prompt_embeddings.dtype)
+        out_tokens = out_tokens.unsqueeze(0).expand(B, -1, -1)
         tokens = torch.cat([out_tokens, sparse_prompt_embeddings], dim=1)
         full_mask = None
         if token_mask is not None:
