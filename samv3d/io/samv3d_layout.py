@@ -205,15 +205,24 @@ def load_samv3d(
 # --------------------------------------------------------------------------------------------
 
 
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
+
+
 def _jsonable(meta: dict) -> dict:
+    """The JSON-able entries of ``meta`` (numpy scalars/arrays and paths converted)."""
     out: dict[str, Any] = {}
     for k, v in meta.items():
         try:
-            json.dumps(v)
+            out[str(k)] = json.loads(json.dumps(v, default=_json_default))
         except (TypeError, ValueError):
             log.debug("save_scene: meta[%r] is not JSON-serialisable, not saved", k)
-            continue
-        out[str(k)] = v
     return out
 
 

@@ -238,3 +238,10 @@ def test_empty_and_missing_folder(tmp_path):
     (tmp_path / "s" / "cameras.json").write_text(json.dumps({"frames": []}))
     with pytest.raises(InputError, match=r"cameras\.json: \"frames\" is empty"):
         load_scene(tmp_path / "s")
+
+
+def test_meta_numpy_values_are_saved(tmp_path):
+    sc = make_scene(n=1, labels=False, confidence=False)
+    sc.meta = {"ids": np.array([3, 4]), "scale": np.float32(0.5), "obj": object()}
+    back = load_scene(save_scene(sc, tmp_path / "s"))
+    assert back.meta == {"ids": [3, 4], "scale": 0.5}
