@@ -1,0 +1,727 @@
+"""Offscreen rendering of point clouds, meshes and instance maps, with no display and no GPU.
+
+Three paths draw the same picture conventions (pinhole camera model, integer pixel centres,
+palette colours, black background):
+
+- :func:`render_points` (default): a z-buffered point splatter in numpy. Points are projected,
+  sorted by depth, and each one covers a k x k square of pixels (k fixed, or from the map's voxel
+  size: ``k = ceil(f * voxel / z)``); the nearest point wins each pixel. Flat mode is unlit and
+  unblended, so an instance render decodes back to ids (:func:`viz.colors.ids_from_colors`);
+  ``mode="shaded"`` adds Lambert shading from depth-image normals and dark silhouette edges.
+- :func:`render_meshes`: ray casting with Open3D's ``RaycastingScene`` (CPU, no GL). Rays are
+  built here through the pixel centres, so it agrees with the splatter to the pixel.
+- :func:`render_points_open3d`: Open3D's ``OffscreenRenderer`` (Filament; Vulkan on Open3D 0.20),
+  run in a subprocess with a time-out so it can never hang a run. Optional: where it cannot start,
+  it raises :class:`RendererUnavailable`.
+
+Conventions: OpenCV camera-from-world, ``K`` in pixels, integer pixel centres, sizes (H, W),
+depth = z along the optical axis (0 in the depth image = nothing rendered).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, NamedTuple, Sequence
+
+import numpy as np
+
+from samv3d.scene import Cameras, check_shape
+from viz.camera import OrthoCamera
+from viz.colors import BACKGROUND, UNASSIGNED, id_colors, scalar_colors
+
+__all__ = [
+    "Render",
+    "RendererUnavailable",
+    "splat",
+    "fill_pinholes",
+    "render_points",
+    "render_meshes",
+    "render_points_open3d",
+    "shade",
+    "point_colors",
+    "render_instance_map",
+    "COLOR_MODES",
+]
+
+log = logging.getLogger("samv3d.viz")
+
+COLOR_MODES = ("instance", "rgb", "consistency", "confidence")
+
+
+class RendererUnavailable(RuntimeError):
+    """An optional render path (Open3D's OffscreenRenderer) cannot run on this machine."""
+
+
+class Render(NamedTuple):
+    """One rendered view.
+
+    rgb : (H, W, 3) uint8 image (background :data:`viz.colors.BACKGROUND`)
+    ids : (H, W) int32 instance id per pixel (0 = nothing drawn, -1 = unassigned point/mesh)
+    depth : (H, W) float32 z-depth of the drawn surface (0 = nothing drawn)
+    """
+
+    rgb: np.ndarray
+    ids: np.ndarray
+    depth: np.ndarray
+
+
+# ------------------------------------------------------------------------------------------------
+# projection helpers
+# ------------------------------------------------------------------------------------------------
+
+
+def _camera_at(camera: Cameras | OrthoCamera, frame: int, size: tuple[int, int] | None):
+    """(camera, (H, W)) with a pinhole camera rescaled to ``size`` when it differs."""
+    if isinstance(camera, OrthoCamera):
+        if size is not None and tuple(size) != tuple(camera.size):
+            raise ValueError(f"an OrthoCamera renders at its own size {camera.size}, got size={size}")
+        return camera, tuple(int(s) for s in camera.size)
+    if not isinstance(camera, Cameras):
+        raise TypeError(f"camera must be samv3d.scene.Cameras or viz.camera.OrthoCamera, got {type(camera).__name__}")
+    if not 0 <= frame < len(camera):
+        raise IndexError(f"frame {frame} out of range for {len(camera)} cameras")
+    cam = camera.subset([frame])
+    if size is not None and tuple(int(s) for s in size) != tuple(int(s) for s in cam.sizes[0]):
+        cam = cam.rescaled(tuple(int(s) for s in size))
+    return cam, (int(cam.sizes[0][0]), int(cam.sizes[0][1]))
+
+
+def _project(cam, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(cam, OrthoCamera):
+        return cam.project(xyz)
+    return cam.project(xyz, 0)
+
+
+def _splat_sizes(cam, z: np.ndarray, point_size: int | None, voxel_size: float | None, splat_scale: float):
+    """(k, footprint) for :func:`splat`: a fixed ``point_size``, else the voxel's projected side."""
+    if point_size is not None:
+        k = int(point_size)
+        if k < 1:
+            raise ValueError(f"point_size must be >= 1 pixel, got {point_size}")
+        return k, None
+    if voxel_size is None or not voxel_size > 0:
+        return 3, None
+    if isinstance(cam, OrthoCamera):
+        return None, float(splat_scale * cam.scale * voxel_size)
+    f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
+    with np.errstate(divide="ignore"):
+        return None, splat_scale * f * voxel_size / np.maximum(z, 1e-9)
+
+
+# ------------------------------------------------------------------------------------------------
+# the z-buffered splatter
+# ------------------------------------------------------------------------------------------------
+
+
+def splat(
+    uv: np.ndarray,
+    z: np.ndarray,
+    size: tuple[int, int],
+    k: int | np.ndarray | None = 1,
+    footprint: np.ndarray | float | None = None,
+    near: float = 1e-6,
+    max_splat: int = 15,
+) -> np.ndarray:
+    """Z-buffered square splats: the index of the nearest point covering each pixel.
+
+    Parameters
+    ----------
+    uv : (M, 2) float pixel coordinates (x, y)
+    z : (M,) float depth (smaller = nearer); points with ``z <= near`` or non-finite are skipped
+    size : (H, W)
+    k : int or (M,) int, splat side in pixels: a point landing in pixel (i, j) covers columns
+        ``i - k//2 .. i - k//2 + k - 1`` (rows likewise). Used when ``footprint`` is None.
+    footprint : float or (M,) float, splat side in pixels at sub-pixel accuracy: a point covers
+        the pixels whose centres lie in ``[u - s/2, u + s/2] x [v - s/2, v + s/2]`` (at least its
+        own pixel). With ``s = f * voxel / z`` this is the voxel's projected square, so a voxelised
+        surface renders hole-free without growing its silhouette.
+    max_splat : cap on the side in pixels.
+
+    Returns
+    -------
+    (H, W) int64 point index per pixel, -1 where no point lands. The nearest point wins; ties in
+    depth go to the lower point index.
+
+    Conventions: integer pixel centres: a point at ``u`` lands in column ``floor(u + 0.5)``.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    check_shape("uv", uv, (None, 2))
+    check_shape("z", z, (len(uv),))
+    H, W = (int(s) for s in size)
+    M = len(uv)
+    out = np.full((H, W), -1, dtype=np.int64)
+    if M == 0:
+        return out
+    with np.errstate(invalid="ignore"):
+        cx = np.floor(uv[:, 0] + 0.5)
+        cy = np.floor(uv[:, 1] + 0.5)
+        if footprint is None:
+            kk = np.broadcast_to(np.asarray(k, dtype=np.int64), (M,))
+            if kk.min() < 1:
+                raise ValueError("splat sizes k must be >= 1")
+            kk = np.minimum(kk, max_splat)
+            x0 = cx - kk // 2
+            y0 = cy - kk // 2
+            wx = wy = kk.astype(np.float64)
+        else:
+            s = np.minimum(np.broadcast_to(np.asarray(footprint, dtype=np.float64), (M,)), max_splat)
+            x0 = np.ceil(uv[:, 0] - 0.5 * s)
+            y0 = np.ceil(uv[:, 1] - 0.5 * s)
+            x1 = np.floor(uv[:, 0] + 0.5 * s)
+            y1 = np.floor(uv[:, 1] + 0.5 * s)
+            tiny_x = ~(x1 >= x0)
+            tiny_y = ~(y1 >= y0)
+            x0 = np.where(tiny_x, cx, x0)
+            y0 = np.where(tiny_y, cy, y0)
+            wx = np.where(tiny_x, 1, x1 - x0 + 1)
+            wy = np.where(tiny_y, 1, y1 - y0 + 1)
+        ok = (z > near) & np.isfinite(z) & np.isfinite(x0) & np.isfinite(y0) & np.isfinite(wx) & np.isfinite(wy)
+        ok &= (x0 + wx > 0) & (x0 < W) & (y0 + wy > 0) & (y0 < H)
+    sel = np.flatnonzero(ok)
+    if len(sel) == 0:
+        return out
+    # nearest first; rank = position in that order (stable: ties keep point order)
+    order = sel[np.argsort(z[sel], kind="stable")]
+    n = len(order)
+    x0 = x0[order].astype(np.int64)
+    y0 = y0[order].astype(np.int64)
+    wx = wx[order].astype(np.int64)
+    wy = wy[order].astype(np.int64)
+    rank = np.arange(n, dtype=np.int64)
+    # padded buffer: splats hanging over the border need no per-offset clipping
+    r = int(max(wx.max(), wy.max()))
+    Wp, Hp = W + 2 * r, H + 2 * r
+    x0 = np.clip(x0, -r, W)  # splats wholly outside were dropped above
+    y0 = np.clip(y0, -r, H)
+    base = (y0 + r) * Wp + (x0 + r)
+    buf = np.full(Wp * Hp, n, dtype=np.int64)
+    if footprint is None:
+        # all splats share their centre pixel's extent: the nearest point per centre pixel
+        # hides the others completely (for equal k, or k shrinking with depth), so drop them
+        centre = (cy[order].astype(np.int64) + r) * Wp + (cx[order].astype(np.int64) + r)
+        centre = np.clip(centre, 0, len(buf) - 1)
+        np.minimum.at(buf, centre, rank)
+        keep = buf[centre] == rank
+        base, wx, wy, rank = base[keep], wx[keep], wy[keep], rank[keep]
+        buf.fill(n)
+    # one pass per (splat width, height) group and offset
+    group = wx * (r + 1) + wy
+    for g in np.unique(group):
+        m = group == g
+        gx, gy = int(wx[m][0]), int(wy[m][0])
+        p, rk = base[m], rank[m]
+        for dy in range(gy):
+            for dx in range(gx):
+                np.minimum.at(buf, p + (dy * Wp + dx), rk)
+    buf = buf.reshape(Hp, Wp)[r : r + H, r : r + W]
+    hit = buf < n
+    out[hit] = order[buf[hit]]
+    return out
+
+
+def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6) -> np.ndarray:
+    """Close one-pixel gaps in a splat index image.
+
+    An empty pixel with at least ``min_neighbours`` of its 8 neighbours drawn takes the nearest
+    (smallest ``z``) of those neighbours' points. Straight silhouette edges have at most 5 drawn
+    neighbours outside them, so silhouettes do not grow.
+
+    Parameters
+    ----------
+    index : (H, W) int64 point index per pixel, -1 = empty (from :func:`splat`)
+    z : (M,) point depths
+
+    Returns
+    -------
+    (H, W) int64 index image.
+    """
+    H, W = index.shape
+    empty = index < 0
+    if not empty.any() or empty.all():
+        return index
+    pad = np.pad(index, 1, constant_values=-1)
+    zz = np.asarray(z, dtype=np.float64)
+    best = np.full((H, W), -1, dtype=np.int64)
+    bestz = np.full((H, W), np.inf)
+    count = np.zeros((H, W), dtype=np.int32)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if dy == 1 and dx == 1:
+                continue
+            nb = pad[dy : dy + H, dx : dx + W]
+            has = nb >= 0
+            count += has
+            nz = np.where(has, zz[np.where(has, nb, 0)], np.inf)
+            better = nz < bestz
+            best = np.where(better, nb, best)
+            bestz = np.where(better, nz, bestz)
+    fill = empty & (count >= min_neighbours)
+    out = index.copy()
+    out[fill] = best[fill]
+    return out
+
+
+def shade(rgb: np.ndarray, depth: np.ndarray, cam, smooth: int = 5, ambient: float = 0.35, edges: bool = True) -> np.ndarray:
+    """Lambert-shade a flat render using normals from its depth image (headlight from the camera).
+
+    Parameters
+    ----------
+    rgb : (H, W, 3) uint8 flat colours
+    depth : (H, W) float z-depth, 0 = background
+    cam : the single-view ``Cameras`` or :class:`OrthoCamera` that made the render
+    smooth : box-filter window (pixels) applied to the depth before differentiating (splats are
+        piecewise flat, so raw gradients are noise)
+    ambient : light that reaches surfaces facing away from the camera
+    edges : darken silhouettes and depth discontinuities
+
+    Returns
+    -------
+    (H, W, 3) uint8. Conventions: camera-frame normals from central differences of the
+    back-projected depth.
+    """
+    import cv2
+
+    H, W = depth.shape
+    valid = depth > 0
+    d = depth.astype(np.float32)
+    if smooth > 1:
+        num = cv2.blur(np.where(valid, d, 0).astype(np.float32), (smooth, smooth), borderType=cv2.BORDER_CONSTANT)
+        den = cv2.blur(valid.astype(np.float32), (smooth, smooth), borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ds = np.where(valid, num / np.maximum(den, 1e-6), 0).astype(np.float32)
+    else:
+        ds = d
+    u, v = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    if isinstance(cam, OrthoCamera):
+        X = (u - cam.cx) / cam.scale
+        Y = (v - cam.cy) / cam.scale
+        P = np.stack([X, Y, ds], axis=-1)
+    else:
+        K = cam.K[0]
+        Y = (v - K[1, 2]) / K[1, 1]
+        X = (u - K[0, 2] - K[0, 1] * Y) / K[0, 0]
+        P = np.stack([X * ds, Y * ds, ds], axis=-1)
+    du = np.zeros_like(P)
+    dv = np.zeros_like(P)
+    du[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dv[1:-1] = P[2:] - P[:-2]
+    n = np.cross(du, dv)
+    nn = np.linalg.norm(n, axis=-1, keepdims=True)
+    good = valid & (nn[..., 0] > 0)
+    n = np.where(good[..., None], n / np.maximum(nn, 1e-12), 0)
+    # light from slightly above-left of the camera, towards the scene
+    if isinstance(cam, OrthoCamera):
+        view = np.broadcast_to(np.array([0, 0, 1], np.float32), P.shape)
+    else:
+        view = P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-12)
+    light = view + np.array([-0.3, -0.4, 0.0], np.float32)
+    light /= np.maximum(np.linalg.norm(light, axis=-1, keepdims=True), 1e-12)
+    lam = np.abs(np.sum(n * light, axis=-1))
+    lam = np.where(good, lam, 0.8)
+    s = ambient + (1 - ambient) * lam
+    if edges:
+        # silhouettes: valid pixels next to background or a depth jump > 3 % of the depth
+        pad = np.pad(d, 1, mode="constant")
+        jump = np.zeros((H, W), dtype=bool)
+        for sy, sx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+            nb = pad[sy : sy + H, sx : sx + W]
+            jump |= (nb <= 0) | (nb - d > 0.03 * d)
+        s = np.where(valid & jump, s * 0.55, s)
+    out = rgb.astype(np.float32) * s[..., None]
+    out = np.where(valid[..., None], out, rgb)
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def render_points(
+    xyz: np.ndarray,
+    camera: Cameras | OrthoCamera,
+    frame: int = 0,
+    colors: np.ndarray | None = None,
+    ids: np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+    point_size: int | None = None,
+    voxel_size: float | None = None,
+    mode: str = "flat",
+    background: Sequence[int] = BACKGROUND,
+    near: float = 1e-6,
+    max_splat: int = 15,
+    splat_scale: float = 1.0,
+    fill_holes: bool = True,
+) -> Render:
+    """Render a point cloud from one camera with the numpy z-buffered splatter.
+
+    Parameters
+    ----------
+    xyz : (M, 3) float world points
+    camera : Cameras (uses entry ``frame``) or OrthoCamera
+    colors : (M, 3) uint8, optional; default: palette colours of ``ids`` (grey without ids)
+    ids : (M,) int, optional instance id per point (-1 unassigned) for the id image
+    size : (H, W) render size; default the camera's size (a pinhole camera is rescaled to it,
+        see ``Cameras.rescaled``)
+    point_size : splat side in pixels (constant k x k squares); else ``voxel_size`` makes each
+        point cover its voxel's projected square, side ``splat_scale * f * voxel / z`` pixels at
+        sub-pixel accuracy (clipped to ``max_splat``, see :func:`splat`); with neither, 3 px
+    mode : "flat" (unlit, decodable) or "shaded" (Lambert from depth-image normals + edges)
+    fill_holes : close one-pixel gaps between splats (:func:`fill_pinholes`)
+
+    Returns
+    -------
+    :class:`Render` (rgb, ids, depth).
+
+    Conventions: OpenCV camera-from-world, integer pixel centres, depth = camera z.
+    """
+    xyz = np.asarray(xyz)
+    check_shape("xyz", xyz, (None, 3))
+    M = len(xyz)
+    if mode not in ("flat", "shaded"):
+        raise ValueError(f"mode must be 'flat' or 'shaded', got {mode!r}")
+    if ids is not None:
+        ids = np.asarray(ids)
+        check_shape("ids", ids, (M,))
+    if colors is None:
+        colors = id_colors(ids) if ids is not None else np.broadcast_to(np.array(UNASSIGNED, np.uint8), (M, 3))
+    colors = np.asarray(colors)
+    check_shape("colors", colors, (M, 3))
+    if colors.dtype != np.uint8:
+        raise ValueError(f"colors must be uint8, got {colors.dtype}")
+    cam, (H, W) = _camera_at(camera, frame, size)
+    uv, z = _project(cam, xyz)
+    k, fp = _splat_sizes(cam, z, point_size, voxel_size, splat_scale)
+    index = splat(uv, z, (H, W), k=k, footprint=fp, near=near, max_splat=max_splat)
+    if fill_holes:
+        index = fill_pinholes(index, z)
+    hit = index >= 0
+    hi = index[hit]
+    rgb = np.empty((H, W, 3), dtype=np.uint8)
+    rgb[...] = np.asarray(background, dtype=np.uint8)
+    rgb[hit] = colors[hi]
+    id_img = np.zeros((H, W), dtype=np.int32)
+    if ids is not None:
+        id_img[hit] = ids[hi]
+    else:
+        id_img[hit] = -1
+    depth = np.zeros((H, W), dtype=np.float32)
+    depth[hit] = z[hi]
+    if mode == "shaded":
+        side = k if fp is None else float(np.median(np.minimum(np.broadcast_to(fp, z.shape)[hi], max_splat))) if len(hi) else 1
+        rgb = shade(rgb, depth, cam, smooth=int(2 * np.ceil(side) + 1))
+    return Render(rgb, id_img, depth)
+
+
+# ------------------------------------------------------------------------------------------------
+# meshes: RaycastingScene
+# ------------------------------------------------------------------------------------------------
+
+
+def _mesh_arrays(mesh: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(V (n, 3) float32, F (m, 3) uint32) of a trimesh / Open3D (legacy or tensor) / (V, F) mesh."""
+    if isinstance(mesh, tuple) and len(mesh) == 2:
+        V, F = mesh
+    elif hasattr(mesh, "vertices") and hasattr(mesh, "faces"):  # trimesh
+        V, F = mesh.vertices, mesh.faces
+    elif hasattr(mesh, "vertices") and hasattr(mesh, "triangles"):  # open3d legacy
+        V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    elif hasattr(mesh, "vertex") and hasattr(mesh, "triangle"):  # open3d tensor
+        V, F = mesh.vertex.positions.numpy(), mesh.triangle.indices.numpy()
+    else:
+        raise TypeError(f"cannot read a mesh from {type(mesh).__name__}")
+    V = np.asarray(V, dtype=np.float32)
+    F = np.asarray(F, dtype=np.uint32)
+    check_shape("mesh vertices", V, (None, 3))
+    check_shape("mesh faces", F, (None, 3))
+    return V, F
+
+
+def _pixel_rays(cam, H: int, W: int) -> np.ndarray:
+    """(H, W, 6) float32 rays [origin, direction] through the pixel centres.
+
+    Pinhole directions have camera z = 1 (so ``t_hit`` is z-depth); orthographic rays are
+    parallel, starting on the camera plane z = 0.
+    """
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    if isinstance(cam, OrthoCamera):
+        T = np.asarray(cam.cam_from_world, dtype=np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+        pc = np.stack([(u - cam.cx) / cam.scale, (v - cam.cy) / cam.scale, np.zeros_like(u)], axis=-1)
+        origin = (pc - t) @ R  # R^T (pc - t)
+        d = np.broadcast_to(R[2], origin.shape)
+    else:
+        K = cam.K[0]
+        T = cam.cam_from_world[0]
+        R, t = T[:3, :3], T[:3, 3]
+        y = (v - K[1, 2]) / K[1, 1]
+        x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        dc = np.stack([x, y, np.ones_like(x)], axis=-1)
+        d = dc @ R  # world direction R^T dc
+        origin = np.broadcast_to(-R.T @ t, d.shape)
+    return np.concatenate([origin, d], axis=-1).astype(np.float32)
+
+
+def render_meshes(
+    meshes: Sequence[Any],
+    camera: Cameras | OrthoCamera,
+    frame: int = 0,
+    ids: Sequence[int] | None = None,
+    colors: np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+    mode: str = "flat",
+    background: Sequence[int] = BACKGROUND,
+) -> Render:
+    """Ray-cast meshes (Open3D ``RaycastingScene``, CPU) from one camera.
+
+    Parameters
+    ----------
+    meshes : sequence of trimesh.Trimesh, open3d TriangleMesh (legacy or tensor) or (V, F)
+    ids : (n_meshes,) int instance id per mesh (default 1..n)
+    colors : (n_meshes, 3) uint8 (default: palette colours of ``ids``)
+    mode : "flat" or "shaded" (Lambert with the hit triangle's normal)
+
+    Returns
+    -------
+    :class:`Render`; ``depth`` is z-depth (rays have camera z = 1, so ``t_hit`` is z).
+
+    Conventions: rays through integer pixel centres (built here rather than with
+    ``create_rays_pinhole``), same camera model as :func:`render_points`.
+    """
+    import open3d as o3d
+
+    if mode not in ("flat", "shaded"):
+        raise ValueError(f"mode must be 'flat' or 'shaded', got {mode!r}")
+    n = len(meshes)
+    ids = np.arange(1, n + 1, dtype=np.int64) if ids is None else np.asarray(ids, dtype=np.int64)
+    check_shape("ids", ids, (n,))
+    colors = id_colors(ids) if colors is None else np.asarray(colors, dtype=np.uint8)
+    check_shape("colors", colors, (n, 3))
+    cam, (H, W) = _camera_at(camera, frame, size)
+    scene = o3d.t.geometry.RaycastingScene()
+    geom_to_mesh = {}
+    for i, m in enumerate(meshes):
+        V, F = _mesh_arrays(m)
+        if len(F) == 0:
+            continue
+        gid = scene.add_triangles(o3d.core.Tensor(V), o3d.core.Tensor(F))
+        geom_to_mesh[int(gid)] = i
+    rays = _pixel_rays(cam, H, W)
+    rgb = np.empty((H, W, 3), dtype=np.uint8)
+    rgb[...] = np.asarray(background, dtype=np.uint8)
+    id_img = np.zeros((H, W), dtype=np.int32)
+    depth = np.zeros((H, W), dtype=np.float32)
+    if not geom_to_mesh:
+        return Render(rgb, id_img, depth)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    t = ans["t_hit"].numpy()
+    gids = ans["geometry_ids"].numpy().astype(np.int64)
+    hit = np.isfinite(t) & (gids != int(o3d.t.geometry.RaycastingScene.INVALID_ID))
+    lut = np.full(max(geom_to_mesh) + 1, -1, dtype=np.int64)
+    for g, i in geom_to_mesh.items():
+        lut[g] = i
+    mesh_idx = np.where(hit, lut[np.where(hit, gids, 0)], -1)
+    hit &= mesh_idx >= 0
+    rgb[hit] = colors[mesh_idx[hit]]
+    id_img[hit] = ids[mesh_idx[hit]]
+    depth[hit] = t[hit]
+    if mode == "shaded":
+        nrm = ans["primitive_normals"].numpy()
+        d = rays[..., 3:] / np.maximum(np.linalg.norm(rays[..., 3:], axis=-1, keepdims=True), 1e-12)
+        lam = np.abs(np.sum(nrm * d, axis=-1))
+        s = 0.35 + 0.65 * lam
+        shaded = np.clip(np.round(rgb.astype(np.float32) * s[..., None]), 0, 255).astype(np.uint8)
+        rgb = np.where(hit[..., None], shaded, rgb)
+    return Render(rgb, id_img, depth)
+
+
+# ------------------------------------------------------------------------------------------------
+# Open3D OffscreenRenderer, isolated in a subprocess
+# ------------------------------------------------------------------------------------------------
+
+
+def render_points_open3d(
+    xyz: np.ndarray,
+    camera: Cameras,
+    frame: int = 0,
+    colors: np.ndarray | None = None,
+    ids: np.ndarray | None = None,
+    size: tuple[int, int] | None = None,
+    point_size: int = 3,
+    timeout: float = 120.0,
+) -> Render:
+    """Render points with Open3D's ``OffscreenRenderer`` (unlit, no post-processing, no shadows).
+
+    Runs in a child process (``python -m viz._o3d_worker``) killed after ``timeout`` seconds, since
+    on CPU machines Open3D 0.20 renders through Vulkan/lavapipe, needs Debian's ``libvulkan1
+    mesa-vulkan-drivers``, takes 5-17 s to start and has been seen to hang.
+
+    Returns a :class:`Render` whose ``ids`` are decoded from the flat palette colours (so pass
+    ``ids`` and no ``colors`` to get an id image) and whose ``depth`` is Open3D's z-depth.
+
+    Raises
+    ------
+    RendererUnavailable
+        When the renderer cannot start here, crashes, or runs past ``timeout``.
+    """
+    from viz.colors import ids_from_colors
+
+    xyz = np.asarray(xyz, dtype=np.float32)
+    check_shape("xyz", xyz, (None, 3))
+    if isinstance(camera, OrthoCamera):
+        raise ValueError("render_points_open3d supports pinhole Cameras only")
+    cam, (H, W) = _camera_at(camera, frame, size)
+    if colors is None:
+        colors = id_colors(ids) if ids is not None else np.broadcast_to(np.array(UNASSIGNED, np.uint8), (len(xyz), 3))
+    colors = np.asarray(colors, dtype=np.uint8)
+    check_shape("colors", colors, (len(xyz), 3))
+    with tempfile.TemporaryDirectory(prefix="samv3d_o3d_") as td:
+        inp = Path(td) / "in.npz"
+        out = Path(td) / "out.npz"
+        np.savez(inp, xyz=xyz, colors=colors, K=cam.K[0], T=cam.cam_from_world[0], size=np.array([H, W]), point_size=point_size)
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-m", "viz._o3d_worker", str(inp), str(out)],
+                capture_output=True, text=True, timeout=timeout, env=env,
+            )
+        except subprocess.TimeoutExpired as e:
+            raise RendererUnavailable(f"Open3D OffscreenRenderer ran past {timeout:.0f} s and was killed") from e
+        if proc.returncode != 0 or not out.exists():
+            tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-1:] or ["no output"]
+            raise RendererUnavailable(
+                f"Open3D OffscreenRenderer failed (exit {proc.returncode}): {tail[0]}; on a CPU machine it needs "
+                "`apt-get install libvulkan1 mesa-vulkan-drivers` (Open3D 0.20)"
+            )
+        with np.load(out) as z:
+            rgb = z["rgb"].copy()
+            depth = z["depth"].astype(np.float32)
+    bg = np.all(rgb == np.asarray(BACKGROUND, np.uint8), axis=-1)
+    depth = np.where(np.isfinite(depth) & ~bg, depth, 0).astype(np.float32)
+    id_img = ids_from_colors(rgb) if ids is not None else np.where(bg, 0, -1).astype(np.int32)
+    return Render(rgb, id_img, depth)
+
+
+# ------------------------------------------------------------------------------------------------
+# instance maps
+# ------------------------------------------------------------------------------------------------
+
+
+def _object_scores(imap, consistency: dict | None) -> dict[int, float]:
+    """id -> consistency score: ``consistency`` if given, else each object's ``consistency``
+    attribute or ``meta["consistency"]`` (falling back to its ``score``)."""
+    if consistency is not None:
+        return {int(k): float(v) for k, v in dict(consistency).items()}
+    out = {}
+    for o in getattr(imap, "objects", []) or []:
+        s = getattr(o, "consistency", None)
+        if s is None:
+            s = (getattr(o, "meta", None) or {}).get("consistency")
+        if isinstance(s, dict):
+            s = s.get("score")
+        if s is None:
+            s = getattr(o, "score", None)
+        if s is not None and np.isfinite(float(s)):
+            out[int(o.id)] = float(s)
+    return out
+
+
+def point_colors(imap, color: str = "instance", consistency: dict | None = None) -> np.ndarray:
+    """(M, 3) uint8 colours of an instance map's points.
+
+    ``color``: "instance" (palette, grey unassigned), "rgb" (the points' own colours),
+    "consistency" (viridis of each object's consistency score in [0, 1]; grey unassigned or
+    unscored) or "confidence" (viridis, min..max, of the per-point depth confidence
+    ``point_attrs["conf"]`` when the map has it, else of the per-point ``score``).
+    """
+    inst = np.asarray(imap.instance)
+    if color == "instance":
+        return id_colors(inst)
+    if color == "rgb":
+        rgb = np.asarray(imap.rgb)
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"instance map rgb must be uint8, got {rgb.dtype}")
+        return rgb
+    if color == "consistency":
+        scores = _object_scores(imap, consistency)
+        vals = np.full(len(inst), np.nan)
+        if scores:
+            keys = np.array(sorted(scores), dtype=np.int64)
+            sv = np.array([scores[k] for k in keys])
+            pos = np.clip(np.searchsorted(keys, inst), 0, len(keys) - 1)
+            hit = keys[pos] == inst
+            vals[hit] = sv[pos[hit]]
+        return scalar_colors(vals, 0.0, 1.0)
+    if color == "confidence":
+        conf = (getattr(imap, "point_attrs", None) or {}).get("conf")
+        vals = np.asarray(imap.score if conf is None else conf, dtype=np.float64)
+        return scalar_colors(vals)
+    raise ValueError(f"color must be one of {COLOR_MODES}, got {color!r}")
+
+
+def render_instance_map(
+    imap,
+    camera: Cameras | OrthoCamera | None = None,
+    frame: int = 0,
+    color: str = "instance",
+    size: tuple[int, int] | None = None,
+    mode: str = "flat",
+    point_size: int | None = None,
+    backend: str = "points",
+    meshes: dict | None = None,
+    consistency: dict | None = None,
+    timeout: float = 120.0,
+    splat_scale: float = 1.0,
+) -> Render:
+    """Render an instance map (``mapping.instance_map.InstanceMap`` or anything with ``xyz``,
+    ``rgb``, ``instance``, ``score``, ``objects``, ``voxel_size``, ``cameras``) from one camera.
+
+    Parameters
+    ----------
+    camera : Cameras / OrthoCamera; default the map's own input cameras (``imap.cameras``)
+    frame : camera entry
+    color : "instance" | "rgb" | "consistency" | "confidence" (see :func:`point_colors`)
+    mode : "flat" (default; instance renders decode back to ids) or "shaded"
+    point_size : fixed splat size in pixels (default: each point covers its voxel's projected
+        square, ``imap.voxel_size``; ``splat_scale`` enlarges it)
+    backend : "points" (numpy splatter), "mesh" (RaycastingScene over ``meshes``, a dict
+        id -> mesh; unassigned points are not drawn) or "open3d" (OffscreenRenderer subprocess)
+
+    Returns
+    -------
+    :class:`Render`; ``ids`` is always the instance id image, whatever ``color`` is.
+    """
+    if camera is None:
+        camera = getattr(imap, "cameras", None)
+        if camera is None:
+            raise ValueError("render_instance_map: the map has no cameras; pass camera=")
+    inst = np.asarray(imap.instance).astype(np.int32)
+    if backend == "points":
+        cols = point_colors(imap, color, consistency)
+        return render_points(
+            imap.xyz, camera, frame, colors=cols, ids=inst, size=size, point_size=point_size,
+            voxel_size=None if point_size else getattr(imap, "voxel_size", None), mode=mode,
+            splat_scale=splat_scale,
+        )
+    if backend == "mesh":
+        if not meshes:
+            raise ValueError("render_instance_map(backend='mesh') needs meshes={id: mesh}")
+        mids = np.array(sorted(int(k) for k in meshes), dtype=np.int64)
+        if color == "instance":
+            cols = id_colors(mids)
+        else:
+            # each mesh takes the median colour of its object's points
+            pc = point_colors(imap, color, consistency)
+            cols = np.array([np.median(pc[inst == i], axis=0) if np.any(inst == i) else UNASSIGNED for i in mids]).astype(np.uint8)
+        return render_meshes([meshes[int(i)] for i in mids], camera, frame, ids=mids, colors=cols, size=size, mode=mode)
+    if backend == "open3d":
+        if color != "instance":
+            cols = point_colors(imap, color, consistency)
+            r = render_points_open3d(imap.xyz, camera, frame, colors=cols, size=size, point_size=point_size or 3, timeout=timeout)
+            # ids come from a second, flat instance pass only when asked for instance colours
+            return r
+        return render_points_open3d(imap.xyz, camera, frame, ids=inst, size=size, point_size=point_size or 3, timeout=timeout)
+    raise ValueError(f"backend must be 'points', 'mesh' or 'open3d', got {backend!r}")
