@@ -1,0 +1,308 @@
+"""The geometric segmenter: weight-free, multi-view consistent object masks from depth alone.
+
+The default segmenter for RGB-D input when no SAM-V weights are present:
+
+1. lift every frame's valid pixels to world points (``mapping.lift``, the one lifting code path
+   of samv3d) and voxelise them;
+2. remove the dominant support planes (floor, table, walls) by RANSAC on the voxel centres, one
+   plane at a time while a plane still holds a large share of the remaining voxels;
+3. cluster the remaining voxels into 26-connected components (sparse: neighbour look-ups on
+   sorted voxel keys, then ``scipy.sparse.csgraph.connected_components``; memory is linear in
+   the number of occupied voxels, never a dense grid);
+4. drop clusters smaller than ``min_cluster_voxels``;
+5. project the clusters back into every frame. A pixel belongs to cluster ``c`` when the point
+   lifted from *that frame's own depth* falls into one of ``c``'s voxels, so visibility is
+   decided by the frame's depth (a z-buffer test for free): occluded parts of an object never
+   reach a mask.
+
+The result is a ``Tracks`` with ids consistent across views (``consistent=True``) that flows
+through the standard fusion.
+
+Limits: objects that touch each other (or touch a wall that is not removed as a plane) fall in one
+connected component and come out merged as one object; objects lying flat with a height below
+``plane_distance`` are removed with their support plane.
+
+Conventions: world coordinates of the input ``Geometry`` (OpenCV camera-from-world); metres when
+``Geometry.metric``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+
+from samv3d.scene import Cameras, Geometry, Tracks
+
+log = logging.getLogger(__name__)
+
+__all__ = ["GeometricConfig", "GeometricSegmenter", "segment_geometric", "voxel_components", "remove_planes"]
+
+# 13 of the 26 neighbour offsets (the other 13 are their negatives: edges are symmetric)
+_HALF_OFFSETS = np.array(
+    [o for o in np.ndindex(3, 3, 3) if o > (1, 1, 1)], dtype=np.int64
+) - 1
+
+
+@dataclass(frozen=True)
+class GeometricConfig:
+    """Parameters of the geometric segmenter.
+
+    Attributes
+    ----------
+    voxel_size : float or None
+        Clustering voxel edge (scene units). None: 1 cm for metric geometry, else the scene's
+        bounding-box diagonal / 300.
+    plane_distance : float or None
+        RANSAC inlier distance to a support plane. None: one voxel (raise it for noisy depth).
+    max_planes : int
+        At most this many support planes are removed.
+    min_plane_share : float
+        A RANSAC plane is removed only if it holds at least this share of all occupied voxels
+        (so the flat top of an object is never taken for a support plane).
+    ransac_iterations : int
+    min_cluster_voxels : int
+        Clusters with fewer voxels are dropped.
+    max_objects : int
+        Keep at most this many clusters (largest first).
+    stride : int or None
+        Lift every ``stride``-th pixel (per axis) for plane fitting and clustering; masks are
+        still produced at full resolution. None: the smallest stride that lifts at most
+        ``max_points`` pixels.
+    max_points : int
+        Budget of lifted pixels when ``stride`` is None.
+    seed : int
+        RANSAC seed (results are deterministic for a seed).
+    """
+
+    voxel_size: float | None = None
+    plane_distance: float | None = None
+    max_planes: int = 3
+    min_plane_share: float = 0.15
+    ransac_iterations: int = 500
+    min_cluster_voxels: int = 30
+    max_objects: int = 64
+    stride: int | None = None
+    max_points: int = 2_000_000
+    seed: int = 0
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "GeometricConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(d) - names)
+        if bad:
+            raise ValueError(f"unknown geometric-segmenter option(s): {', '.join(bad)}")
+        return cls(**dict(d))
+
+
+def _voxel_keys(ijk: np.ndarray) -> np.ndarray:
+    """Pack (M, 3) int64 voxel coordinates (|c| < 2^20) into (M,) int64 keys."""
+    b = np.int64(1 << 20)
+    return ((ijk[:, 0] + b) << 42) | ((ijk[:, 1] + b) << 21) | (ijk[:, 2] + b)
+
+
+def voxel_components(ijk: np.ndarray) -> tuple[int, np.ndarray]:
+    """26-connected components of a set of occupied voxels.
+
+    Parameters
+    ----------
+    ijk : (M, 3) int64 unique voxel coordinates
+
+    Returns
+    -------
+    (n_components, labels (M,) int64 in [0, n_components))
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    ijk = np.asarray(ijk, dtype=np.int64)
+    if ijk.ndim != 2 or ijk.shape[1] != 3:
+        raise ValueError(f"ijk must have shape (M, 3), got {ijk.shape}")
+    M = len(ijk)
+    if M == 0:
+        return 0, np.zeros(0, np.int64)
+    keys = _voxel_keys(ijk)
+    order = np.argsort(keys)
+    skeys = keys[order]
+    rows, cols = [], []
+    for off in _HALF_OFFSETS:
+        nk = _voxel_keys(ijk + off)
+        pos = np.searchsorted(skeys, nk)
+        pos = np.minimum(pos, M - 1)
+        hit = skeys[pos] == nk
+        rows.append(np.nonzero(hit)[0])
+        cols.append(order[pos[hit]])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    g = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(M, M))
+    n, lab = connected_components(g, directed=False)
+    return int(n), lab.astype(np.int64)
+
+
+def _fit_plane(P: np.ndarray) -> tuple[np.ndarray, float] | None:
+    c = P.mean(0)
+    _, s, vt = np.linalg.svd(P - c, full_matrices=False)
+    n = vt[-1]
+    return n, -float(n @ c)
+
+
+def remove_planes(
+    centers: np.ndarray, distance: float, max_planes: int, min_share: float, iterations: int, rng: np.random.Generator
+) -> tuple[np.ndarray, list[dict]]:
+    """RANSAC support-plane removal.
+
+    Parameters
+    ----------
+    centers : (M, 3) float voxel centres
+    distance : inlier distance
+
+    Returns
+    -------
+    keep : (M,) bool, False for points on a removed plane
+    planes : list of {"normal", "offset", "inliers"} (n . x + d = 0)
+    """
+    P = np.asarray(centers, dtype=np.float64)
+    keep = np.ones(len(P), bool)
+    total = len(P)
+    planes: list[dict] = []
+    for _ in range(max_planes):
+        idx = np.nonzero(keep)[0]
+        if len(idx) < 3:
+            break
+        Q = P[idx]
+        # vectorised RANSAC: all hypotheses at once, scored on a subsample
+        samp = rng.integers(0, len(Q), size=(iterations, 3))
+        a, b, c = Q[samp[:, 0]], Q[samp[:, 1]], Q[samp[:, 2]]
+        n = np.cross(b - a, c - a)
+        nn = np.linalg.norm(n, axis=1)
+        ok = nn > 1e-12
+        if not ok.any():
+            break
+        n = n[ok] / nn[ok, None]
+        d = -np.einsum("ij,ij->i", n, a[ok])
+        sub = Q if len(Q) <= 4000 else Q[rng.choice(len(Q), 4000, replace=False)]
+        score = (np.abs(sub @ n.T + d) < distance).sum(0)
+        best = int(np.argmax(score))
+        inl = np.abs(Q @ n[best] + d[best]) < distance
+        # refine by least squares on the inliers, then recount
+        fit = _fit_plane(Q[inl])
+        if fit is not None:
+            nr, dr = fit
+            inl = np.abs(Q @ nr + dr) < distance
+        else:
+            nr, dr = n[best], d[best]
+        share = inl.sum() / max(total, 1)
+        if share < min_share:
+            break
+        keep[idx[inl]] = False
+        planes.append({"normal": nr.tolist(), "offset": float(dr), "inliers": int(inl.sum())})
+    return keep, planes
+
+
+def segment_geometric(
+    geometry: Geometry, config: GeometricConfig = GeometricConfig(), progress: bool = False, lift_config=None
+) -> Tracks:
+    """Segment objects from depth and cameras alone; see the module docstring.
+
+    Parameters
+    ----------
+    geometry : Geometry (N depth maps with cameras)
+    config : GeometricConfig
+
+    Returns
+    -------
+    Tracks with ids 1..K (largest cluster first), consistent across views; ``meta`` holds the
+    removed planes, voxel size and cluster sizes.
+
+    Conventions: world frame of ``geometry``; integer pixel centres.
+    """
+    from mapping.lift import LiftConfig, lift
+
+    n, H, W = geometry.depth.shape
+    valid = geometry.valid()
+    if not valid.any():
+        raise ValueError("geometric segmenter: geometry has no valid depth")
+    # 1. lift a strided subset of pixels through the shared lifting code
+    s = int(config.stride) if config.stride else max(1, int(np.ceil(np.sqrt(n * H * W / config.max_points))))
+    # pixel (u', v') of the strided map is pixel (s u', s v') of the full map: K' = diag(1/s, 1/s, 1) K
+    K = geometry.cameras.K.copy()
+    K[:, :2, :] /= s
+    d_sub = geometry.depth[:, ::s, ::s]
+    cams = Cameras(K, geometry.cameras.cam_from_world, np.tile(d_sub.shape[1:], (n, 1)))
+    sub = Geometry(d_sub, cams, None, None, geometry.metric, geometry.source)
+    pts = lift(sub, None, config=lift_config or LiftConfig())
+    xyz = np.asarray(pts.xyz, dtype=np.float64)
+    if len(xyz) == 0:
+        raise ValueError("geometric segmenter: no points survived lifting")
+    lo, hi = xyz.min(0), xyz.max(0)
+    vs = config.voxel_size or (0.01 if geometry.metric else float(np.linalg.norm(hi - lo)) / 300.0)
+    # 2. voxelise
+    ijk = np.floor((xyz - lo) / vs).astype(np.int64)
+    uniq, inv, counts = np.unique(ijk, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    centers = (uniq + 0.5) * vs + lo
+    rng = np.random.default_rng(config.seed)
+    keep, planes = remove_planes(
+        centers, config.plane_distance or 1.0 * vs, config.max_planes, config.min_plane_share, config.ransac_iterations, rng
+    )
+    # 3. components of the remaining voxels
+    rest = np.nonzero(keep)[0]
+    ncomp, lab = voxel_components(uniq[rest])
+    sizes = np.bincount(lab, minlength=ncomp)
+    order = np.argsort(-sizes, kind="stable")
+    order = order[sizes[order] >= config.min_cluster_voxels][: config.max_objects]
+    comp_to_obj = np.full(max(ncomp, 1), 0, np.int64)
+    comp_to_obj[order] = np.arange(1, len(order) + 1)
+    voxel_obj = np.zeros(len(uniq), np.int64)
+    voxel_obj[rest] = comp_to_obj[lab]
+    # 5. back-project at full resolution: lift each frame's own pixels, look up their voxels
+    keys_sorted_idx = np.argsort(_voxel_keys(uniq))
+    keys_sorted = _voxel_keys(uniq)[keys_sorted_idx]
+    tracks = Tracks(np.tile([H, W], (n, 1)), np.arange(1, len(order) + 1), sizes[order].astype(np.float32) / max(1, sizes.max()))
+    frames = range(n)
+    if progress:
+        from tqdm import tqdm
+
+        frames = tqdm(frames, desc="geometric masks", unit="frame")
+    for f in frames:
+        pw = geometry.cameras.unproject_depth(geometry.depth[f], f).reshape(-1, 3)
+        ok = np.isfinite(pw[:, 0])
+        fi = np.floor((pw[ok] - lo) / vs).astype(np.int64)
+        inb = np.all((fi >= 0) & (fi < (1 << 20)), axis=1)
+        k = _voxel_keys(np.where(inb[:, None], fi, 0))
+        pos = np.minimum(np.searchsorted(keys_sorted, k), len(keys_sorted) - 1)
+        hit = (keys_sorted[pos] == k) & inb
+        obj = np.zeros(len(k), np.int64)
+        obj[hit] = voxel_obj[keys_sorted_idx[pos[hit]]]
+        labels = np.zeros(H * W, np.int64)
+        labels[np.nonzero(ok)[0]] = obj
+        labels = labels.reshape(H, W)
+        for o in np.unique(labels):
+            if o > 0:
+                tracks.set_mask(int(o) - 1, f, labels == o)
+    tracks.meta.update(
+        {
+            "segmenter": "geometric",
+            "voxel_size": float(vs),
+            "planes": planes,
+            "cluster_voxels": sizes[order].astype(int).tolist(),
+            "dropped_small_clusters": int((sizes >= 1).sum() - len(order)),
+        }
+    )
+    log.info("geometric segmenter: %d planes removed, %d objects (voxel %.4g)", len(planes), len(order), vs)
+    return tracks
+
+
+class GeometricSegmenter:
+    """Segmenter backend object: ``GeometricSegmenter(config).segment(geometry) -> Tracks``."""
+
+    name = "geometric"
+
+    def __init__(self, config: GeometricConfig = GeometricConfig()) -> None:
+        self.config = config
+
+    def segment(self, geometry: Geometry, progress: bool = False) -> Tracks:
+        return segment_geometric(geometry, self.config, progress=progress)
