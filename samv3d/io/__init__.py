@@ -16,10 +16,10 @@ from pathlib import Path
 
 from samv3d.errors import InputError
 from samv3d.io.detect import LAYOUTS, detect_layout
-from samv3d.io.samv3d_layout import save_scene, write_samv3d_layout
+from samv3d.io.samv3d_layout import check_scene_target, save_scene, write_samv3d_layout
 from samv3d.scene import Scene
 
-__all__ = ["load_scene", "save_scene", "detect_layout", "write_samv3d_layout", "LAYOUTS"]
+__all__ = ["load_scene", "save_scene", "detect_layout", "write_samv3d_layout", "check_scene_target", "LAYOUTS"]
 
 _LOADERS = {
     "samv3d": ("samv3d.io.samv3d_layout", "load_samv3d"),

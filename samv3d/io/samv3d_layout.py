@@ -58,7 +58,7 @@ from samv3d.io.images import (
 )
 from samv3d.scene import Cameras, Scene
 
-__all__ = ["load_samv3d", "save_scene", "write_samv3d_layout", "CAMERAS_FILE", "FORMAT_NAME"]
+__all__ = ["load_samv3d", "save_scene", "write_samv3d_layout", "check_scene_target", "CAMERAS_FILE", "FORMAT_NAME"]
 
 log = logging.getLogger("samv3d.io")
 
@@ -324,6 +324,25 @@ def write_samv3d_layout(
     return out
 
 
+def check_scene_target(path: str | Path, overwrite: bool = True) -> Path:
+    """Check that a scene folder may be written at ``path`` (raise :class:`InputError` if not).
+
+    Fine: a missing or empty folder, or an existing samv3d scene (has ``cameras.json``) when
+    ``overwrite``. Refused: a file, a non-empty folder that is not a samv3d scene (never
+    replaced), an existing scene without ``overwrite``, an unwritable parent.
+    """
+    path = Path(path)
+    if path.exists():
+        if not path.is_dir():
+            raise InputError(f"{path}: exists and is not a folder; refusing to replace it with a scene")
+        if any(path.iterdir()):
+            if not (path / CAMERAS_FILE).is_file():
+                raise InputError(f"{path}: folder exists, is not empty and is not a samv3d scene; refusing to replace it")
+            if not overwrite:
+                raise InputError(f"{path}: scene folder exists (pass overwrite=True to replace it)")
+    return check_writable(path)
+
+
 def save_scene(
     scene: Scene,
     path: str | Path,
@@ -346,16 +365,7 @@ def save_scene(
     that is not a samv3d scene (no ``cameras.json``) and is not empty is never replaced.
     Returns ``path``.
     """
-    path = Path(path)
-    if path.exists():
-        if not path.is_dir():
-            raise InputError(f"{path}: exists and is not a folder; refusing to replace it with a scene")
-        if any(path.iterdir()):
-            if not (path / CAMERAS_FILE).is_file():
-                raise InputError(f"{path}: folder exists, is not empty and is not a samv3d scene; refusing to replace it")
-            if not overwrite:
-                raise InputError(f"{path}: scene folder exists (pass overwrite=True to replace it)")
-    check_writable(path)
+    path = check_scene_target(path, overwrite)
     with atomic_dir(path) as tmp:
         write_samv3d_layout(
             scene, tmp, depth_format=depth_format, image_format=image_format, depth_scale=depth_scale, progress=progress

@@ -245,3 +245,16 @@ def test_meta_numpy_values_are_saved(tmp_path):
     sc.meta = {"ids": np.array([3, 4]), "scale": np.float32(0.5), "obj": object()}
     back = load_scene(save_scene(sc, tmp_path / "s"))
     assert back.meta == {"ids": [3, 4], "scale": 0.5}
+
+
+def test_check_scene_target(tmp_path):
+    from samv3d.io import check_scene_target
+
+    assert check_scene_target(tmp_path / "new") == tmp_path / "new"
+    save_scene(make_scene(n=1), tmp_path / "s")
+    check_scene_target(tmp_path / "s")
+    with pytest.raises(InputError, match="pass overwrite=True"):
+        check_scene_target(tmp_path / "s", overwrite=False)
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(InputError, match="f: exists and is not a folder"):
+        save_scene(make_scene(n=1), tmp_path / "f")
