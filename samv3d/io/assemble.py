@@ -94,7 +94,12 @@ def check_K(K: np.ndarray, what: str) -> np.ndarray:
 
 
 def check_cam_from_world(T: np.ndarray, what: str, tol: float = POSE_TOL) -> np.ndarray:
-    """Validate and re-orthonormalise a camera-from-world 4x4 (``InputError`` naming ``what``)."""
+    """Validate and re-orthonormalise a camera-from-world 4x4 (``InputError`` naming ``what``).
+
+    Conventions: OpenCV camera-from-world ``[R | t]``; rotation blocks within ``tol`` of
+    orthonormal (max ``|R^T R - I|``) are snapped to the nearest rotation (SVD); non-finite
+    entries, a bad last row, larger deviations or reflections raise.
+    """
     T = np.asarray(T, dtype=np.float64)
     try:
         return orthonormalize_pose(T, tol=tol, what=what)
@@ -103,7 +108,11 @@ def check_cam_from_world(T: np.ndarray, what: str, tol: float = POSE_TOL) -> np.
 
 
 def cam_from_world_from_c2w(T: np.ndarray, what: str, tol: float = POSE_TOL) -> np.ndarray:
-    """Camera-to-world 4x4 -> camera-from-world 4x4 (re-orthonormalised, then inverted)."""
+    """Camera-to-world 4x4 -> camera-from-world 4x4 (re-orthonormalised, then inverted).
+
+    Conventions: input is the pose of the camera in the world (ScanNet, TUM, 7-Scenes files),
+    output the OpenCV camera-from-world extrinsics ``x_cam = R x_world + t``.
+    """
     return invert_pose(check_cam_from_world(T, what, tol))
 
 
