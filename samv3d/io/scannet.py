@@ -23,7 +23,6 @@ skipped with a warning (an error when all are). Finite but clearly non-rigid pos
 from __future__ import annotations
 
 import logging
-import warnings
 from pathlib import Path
 
 import cv2
@@ -111,7 +110,6 @@ def load_scannet(
         )
         if not records:
             raise InputError(msg + "; no frame with a valid pose is left")
-        warnings.warn(msg, stacklevel=2)
         log.warning(msg)
 
     K_size = None

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import re
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -105,7 +104,6 @@ def load_7scenes(
             Kf = SEVENSCENES_DEFAULT_K
             if not warned:
                 msg = f"{folder}: no camera-intrinsics.txt; using the 7-Scenes calibration fx=fy=585, cx=320, cy=240 (pass K= to override)"
-                warnings.warn(msg, stacklevel=2)
                 log.warning(msg)
                 warned = True
         for stem, color in frames:

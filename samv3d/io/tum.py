@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import logging
 import re
-import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -155,7 +154,6 @@ def load_tum(
                 f"{root}: folder name names no Freiburg camera (freiburg1/2/3); using the ROS default "
                 f"intrinsics fx=fy=525, cx=319.5, cy=239.5 (pass K= to override)"
             )
-            warnings.warn(msg, stacklevel=2)
             log.warning(msg)
     else:
         Ka = np.asarray(K, dtype=np.float64)

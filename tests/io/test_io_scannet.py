@@ -67,11 +67,12 @@ def test_scannet_color_resolution_and_rescaled_K(tmp_path):
     assert set(np.unique(sc.geometry.depth[1])) <= set(np.unique(raws[1].astype(np.float32) / np.float32(1000.0)))
 
 
-def test_scannet_inf_pose_is_skipped_with_warning(tmp_path):
+def test_scannet_inf_pose_is_skipped_with_warning(tmp_path, caplog):
     make(tmp_path, n=3)
     write_matrix(tmp_path / "pose" / "1.txt", np.full((4, 4), -np.inf))
-    with pytest.warns(UserWarning, match="skipped 1 ScanNet frame"):
+    with caplog.at_level("WARNING", logger="samv3d.io"):
         sc = load_scene(tmp_path)
+    assert "skipped 1 ScanNet frame(s) with invalid (non-finite) poses: 1" in caplog.text
     assert sc.frames.names == ["0", "2"] and sc.meta["skipped_frames"] == ["1"]
     for i in (0, 2):
         write_matrix(tmp_path / "pose" / f"{i}.txt", np.full((4, 4), -np.inf))

@@ -45,15 +45,16 @@ def test_7scenes_loader(tmp_path):
     assert g.depth[0, 1, 1] == 0 and g.depth[0, 1, 2] == 0
 
 
-def test_7scenes_near_rigid_pose_and_sequences(tmp_path):
+def test_7scenes_near_rigid_pose_and_sequences(tmp_path, caplog):
     poses1, _ = make(tmp_path / "seq-01", n=2, ext="png", intrinsics=False)
     poses2, _ = make(tmp_path / "seq-02", n=1, seed=5, ext="png", intrinsics=False)
     T = poses1[1].copy()
     T[:3, :3] += 1e-4 * np.array([[0, 1, 0], [1, 0, 0], [0, 0, 1]])  # sloppy, as shipped
     write_matrix(tmp_path / "seq-01" / "frame-000001.pose.txt", T)
     assert detect_layout(tmp_path) == "7scenes"
-    with pytest.warns(UserWarning, match="fx=fy=585"):
+    with caplog.at_level("WARNING", logger="samv3d.io"):
         sc = load_scene(tmp_path)
+    assert "fx=fy=585" in caplog.text
     assert sc.frames.names == ["seq-01/frame-000000", "seq-01/frame-000001", "seq-02/frame-000000"]
     np.testing.assert_allclose(sc.cameras.K[0], [[585, 0, 320], [0, 585, 240], [0, 0, 1]])
     R = sc.cameras.cam_from_world[1, :3, :3]

@@ -73,14 +73,15 @@ def test_tum_loader(tmp_path):
     assert load_scene(root, max_frames=2, stride=2).frames.names == ["10.000000", "10.066000"]
 
 
-def test_tum_intrinsics_by_name_default_and_override(tmp_path):
+def test_tum_intrinsics_by_name_default_and_override(tmp_path, caplog):
     root = tmp_path / "rgbd_dataset_freiburg3_office"
     make(root)
     assert load_scene(root).cameras.K[0, 0, 0] == 535.4
     other = tmp_path / "my_capture"
     make(other)
-    with pytest.warns(UserWarning, match="ROS default"):
+    with caplog.at_level("WARNING", logger="samv3d.io"):
         assert load_scene(other).cameras.K[0, 0, 0] == 525.0
+    assert "ROS default" in caplog.text
     sc = load_scene(other, K=(300.0, 301.0, 15.5, 11.5))
     np.testing.assert_allclose(sc.cameras.K[0], [[300, 0, 15.5], [0, 301, 11.5], [0, 0, 1]])
 
