@@ -411,8 +411,9 @@ class _Renderer:
             geoms.append((o.id, o.color, meshes[o.id], "object"))
         n_g = len(geoms)
         self.label_of = np.zeros(n_g, dtype=np.int32)
-        self.albedo = np.zeros((n_g, 3))
-        self.kind = []
+        self.albedo = np.zeros((n_g, 3), dtype=np.float32)
+        kind_code = {"object": 0, "table": 1, "floor": 2}
+        self.kind = np.zeros(n_g, dtype=np.int8)
         t_off = [0]
         Ns = []
         for g, (lab, col, m, kind) in enumerate(geoms):
@@ -423,22 +424,13 @@ class _Renderer:
                 raise RuntimeError(f"unexpected RaycastingScene geometry id {gid} (wanted {g})")
             self.label_of[g] = lab
             self.albedo[g] = col
-            self.kind.append(kind)
+            self.kind[g] = kind_code[kind]
             F = np.asarray(m.triangles)
             Ns.append(_crease_normals(np.asarray(m.vertices), F))
             t_off.append(t_off[-1] + len(F))
         self.tri_offset = np.asarray(t_off[:-1], dtype=np.int64)
-        self.corner_normals = np.concatenate(Ns)  # (T_total, 3, 3)
-        self.light = np.array([0.35, 0.25, 1.0]) / np.linalg.norm([0.35, 0.25, 1.0])
-
-    def rays(self, K: np.ndarray, cam_from_world: np.ndarray, W: int, H: int) -> tuple[np.ndarray, np.ndarray]:
-        """Ray origin (3,) and (H, W, 3) directions with camera-frame z = 1 (so t = z-depth)."""
-        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-        pix = np.stack([u, v, np.ones_like(u)], axis=-1)
-        d_cam = pix @ np.linalg.inv(K).T  # z component exactly 1
-        Twc = invert_pose(cam_from_world)
-        d_world = d_cam @ Twc[:3, :3].T
-        return Twc[:3, 3], d_world
+        self.corner_normals = np.concatenate(Ns).astype(np.float32)  # (T_total, 3, 3)
+        self.light = (np.array([0.35, 0.25, 1.0]) / np.linalg.norm([0.35, 0.25, 1.0])).astype(np.float32)
 
     def render(self, K: np.ndarray, cam_from_world: np.ndarray, W: int, H: int) -> dict:
         o3d = self.o3d
@@ -452,44 +444,41 @@ class _Renderer:
         g = np.where(hit, gid, 0)
         labels = np.where(hit, self.label_of[g], 0).astype(np.int32)
 
-        # --- shading (vectorised over hit pixels)
-        dflat = dirs.reshape(-1, 3)
-        rgb = np.empty((len(t), 3))
+        # --- shading (vectorised over hit pixels, float32)
+        dflat = dirs.reshape(-1, 3).astype(np.float32)
+        dn = dflat / np.sqrt(np.einsum("ij,ij->i", dflat, dflat))[:, None]
         # background: soft vertical gradient by ray elevation
-        dn = dflat / np.linalg.norm(dflat, axis=1, keepdims=True)
         sky = np.clip(0.5 + 0.5 * dn[:, 2], 0.0, 1.0)[:, None]
-        rgb[:] = (1 - sky) * np.array([0.62, 0.64, 0.68]) + sky * np.array([0.80, 0.86, 0.95])
+        rgb = (1 - sky) * np.float32([0.62, 0.64, 0.68]) + sky * np.float32([0.80, 0.86, 0.95])
         hi = np.nonzero(hit)[0]
         if len(hi):
             gh = g[hi]
             prim = ans["primitive_ids"].numpy()[hi].astype(np.int64) + self.tri_offset[gh]
-            bary = ans["primitive_uvs"].numpy()[hi].astype(np.float64)
+            bary = ans["primitive_uvs"].numpy()[hi]
             cn = self.corner_normals[prim]
             w1, w2 = bary[:, 0:1], bary[:, 1:2]
             n = (1 - w1 - w2) * cn[:, 0] + w1 * cn[:, 1] + w2 * cn[:, 2]
-            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            n /= np.maximum(np.sqrt(np.einsum("ij,ij->i", n, n)), 1e-12)[:, None]
             view = dn[hi]
-            flip = np.sum(n * view, axis=1) > 0
-            n[flip] *= -1
-            P = origin[None] + dflat[hi] * t[hi, None]
-            alb = self.albedo[gh].copy()
-            kinds = np.array(self.kind)[gh]
-            tab = kinds == "table"
-            if tab.any():  # subtle checker texture on the table (gives features to match)
-                c = (np.floor(P[tab, 0] / 0.05) + np.floor(P[tab, 1] / 0.05)) % 2
-                alb[tab] *= (0.82 + 0.18 * c)[:, None]
-            flo = kinds == "floor"
-            if flo.any():
-                c = (np.floor(P[flo, 0] / 0.4) + np.floor(P[flo, 1] / 0.4)) % 2
-                alb[flo] *= (0.75 + 0.25 * c)[:, None]
+            nv = np.einsum("ij,ij->i", n, view)
+            n[nv > 0] *= -1  # two-sided: face the camera
+            nv = -np.abs(nv)
+            P = origin.astype(np.float32)[None] + dflat[hi] * t[hi, None].astype(np.float32)
+            alb = self.albedo[gh]
+            kinds = self.kind[gh]
+            for code, cell, lo in ((1, 0.05, 0.82), (2, 0.4, 0.75)):  # checker on table / floor
+                sel = kinds == code
+                if sel.any():
+                    c = (np.floor(P[sel, 0] / cell) + np.floor(P[sel, 1] / cell)) % 2
+                    alb[sel] *= (lo + (1 - lo) * c)[:, None]
             lam = np.clip(n @ self.light, 0.0, None)
             if self.shadows:
-                so = P + n * 1e-4
-                srays = np.concatenate([so, np.broadcast_to(self.light, so.shape)], axis=1).astype(np.float32)
-                occ = np.isfinite(self.rs.cast_rays(o3d.core.Tensor(srays))["t_hit"].numpy())
-                lam = np.where(occ, 0.0, lam)
-            head = np.clip(-np.sum(n * view, axis=1), 0.0, None)  # weak headlight fill
-            inten = 0.22 + 0.62 * lam + 0.22 * head
+                lit = np.nonzero(lam > 0)[0]
+                so = P[lit] + n[lit] * np.float32(1e-4)
+                srays = np.concatenate([so, np.broadcast_to(self.light, so.shape)], axis=1)
+                occ = np.isfinite(self.rs.cast_rays(o3d.core.Tensor(np.ascontiguousarray(srays)))["t_hit"].numpy())
+                lam[lit[occ]] = 0.0
+            inten = 0.22 + 0.62 * lam + 0.22 * (-nv)  # ambient + key light + weak headlight fill
             rgb[hi] = alb * inten[:, None]
         rgb = np.clip(rgb, 0.0, 1.0).reshape(H, W, 3)
         return {"rgb": rgb, "depth": depth.reshape(H, W), "labels": labels.reshape(H, W)}
@@ -635,7 +624,11 @@ def make_scene(
     rng = np.random.default_rng(seed)
 
     # --- object shapes, sizes, colours
-    kinds = [shapes[int(rng.integers(len(shapes)))] for _ in range(objects)]
+    # every shape appears once before any repeats (shuffled rounds)
+    kinds = []
+    while len(kinds) < objects:
+        kinds += [shapes[int(j)] for j in rng.permutation(len(shapes))]
+    kinds = kinds[:objects]
     if thin and objects > 0:
         slots = rng.permutation(objects)[: min(2, objects)]
         for j, s in zip(slots, THIN_SHAPES):
@@ -724,19 +717,40 @@ def make_scene(
     K = intrinsics_from_fov(W, H, fov)
     vfov = 2 * math.atan((H / 2.0) / K[1, 1])
     hfov = math.radians(fov)
-    heights = [float(np.asarray(c["mesh"].vertices)[:, 2].max()) for c in placed] or [0.1]
-    target0 = np.array([0.0, 0.0, 0.4 * float(np.mean(heights))])
-    dist0 = (extent + 0.05) / math.tan(0.5 * min(hfov, vfov)) * 1.05
+    allv = np.concatenate([np.asarray(m.vertices) for m in meshes.values()]) if meshes else np.zeros((1, 3))
+    lo, hi = allv.min(axis=0), allv.max(axis=0)
+    target0 = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, 0.4 * max(hi[2], 0.05)])
+    dist0 = (extent + 0.05) / math.tan(0.5 * min(hfov, vfov))
+    margin = 0.04  # keep every object at least 4% of the image size from the border
     az0 = rng.uniform(0, 2 * math.pi)
     Ks, Ts = [], []
     for k in range(views):
         az = az0 + 2 * math.pi * k / views + rng.uniform(-0.25, 0.25) * (2 * math.pi / views)
         el = math.radians(rng.uniform(*elevation))
-        dist = dist0 * rng.uniform(0.92, 1.08)
         target = target0 + np.array([*rng.uniform(-0.02, 0.02, 2), 0.0])
-        eye = target + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        back = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+        def fits(dist: float) -> bool:
+            T = look_at(target + dist * back, target)
+            pc = allv @ T[:3, :3].T + T[:3, 3]
+            if np.any(pc[:, 2] <= 0.05):
+                return False
+            uv = pc[:, :2] / pc[:, 2:3] * K[0, 0] + K[:2, 2]
+            return bool(
+                np.all((uv[:, 0] >= margin * W) & (uv[:, 0] <= (1 - margin) * W - 1)
+                       & (uv[:, 1] >= margin * H) & (uv[:, 1] <= (1 - margin) * H - 1))
+            )
+
+        # tightest distance that frames all objects (bisection), then a random zoom-out
+        d_lo, d_hi = 0.05 * dist0, 2.0 * dist0
+        while not fits(d_hi) and d_hi < 100 * dist0:
+            d_hi *= 1.5
+        for _ in range(20):
+            mid = 0.5 * (d_lo + d_hi)
+            d_lo, d_hi = (d_lo, mid) if fits(mid) else (mid, d_hi)
+        dist = d_hi * rng.uniform(1.0, 1.2)
         Ks.append(K.copy())
-        Ts.append(look_at(eye, target))
+        Ts.append(look_at(target + dist * back, target))
     cams = Cameras(np.stack(Ks), np.stack(Ts), np.tile([H, W], (views, 1)))
 
     # --- render
