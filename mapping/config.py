@@ -144,10 +144,13 @@ class FuseConfig:
         Instances with fewer voxels (after splitting) are dissolved into unassigned.
     associate_overlap : float
         Per-view masks only (``Tracks.consistent == False``): two masks of different frames are
-        linked when their voxel overlap ``|A & B| / min(|A|, |B|)`` is >= this.
+        linked when their voxel overlap ``|A & B| / min(|A|, |B|)`` is >= this. Views of the
+        same object from different sides share only part of their surface (0.3-0.5 measured on
+        synthetic 5-view rings at the coarsened grid) while distinct, even touching, objects
+        stay below ~0.17; links are chained, so one good overlap per view suffices.
     associate_voxel_factor : int
         Per-view masks only: overlaps are measured on the voxel grid coarsened by this factor
-        (tolerates small pose or depth error).
+        (2 tolerates the sampling offsets between views and small pose or depth error).
     max_pairs : int
         Bound on the number of voxel co-occurrence pairs enumerated for merging/association;
         beyond it voxels are subsampled deterministically (ratios stay unbiased).
@@ -161,8 +164,8 @@ class FuseConfig:
     support_share: float = 0.3
     split_gap_voxels: int = 2
     min_object_voxels: int = 3
-    associate_overlap: float = 0.5
-    associate_voxel_factor: int = 1
+    associate_overlap: float = 0.25
+    associate_voxel_factor: int = 2
     max_pairs: int = 20_000_000
 
     def __post_init__(self) -> None:

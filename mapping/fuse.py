@@ -1,0 +1,652 @@
+"""Fusion: stream lifted frames into a voxel hash with weighted instance votes -> ``InstanceMap``.
+
+Algorithm (all vectorised numpy; memory is bounded by the number of occupied voxels, not by the
+number of frames):
+
+1. **Stream.** Each frame is lifted (``mapping.lift.lift_frames``) and reduced to its voxels
+   (``floor(p / voxel_size)``, world-origin grid) with one sort of packed int64 keys. Voxel keys
+   map to voxel ids through a sorted key array (new keys are inserted per frame). Per voxel we
+   accumulate the point sum (-> centroid), colour sum, point count, confidence sum and the number
+   of masked points; per ``(voxel, label)`` the vote weight, where a point inside mask ``k``
+   votes ``confidence x score_k`` for ``k`` and a point covered by no mask votes
+   ``confidence x background_weight`` for background (boundary-abstaining points only add
+   geometry).
+2. **Associate** (per-view masks only, ``Tracks.consistent == False``): masks are grouped across
+   views by voxel overlap (``mapping.associate``), then their votes are pooled per group.
+3. **Merge** labels whose vote supports overlap by ``>= merge_overlap``.
+4. **Label** each voxel with the winning label when it is an instance with vote share
+   ``>= vote_threshold`` and no exact tie; else -1 (kept as unassigned scene points).
+5. **Split** each instance into 3D-connected parts; the largest keeps the id, the rest become
+   unassigned (reported). Instances under ``min_object_voxels`` dissolve.
+
+>>> from mapping.fuse import fuse
+>>> m = fuse(scene.geometry, scene.label_tracks(), scene.frames)      # doctest: +SKIP
+>>> m.meta["fuse"]["unassigned_masked_fraction"]                     # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from mapping.associate import associate_masks, cooccurrence, overlap_scores, union_find_merge
+from mapping.config import FuseConfig, LiftConfig
+from mapping.instance_map import InstanceMap
+from mapping.lift import LiftedPoints, lift_frames
+from samv3d.scene import Cameras, Frames, Geometry, Tracks
+
+__all__ = ["fuse", "fuse_points", "auto_voxel_size", "VoxelVotes", "pack_keys", "unpack_keys"]
+
+log = logging.getLogger("samv3d.mapping")
+
+_OFF = 1 << 20  # voxel coordinate offset (21 bits per axis, signed range +-2^20)
+_AX = (1 << 21) - 1
+_CODE_BITS = 24  # vote keys: voxel id << 24 | label code
+_CODE_MASK = (1 << _CODE_BITS) - 1
+
+
+def pack_keys(g: np.ndarray) -> np.ndarray:
+    """(M, 3) int voxel coordinates -> (M,) int64 keys (21 bits per axis, x major).
+
+    Conventions: coordinates ``floor(p / voxel_size)`` must lie in ``[-2^20, 2^20)``.
+    """
+    g = np.asarray(g, dtype=np.int64) + _OFF
+    if len(g) and (g.min() < 0 or g.max() > _AX):
+        raise ValueError("voxel coordinates exceed +-2^20 voxels per axis: the voxel size is too small for this scene")
+    return (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+
+
+def unpack_keys(k: np.ndarray) -> np.ndarray:
+    """(M,) int64 keys -> (M, 3) int64 voxel coordinates (inverse of :func:`pack_keys`)."""
+    k = np.asarray(k, dtype=np.int64)
+    return np.stack([(k >> 42) & _AX, (k >> 21) & _AX, k & _AX], axis=1) - _OFF
+
+
+def _bits(x: int) -> int:
+    return max(1, int(x).bit_length())
+
+
+# --------------------------------------------------------------------------------------------
+# voxel size
+# --------------------------------------------------------------------------------------------
+
+
+def auto_voxel_size(geometry: Geometry, max_frames: int = 8, stride: int = 4) -> float:
+    """A data-derived voxel size: ``max(diagonal / 256, 2 x median pixel footprint)``.
+
+    ``diagonal`` is the diagonal of the 2nd-98th percentile box of points lifted from up to
+    ``max_frames`` evenly spaced frames (every ``stride``-th pixel); the pixel footprint is
+    ``z / fx``. Works for metric and non-metric (VGGT) scales alike.
+    """
+    n = len(geometry)
+    idx = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    P, F = [], []
+    for f in idx:
+        d = geometry.depth[f, ::stride, ::stride]
+        ok = np.isfinite(d) & (d > 0)
+        if not ok.any():
+            continue
+        H, W = geometry.size
+        v, u = np.nonzero(ok)
+        uv = np.stack([u * stride, v * stride], axis=1).astype(np.float64)
+        P.append(geometry.cameras.unproject(uv, d[ok].astype(np.float64), int(f)))
+        F.append(d[ok] / geometry.cameras.K[f, 0, 0])
+    if not P:
+        raise ValueError("auto_voxel_size: no valid depth in the sampled frames")
+    P = np.concatenate(P)
+    lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
+    diag = float(np.linalg.norm(hi - lo))
+    foot = float(np.median(np.concatenate(F)))
+    vs = max(diag / 256.0, 2.0 * foot)
+    if not vs > 0:
+        raise ValueError("auto_voxel_size: degenerate scene extent")
+    return vs
+
+
+# --------------------------------------------------------------------------------------------
+# streaming accumulator
+# --------------------------------------------------------------------------------------------
+
+
+class VoxelVotes:
+    """Streaming voxel hash with per-voxel statistics and per-(voxel, label) vote weights.
+
+    Label codes: 0 = background, ``k + 1`` = track index ``k``. Feed frames with :meth:`add`,
+    then read :meth:`votes` (consolidated, sorted by voxel then code).
+    """
+
+    def __init__(self, voxel_size: float, use_confidence: bool = True, background_weight: float = 1.0) -> None:
+        self.voxel_size = float(voxel_size)
+        self.use_confidence = bool(use_confidence)
+        self.background_weight = float(background_weight)
+        self.keys = np.zeros(0, np.int64)  # sorted packed voxel keys
+        self.kid = np.zeros(0, np.int64)  # voxel id of each sorted key
+        self.n = 0
+        self._cap = 0
+        self.vkey = np.zeros(0, np.int64)  # packed key per voxel id
+        self.sum_xyz = np.zeros((0, 3), np.float64)
+        self.sum_rgb = np.zeros((0, 3), np.float64)
+        self.count = np.zeros(0, np.int64)
+        self.sum_conf = np.zeros(0, np.float64)
+        self.masked = np.zeros(0, np.int64)
+        self._vk: list[np.ndarray] = []
+        self._vw: list[np.ndarray] = []
+        self._buffered = 0
+        self._tab_k = np.zeros(0, np.int64)
+        self._tab_w = np.zeros(0, np.float64)
+        self.track_frame_counts: list[np.ndarray] = []  # rows (track, frame, pixels)
+        self.n_points = 0
+        self.n_frames = 0
+
+    # -- growth ------------------------------------------------------------------------------
+    def _grow(self, n_new: int) -> None:
+        need = self.n + n_new
+        if need <= self._cap:
+            return
+        cap = max(need, int(self._cap * 1.5) + 1024)
+        for name in ("vkey", "sum_xyz", "sum_rgb", "count", "sum_conf", "masked"):
+            a = getattr(self, name)
+            b = np.zeros((cap,) + a.shape[1:], a.dtype)
+            b[: self.n] = a[: self.n]
+            setattr(self, name, b)
+        self._cap = cap
+
+    def _voxel_ids(self, gk: np.ndarray) -> np.ndarray:
+        """Ids of sorted unique keys ``gk``, inserting the new ones."""
+        pos = np.searchsorted(self.keys, gk)
+        found = np.zeros(len(gk), dtype=bool)
+        inr = pos < len(self.keys)
+        found[inr] = self.keys[pos[inr]] == gk[inr]
+        ids = np.empty(len(gk), dtype=np.int64)
+        ids[found] = self.kid[pos[found]]
+        new = ~found
+        nn = int(new.sum())
+        if nn:
+            self._grow(nn)
+            nid = np.arange(self.n, self.n + nn, dtype=np.int64)
+            ids[new] = nid
+            self.keys = np.insert(self.keys, pos[new], gk[new])
+            self.kid = np.insert(self.kid, pos[new], nid)
+            self.vkey[self.n : self.n + nn] = gk[new]
+            self.n += nn
+        return ids
+
+    # -- one frame ---------------------------------------------------------------------------
+    def add(self, pts: LiftedPoints, code_of_track: np.ndarray | None = None) -> None:
+        """Accumulate one batch of lifted points (usually one frame).
+
+        ``code_of_track`` maps track index -> label code (default ``k + 1``).
+        """
+        M = len(pts)
+        self.n_frames += 1
+        if M == 0:
+            return
+        self.n_points += M
+        nm = np.diff(pts.mask_ptr)
+        K = len(pts.track_ids)
+        if code_of_track is None:
+            code_of_track = np.arange(1, K + 1, dtype=np.int64)
+        # per-track pixel counts in this frame (labelled points only)
+        if len(pts.mask_track):
+            fr = pts.frame[np.repeat(np.arange(M), nm)]
+            key = pts.mask_track.astype(np.int64) * (int(fr.max()) + 1) + fr
+            uk, c = np.unique(key, return_counts=True)
+            F = int(fr.max()) + 1
+            self.track_frame_counts.append(np.stack([uk // F, uk % F, c], axis=1))
+        conf = pts.conf.astype(np.float64) if self.use_confidence else np.ones(M)
+        # one row per (point, covering mask); one background/abstain row for uncovered points
+        if nm.max(initial=0) <= 1:
+            has = nm > 0
+            code = np.zeros(M, np.int64)
+            w = conf * np.where(pts.labelled, self.background_weight, 0.0)
+            if has.any():
+                code[has] = code_of_track[pts.mask_track]
+                w[has] = conf[has] * pts.mask_score
+            row_pt = None
+            prim = None
+        else:
+            nrow = np.maximum(nm, 1)
+            row_pt = np.repeat(np.arange(M), nrow)
+            has_row = nm[row_pt] > 0
+            code = np.zeros(len(row_pt), np.int64)
+            code[has_row] = code_of_track[pts.mask_track]
+            w = conf[row_pt] * np.where(pts.labelled[row_pt], self.background_weight, 0.0)
+            w[has_row] = conf[row_pt][has_row] * pts.mask_score
+            prim = np.zeros(len(row_pt), dtype=bool)
+            prim[np.r_[0, np.cumsum(nrow)[:-1]]] = True
+        R = len(code)
+        g = np.floor(pts.xyz.astype(np.float64) / self.voxel_size).astype(np.int64)
+        lo = g.min(axis=0)
+        gl = g - lo
+        ext = gl.max(axis=0)
+        bx, by, bz = (_bits(int(e)) for e in ext)
+        # local label codes 0..C-1 (background 0 stays 0 when present)
+        uc, cl = np.unique(code, return_inverse=True) if code.max() > 0 else (np.zeros(1, np.int64), np.zeros(R, np.int64))
+        cb = _bits(len(uc) - 1)
+        ib = _bits(R - 1)
+        gr = gl if row_pt is None else gl[row_pt]
+        vloc = (((gr[:, 0] << by) | gr[:, 1]) << bz) | gr[:, 2]
+        if bx + by + bz + cb + ib <= 63:
+            s = np.sort((((vloc << cb) | cl) << ib) | np.arange(R, dtype=np.int64))
+            order = s & ((1 << ib) - 1)
+            k2 = s >> ib
+        elif bx + by + bz + cb <= 63:
+            comp = (vloc << cb) | cl
+            order = np.argsort(comp, kind="stable")
+            k2 = comp[order]
+        else:  # pragma: no cover - frames spanning > 2^50 voxels
+            raise ValueError("frame spans too many voxels for the packed keys; use a larger voxel_size")
+        kv = k2 >> cb
+        pstart = np.flatnonzero(np.r_[True, k2[1:] != k2[:-1]])
+        vstart_rows = np.flatnonzero(np.r_[True, kv[1:] != kv[:-1]])
+        # voxel of each pair
+        pair_vox = np.searchsorted(vstart_rows, pstart, side="right") - 1
+        pw = np.add.reduceat(w[order], pstart) if R else np.zeros(0)
+        pcode = uc[k2[pstart] & ((1 << cb) - 1)]
+        # voxel statistics over points (primary rows)
+        if row_pt is None:
+            pidx = order
+            xyz_s = pts.xyz[pidx].astype(np.float64)
+            rgb_s = pts.rgb[pidx].astype(np.float64)
+            conf_s = pts.conf[pidx].astype(np.float64)
+            msk_s = (nm[pidx] > 0).astype(np.int64)
+            cnt = np.diff(np.r_[vstart_rows, R])
+        else:
+            pm = prim[order]
+            pidx = row_pt[order]
+            f = pm.astype(np.float64)
+            xyz_s = pts.xyz[pidx].astype(np.float64) * f[:, None]
+            rgb_s = pts.rgb[pidx].astype(np.float64) * f[:, None]
+            conf_s = pts.conf[pidx].astype(np.float64) * f
+            msk_s = ((nm[pidx] > 0) & pm).astype(np.int64)
+            cnt = np.add.reduceat(pm.astype(np.int64), vstart_rows)
+        vxyz = np.add.reduceat(xyz_s, vstart_rows, axis=0)
+        vrgb = np.add.reduceat(rgb_s, vstart_rows, axis=0)
+        vconf = np.add.reduceat(conf_s, vstart_rows)
+        vmsk = np.add.reduceat(msk_s, vstart_rows)
+        # global keys of this frame's voxels (already sorted: same x-major bit order)
+        vl = kv[vstart_rows]
+        gz = vl & ((1 << bz) - 1)
+        gy = (vl >> bz) & ((1 << by) - 1)
+        gx = vl >> (by + bz)
+        gk = pack_keys(np.stack([gx, gy, gz], axis=1) + lo)
+        ids = self._voxel_ids(gk)
+        self.sum_xyz[ids] += vxyz
+        self.sum_rgb[ids] += vrgb
+        self.count[ids] += cnt
+        self.sum_conf[ids] += vconf
+        self.masked[ids] += vmsk
+        if pcode.max(initial=0) > _CODE_MASK:
+            raise ValueError(f"more than {_CODE_MASK} labels are not supported")
+        self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
+        self._vw.append(pw)
+        self._buffered += len(pw)
+        if self._buffered > max(4_000_000, 2 * len(self._tab_k)):
+            self._consolidate()
+
+    def _consolidate(self) -> None:
+        if not self._vk:
+            return
+        k = np.concatenate([self._tab_k] + self._vk)
+        w = np.concatenate([self._tab_w] + self._vw)
+        self._vk, self._vw, self._buffered = [], [], 0
+        self._tab_k, self._tab_w = _reduce(k, w)
+
+    # -- results -----------------------------------------------------------------------------
+    def votes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Consolidated ``(voxel_id, code, weight)`` rows, sorted by voxel then code."""
+        self._consolidate()
+        return self._tab_k >> _CODE_BITS, self._tab_k & _CODE_MASK, self._tab_w
+
+    def track_frames(self) -> np.ndarray:
+        """(T, 3) int64 rows ``(track index, frame, lifted mask pixels)`` summed over batches."""
+        if not self.track_frame_counts:
+            return np.zeros((0, 3), np.int64)
+        a = np.concatenate(self.track_frame_counts)
+        F = int(a[:, 1].max()) + 1
+        key = a[:, 0] * F + a[:, 1]
+        uk, inv = np.unique(key, return_inverse=True)
+        c = np.bincount(inv, weights=a[:, 2]).astype(np.int64)
+        return np.stack([uk // F, uk % F, c], axis=1)
+
+    @property
+    def centroids(self) -> np.ndarray:
+        return (self.sum_xyz[: self.n] / np.maximum(self.count[: self.n], 1)[:, None])
+
+    @property
+    def colors(self) -> np.ndarray:
+        c = self.sum_rgb[: self.n] / np.maximum(self.count[: self.n], 1)[:, None]
+        return np.clip(np.rint(c), 0, 255).astype(np.uint8)
+
+
+def _reduce(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sum ``w`` per unique ``k``; returns sorted unique keys and sums."""
+    if len(k) == 0:
+        return k.astype(np.int64), w.astype(np.float64)
+    o = np.argsort(k, kind="stable")
+    ks = k[o]
+    st = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    return ks[st], np.add.reduceat(w[o].astype(np.float64), st)
+
+
+# --------------------------------------------------------------------------------------------
+# labelling steps
+# --------------------------------------------------------------------------------------------
+
+
+def _remap_votes(vid, code, w, new_code):
+    """Relabel codes (``new_code[code]``) and re-sum per (voxel, code)."""
+    k, ww = _reduce((vid << _CODE_BITS) | new_code[code], w)
+    return k >> _CODE_BITS, k & _CODE_MASK, ww
+
+
+def _winners(vid, code, w, n_vox, vote_threshold):
+    """Per voxel: label code (-1 = unassigned), share of the winner, total and winner weight."""
+    total = np.bincount(vid, weights=w, minlength=n_vox)
+    o = np.lexsort((code, -w, vid))
+    v, c, ww = vid[o], code[o], w[o]
+    first = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
+    best_v, best_c, best_w = v[first], c[first], ww[first]
+    second_w = np.zeros(len(first))
+    has2 = np.r_[first[1:], len(v)] - first >= 2
+    second_w[has2] = ww[first[has2] + 1]
+    lab = np.full(n_vox, -1, np.int64)
+    share = np.zeros(n_vox)
+    win_w = np.zeros(n_vox)
+    tot = total[best_v]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sh = np.where(tot > 0, best_w / tot, 0.0)
+    tie = has2 & (second_w == best_w)
+    ok = (best_c > 0) & (tot > 0) & ~tie & (sh >= vote_threshold)
+    lab[best_v[ok]] = best_c[ok]
+    share[best_v] = sh
+    win_w[best_v] = best_w
+    return lab, share, total, win_w
+
+
+def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int) -> tuple[np.ndarray, dict]:
+    """Keep each label's largest 3D-connected part; others -> -1. Returns new labels + report."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    sel = np.flatnonzero(lab > 0)
+    rep = {"parts_dropped": 0, "voxels_dropped": 0, "per_label": {}}
+    if len(sel) == 0 or gap <= 0:
+        return lab, rep
+    g = unpack_keys(vkey[sel]) // gap
+    g -= g.min(axis=0)
+    b = [_bits(int(x) + 1) for x in g.max(axis=0)]
+    L = lab[sel]
+    lb = _bits(int(L.max()))
+    if sum(b) + lb > 63:
+        raise ValueError("scene too large for the connectivity grid; increase voxel_size")
+    cell = (((g[:, 0] << b[1]) | g[:, 1]) << b[2]) | g[:, 2]
+    node_key = (L << sum(b)) | cell
+    nodes, inv = np.unique(node_key, return_inverse=True)
+    nl = nodes >> sum(b)
+    ncell = nodes & ((1 << sum(b)) - 1)
+    nc = np.stack([ncell >> (b[1] + b[2]), (ncell >> b[2]) & ((1 << b[1]) - 1), ncell & ((1 << b[2]) - 1)], axis=1)
+    rows, cols = [], []
+    offs = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1) if (dx, dy, dz) > (0, 0, 0)]
+    lim = np.array([(1 << bb) - 1 for bb in b])
+    for off in offs:
+        q = nc + np.array(off)
+        inb = np.all((q >= 0) & (q <= lim), axis=1)
+        qi = np.flatnonzero(inb)
+        qk = (nl[qi] << sum(b)) | ((((q[qi, 0] << b[1]) | q[qi, 1]) << b[2]) | q[qi, 2])
+        pos = np.clip(np.searchsorted(nodes, qk), 0, len(nodes) - 1)
+        hit = nodes[pos] == qk
+        rows.append(qi[hit])
+        cols.append(pos[hit])
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    n = len(nodes)
+    adj = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
+    ncomp, comp = connected_components(adj, directed=False)
+    vcomp = comp[inv]  # component per labelled voxel
+    csize = np.bincount(vcomp, minlength=ncomp)
+    clab = np.zeros(ncomp, np.int64)
+    clab[vcomp] = L
+    # largest component per label (ties: lowest component index)
+    o = np.lexsort((np.arange(ncomp), -csize, clab))
+    first = np.r_[True, clab[o][1:] != clab[o][:-1]]
+    keep = np.zeros(ncomp, dtype=bool)
+    keep[o[first]] = True
+    drop_v = ~keep[vcomp]
+    out = lab.copy()
+    out[sel[drop_v]] = -1
+    rep["parts_dropped"] = int((~keep).sum())
+    rep["voxels_dropped"] = int(drop_v.sum())
+    dl = clab[~keep]
+    if len(dl):
+        ul, cnt = np.unique(dl, return_counts=True)
+        vv = np.bincount(np.searchsorted(ul, clab[vcomp[drop_v]]), minlength=len(ul))
+        rep["per_label"] = {int(u): {"parts": int(n_), "voxels": int(x)} for u, n_, x in zip(ul, cnt, vv)}
+    return out, rep
+
+
+# --------------------------------------------------------------------------------------------
+# driver
+# --------------------------------------------------------------------------------------------
+
+
+def fuse_points(
+    batches: Iterable[LiftedPoints],
+    voxel_size: float,
+    track_ids: np.ndarray | None = None,
+    consistent: bool = True,
+    config: FuseConfig = FuseConfig(),
+    cameras: Cameras | None = None,
+    frame_names: Sequence[str] | None = None,
+    metric: bool = True,
+    lift_report: dict | None = None,
+) -> InstanceMap:
+    """Fuse batches of lifted points (e.g. ``lift_frames(...)``) into an :class:`InstanceMap`.
+
+    Parameters
+    ----------
+    batches : iterable of LiftedPoints
+        Consumed once, streaming (one frame at a time keeps memory bounded).
+    voxel_size : float
+    track_ids : (K,) int, optional
+        Ids of the tracks the batches' ``mask_track`` indices refer to (default: from the
+        first batch).
+    consistent : bool
+        True: track ids are one object across views (ids kept as object ids). False: per-view
+        masks, associated across views by 3D overlap first.
+    config : FuseConfig
+    cameras, frame_names, metric
+        Stored in the map.
+    """
+    t0 = time.perf_counter()
+    cfg = config
+    acc = VoxelVotes(voxel_size, cfg.use_confidence, cfg.background_weight)
+    lrep: dict[str, int] = dict(lift_report or {})
+    ids_seen = None
+    for b in batches:
+        if ids_seen is None:
+            ids_seen = b.track_ids
+        acc.add(b)
+        for k, v in b.report.items():
+            lrep[k] = lrep.get(k, 0) + int(v)
+    t_stream = time.perf_counter() - t0
+    if track_ids is None:
+        track_ids = ids_seen if ids_seen is not None else np.zeros(0, np.int64)
+    track_ids = np.asarray(track_ids, dtype=np.int64)
+    K = len(track_ids)
+    n_vox = acc.n
+    vid, code, w = acc.votes()
+    tf = acc.track_frames()  # (track, frame, pixels)
+    frep: dict = {"voxel_size": float(voxel_size), "voxels": int(n_vox), "vote_rows": int(len(vid)),
+                  "points": int(acc.n_points), "frames": int(acc.n_frames), "tracks": K}
+
+    # code c (0 = background, k+1 = track k) -> group code; member tracks per group
+    group_of_track = np.arange(K, dtype=np.int64)
+    if not consistent and K:
+        fac = int(cfg.associate_voxel_factor)
+        sup = (code > 0) & (w > 0)
+        cells = vid[sup] if fac == 1 else pack_keys(unpack_keys(acc.vkey[vid[sup]]) // fac)
+        _, cell_idx = np.unique(cells, return_inverse=True)
+        pair = np.unique((cell_idx.astype(np.int64) << _CODE_BITS) | (code[sup] - 1))
+        rows = np.stack([pair >> _CODE_BITS, pair & _CODE_MASK], axis=1)
+        mframes = [set() for _ in range(K)]
+        for k, f, _c in tf.tolist():
+            mframes[k].add(f)
+        group_of_track, arep = associate_masks(rows[:, 0], rows[:, 1], K, mframes, cfg.associate_overlap, cfg.max_pairs)
+        frep["association"] = arep
+    new_code = np.r_[0, group_of_track + 1].astype(np.int64)
+    if not consistent and K:
+        vid, code, w = _remap_votes(vid, code, w, new_code)
+    n_groups = int(group_of_track.max()) + 1 if K else 0
+    members = [[] for _ in range(n_groups)]
+    for k in range(K):
+        members[int(group_of_track[k])].append(k)
+
+    # merge labels whose supports overlap strongly
+    merged_into = np.arange(n_groups, dtype=np.int64)
+    if cfg.merge_overlap is not None and n_groups > 1:
+        total = np.bincount(vid, weights=w, minlength=n_vox)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            share = np.where(total[vid] > 0, w / total[vid], 0.0)
+        sup = (code > 0) & (share >= cfg.support_share)
+        a, b_, inter, sizes, _s = cooccurrence(vid[sup], code[sup] - 1, cfg.max_pairs)
+        if len(a):
+            sc = overlap_scores(a, b_, inter, sizes)
+            # the group with the most vote weight represents a merged set
+            gw = np.bincount(code[code > 0] - 1, weights=w[code > 0], minlength=n_groups)
+            rep = union_find_merge(n_groups, a, b_, sc, cfg.merge_overlap)
+            for r in np.unique(rep):
+                mem = np.flatnonzero(rep == r)
+                merged_into[mem] = mem[np.argmax(gw[mem])]
+            frep["merged"] = int((merged_into != np.arange(n_groups)).sum())
+            if frep["merged"]:
+                vid, code, w = _remap_votes(vid, code, w, np.r_[0, merged_into + 1].astype(np.int64))
+    frep.setdefault("merged", 0)
+
+    lab_code, share, total, win_w = _winners(vid, code, w, n_vox, cfg.vote_threshold)
+    lab_group = np.where(lab_code > 0, lab_code - 1, -1)
+    lab_group, srep = _split_components(acc.vkey[:n_vox], np.where(lab_group >= 0, lab_group + 1, -1),
+                                        int(cfg.split_gap_voxels))
+    lab_group = np.where(lab_group > 0, lab_group - 1, -1)
+    frep["split"] = srep
+
+    # dissolve tiny instances
+    gsz = np.bincount(lab_group[lab_group >= 0], minlength=n_groups)
+    tiny = (gsz > 0) & (gsz < cfg.min_object_voxels)
+    if tiny.any():
+        lab_group[(lab_group >= 0) & tiny[np.maximum(lab_group, 0)]] = -1
+    frep["dissolved_small"] = int(tiny.sum())
+
+    # object ids: consistent masks keep their track id; per-view groups are numbered by size
+    final = np.unique(lab_group[lab_group >= 0])
+    reps_all = [[] for _ in range(n_groups)]
+    for g in range(n_groups):
+        reps_all[int(merged_into[g])].extend(members[g])
+    oid_of_group = np.full(max(n_groups, 1), -1, np.int64)
+    if consistent and (len(track_ids) == 0 or track_ids.max() <= np.iinfo(np.int32).max):
+        oid_of_group[final] = track_ids[final]  # group g == track g when consistent
+    else:
+        sz = np.bincount(lab_group[lab_group >= 0], minlength=n_groups)[final]
+        order = final[np.lexsort((final, -sz))]
+        oid_of_group[order] = np.arange(1, len(order) + 1)
+    instance = np.where(lab_group >= 0, oid_of_group[np.maximum(lab_group, 0)], -1)
+
+    # per-object frames, scores, provenance
+    track_to_final = np.full(K, -1, np.int64)
+    for g in final.tolist():
+        for k in reps_all[g]:
+            track_to_final[k] = oid_of_group[g]
+    object_frames: dict[int, dict[int, int]] = {}
+    for k, f, c in tf.tolist():
+        o = int(track_to_final[k])
+        if o > 0:
+            d = object_frames.setdefault(o, {})
+            d[int(f)] = d.get(int(f), 0) + int(c)
+    object_scores, source_ids, object_meta = {}, {}, {}
+    inst_v = instance
+    for g in final.tolist():
+        o = int(oid_of_group[g])
+        sel = inst_v == o
+        tw = total[sel].sum()
+        object_scores[o] = float(win_w[sel].sum() / tw) if tw > 0 else 0.0
+        mem = sorted(reps_all[g])
+        source_ids[o] = int(track_ids[g]) if consistent else None
+        meta = {}
+        if consistent and len(mem) > 1:
+            meta["merged_ids"] = [int(track_ids[k]) for k in mem]
+        if not consistent:
+            meta["n_masks"] = len(mem)
+        pl = srep["per_label"].get(g + 1)
+        if pl:
+            meta["dropped_parts"] = pl["parts"]
+            meta["dropped_voxels"] = pl["voxels"]
+        object_meta[o] = meta
+    srep["per_label"] = {str(int(oid_of_group[g - 1])) if g - 1 < n_groups and oid_of_group[g - 1] > 0 else f"dissolved:{g - 1}": v
+                         for g, v in srep["per_label"].items()}
+
+    masked = acc.masked[:n_vox]
+    n_masked = int(masked.sum())
+    frep["masked_points"] = n_masked
+    frep["unassigned_masked_fraction"] = float(masked[instance < 0].sum() / n_masked) if n_masked else 0.0
+    frep["objects"] = int(len(final))
+    frep["unassigned_voxels"] = int((instance < 0).sum())
+    frep["time_stream_s"] = t_stream
+    frep["time_total_s"] = time.perf_counter() - t0
+    score = share.astype(np.float32)
+    m = InstanceMap.from_points(
+        acc.centroids.astype(np.float32), acc.colors, instance, score, voxel_size,
+        cameras=cameras, frame_names=frame_names, object_frames=object_frames,
+        object_scores=object_scores, source_ids=source_ids, object_meta=object_meta,
+        point_attrs={"n_obs": acc.count[:n_vox].astype(np.int32),
+                     "conf": (acc.sum_conf[:n_vox] / np.maximum(acc.count[:n_vox], 1)).astype(np.float32)},
+        meta={"metric": bool(metric), "units": "m" if metric else "arbitrary", "lift": lrep, "fuse": frep,
+              "fuse_config": cfg.to_dict(), "consistent_ids": bool(consistent)},
+    )
+    log.info("fused %d points from %d frames into %d voxels, %d objects", acc.n_points, acc.n_frames, n_vox, len(final))
+    return m
+
+
+def fuse(
+    geometry: Geometry,
+    tracks: Tracks | None,
+    frames: Frames | None = None,
+    lift_config: LiftConfig = LiftConfig(),
+    fuse_config: FuseConfig = FuseConfig(),
+    frame_indices: Sequence[int] | None = None,
+    progress: bool = False,
+) -> InstanceMap:
+    """Lift and fuse every frame into an :class:`InstanceMap` (streaming, bounded memory).
+
+    Parameters
+    ----------
+    geometry : Geometry
+    tracks : Tracks or None
+        ``tracks.consistent`` selects the consistent-id path or per-view association.
+        ``None`` gives a map with no objects (all points unassigned).
+    frames : Frames or None
+        Colours.
+    lift_config, fuse_config : see :mod:`mapping.config`.
+    frame_indices : frames to use (default all).
+    progress : tqdm bar over frames.
+
+    Conventions: OpenCV camera-from-world, z-depth, integer pixel centres; map units = the
+    geometry's (metres when ``geometry.metric``).
+    """
+    if not isinstance(fuse_config, FuseConfig):
+        raise TypeError(f"fuse: fuse_config must be a FuseConfig, got {type(fuse_config).__name__}")
+    vs = fuse_config.voxel_size if fuse_config.voxel_size is not None else auto_voxel_size(geometry)
+    names = list(frames.names) if frames is not None else [f"{i:06d}" for i in range(len(geometry))]
+    batches = lift_frames(geometry, tracks, frames, lift_config, frame_indices, progress)
+    m = fuse_points(
+        batches, vs,
+        track_ids=tracks.ids if tracks is not None else np.zeros(0, np.int64),
+        consistent=True if tracks is None else tracks.consistent,
+        config=fuse_config, cameras=geometry.cameras, frame_names=names, metric=geometry.metric,
+    )
+    m.meta["lift_config"] = lift_config.to_dict()
+    m.meta["voxel_size_auto"] = fuse_config.voxel_size is None
+    m.meta["geometry_source"] = geometry.source
+    return m
