@@ -11,7 +11,9 @@ Layout::
 Association: each colour frame is paired with the nearest depth frame within ``max_dt``
 (default 0.02 s, the benchmark's ``associate.py`` default; one depth frame is used at most once,
 the closer pair wins) and with the nearest ground-truth pose within ``max_dt`` of the colour
-timestamp. Colour frames without both are dropped (logged); none left is an error.
+timestamp; with ``interpolate`` (default) the pose is interpolated at the colour timestamp
+(linear translation, slerp rotation) when ground-truth samples lie on both sides of it within
+``max_dt``. Colour frames without both are dropped (logged); none left is an error.
 
 Intrinsics: the published Freiburg calibrations, chosen by the folder name (``freiburg1`` /
 ``fr1``, ``freiburg2``, ``freiburg3``), else the ROS default ``fx = fy = 525, cx = 319.5,
@@ -127,6 +129,7 @@ def load_tum(
     K: np.ndarray | Sequence[float] | None = None,
     depth_scale: float = 5000.0,
     max_dt: float = 0.02,
+    interpolate: bool = True,
     stride: int = 1,
     max_frames: int | None = None,
     progress: bool | None = None,
@@ -174,26 +177,50 @@ def load_tum(
         log.info("%s: %d of %d colour frames have no depth or pose within %g s and were dropped", root, dropped, len(t_rgb), max_dt)
     keep = np.asarray(select_frames(list(keep), stride, max_frames), dtype=np.int64)
 
+    # parse all ground-truth rows; validate only the rows that are used
+    vals = np.full((len(gt_rows), 7), np.nan)
+    unparsable = np.zeros(len(gt_rows), bool)
+    for k, row in enumerate(gt_rows):
+        try:
+            vals[k] = [float(x) for x in row]
+        except ValueError:
+            unparsable[k] = True
+
+    def check_rows(rows: np.ndarray) -> None:
+        for k in np.unique(rows):
+            if unparsable[k]:
+                raise InputError(f"{gt_file}: line {gt_lines[k]}: pose fields are not numbers")
+            if not np.all(np.isfinite(vals[k])):
+                raise InputError(f"{gt_file}: line {gt_lines[k]}: pose has non-finite entries")
+            qn = np.linalg.norm(vals[k, 3:7])
+            if abs(qn - 1.0) > 1e-2:
+                raise InputError(
+                    f"{gt_file}: line {gt_lines[k]}: quaternion norm {qn:.4g} is not 1 (not a rotation; pose is not rigid)"
+                )
+
+    t = t_rgb[keep]
     g = gi[keep]
-    try:
-        vals = np.array([[float(x) for x in gt_rows[k]] for k in g], dtype=np.float64)
-    except ValueError:
-        bad = next(k for k in g if not all(_isfloat(x) for x in gt_rows[k]))
-        raise InputError(f"{gt_file}: line {gt_lines[bad]}: pose fields are not numbers") from None
-    finite = np.all(np.isfinite(vals), axis=1)
-    if not finite.all():
-        k = g[np.flatnonzero(~finite)[0]]
-        raise InputError(f"{gt_file}: line {gt_lines[k]}: pose has non-finite entries")
-    qn = np.linalg.norm(vals[:, 3:7], axis=1)
-    badq = np.abs(qn - 1.0) > 1e-2
-    if badq.any():
-        j = np.flatnonzero(badq)[0]
-        raise InputError(
-            f"{gt_file}: line {gt_lines[g[j]]}: quaternion norm {qn[j]:.4g} is not 1 (not a rotation; pose is not rigid)"
-        )
-    c2w = np.tile(np.eye(4), (len(g), 1, 1))
-    c2w[:, :3, :3] = Rotation.from_quat(vals[:, 3:7] / qn[:, None]).as_matrix()
-    c2w[:, :3, 3] = vals[:, :3]
+    i0 = i1 = g
+    alpha = np.zeros(len(keep))
+    if interpolate and len(t_gt) > 1:
+        order = np.argsort(t_gt, kind="stable")
+        ts = t_gt[order]
+        j = np.searchsorted(ts, t, side="right")
+        inside = (j >= 1) & (j < len(ts))
+        jj = np.clip(j, 1, len(ts) - 1)
+        t0, t1 = ts[jj - 1], ts[jj]
+        use = inside & (t - t0 <= max_dt) & (t1 - t <= max_dt) & (t1 > t0)
+        i0 = np.where(use, order[jj - 1], g)
+        i1 = np.where(use, order[jj], g)
+        alpha = np.where(use, (t - t0) / np.where(t1 > t0, t1 - t0, 1.0), 0.0)
+    check_rows(np.concatenate([i0, i1]))
+    q0 = vals[i0, 3:7] / np.linalg.norm(vals[i0, 3:7], axis=1, keepdims=True)
+    q1 = vals[i1, 3:7] / np.linalg.norm(vals[i1, 3:7], axis=1, keepdims=True)
+    r0 = Rotation.from_quat(q0)
+    delta = (r0.inv() * Rotation.from_quat(q1)).as_rotvec()  # shortest arc: slerp
+    c2w = np.tile(np.eye(4), (len(keep), 1, 1))
+    c2w[:, :3, :3] = (r0 * Rotation.from_rotvec(alpha[:, None] * delta)).as_matrix()
+    c2w[:, :3, 3] = (1 - alpha[:, None]) * vals[i0, :3] + alpha[:, None] * vals[i1, :3]
     cfw = invert_pose(c2w)
 
     records = []
@@ -213,11 +240,3 @@ def load_tum(
         meta={"timestamps": [float(t_rgb[k]) for k in keep], "dropped_frames": int(dropped)},
         progress=progress,
     )
-
-
-def _isfloat(x: str) -> bool:
-    try:
-        float(x)
-        return True
-    except ValueError:
-        return False

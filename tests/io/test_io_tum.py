@@ -123,3 +123,24 @@ def test_tum_missing_files_and_no_association(tmp_path):
     make(root)
     with pytest.raises(InputError, match="no colour frame has both a depth frame and a ground-truth pose within 0.001 s"):
         load_scene(root, max_dt=0.001)
+
+
+def test_tum_pose_interpolation(tmp_path):
+    root = tmp_path / "rgbd_dataset_freiburg1_rpy"
+    write_color(root / "rgb" / "a.png", H, W, 0)
+    write_depth_u16(root / "depth" / "a.png", np.full((H, W), 5000, np.uint16))
+    (root / "rgb.txt").write_text("20.000 rgb/a.png\n")
+    (root / "depth.txt").write_text("20.001 depth/a.png\n")
+    # rotations about z by 0 and 0.2 rad at t = 19.996 and 20.012 (alpha = 0.25 at t = 20.0)
+    c, s_ = np.cos(0.1), np.sin(0.1)
+    (root / "groundtruth.txt").write_text(
+        "19.996 0 0 0 0 0 0 1\n" f"20.012 1 2 0 0 0 {s_:.12f} {c:.12f}\n" "25.0 9 9 9 0 0 0 1\n"
+    )
+    sc = load_scene(root)
+    T = inv(sc.cameras.cam_from_world[0])
+    np.testing.assert_allclose(T[:3, 3], [0.25, 0.5, 0.0], atol=1e-9)
+    a = 0.05
+    np.testing.assert_allclose(T[:3, :3], [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], atol=1e-9)
+    np.testing.assert_allclose(sc.geometry.depth[0], 1.0)
+    T = inv(load_scene(root, interpolate=False).cameras.cam_from_world[0])
+    np.testing.assert_allclose(T[:3, 3], [0.0, 0.0, 0.0], atol=1e-12)  # nearest sample: 19.996
