@@ -49,7 +49,10 @@ def load_scene(
     stride, max_frames : keep every ``stride``-th frame, then at most ``max_frames`` (long
         sequences); frames are selected before any file is read
     progress : tqdm progress bar (None: only for long sequences on a terminal)
-    **options : layout-specific options (e.g. ``K=`` for TUM, see each loader)
+    **options : layout-specific options (an unknown one raises :class:`InputError`):
+        ``scannet``: ``resolution="depth"|"color"``, ``depth_scale=1000``;
+        ``tum``: ``K=`` (3x3 or (fx, fy, cx, cy)), ``depth_scale=5000``, ``max_dt=0.02``,
+        ``interpolate=True``; ``7scenes``: ``K=``, ``depth_scale=1000``
 
     Camera-to-world poses (ScanNet, TUM, 7-Scenes) are inverted on load; near-rigid poses are
     re-orthonormalised, non-finite or clearly non-rigid ones raise. Bad input raises
