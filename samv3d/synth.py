@@ -535,6 +535,7 @@ def make_scene(
     touching: bool = False,
     thin: bool = False,
     occlusion: bool = False,
+    stacked: bool = False,
     depth_dropout: float = 0.0,
     fov: float = 60.0,
     elevation: tuple[float, float] | None = None,
@@ -569,6 +570,9 @@ def make_scene(
         (one if ``objects == 1``).
     occlusion : bool
         Low cameras (elevation 8-20 deg) and a tighter layout, so objects occlude each other.
+    stacked : bool
+        Rest one object (box, cylinder, sphere or cone, shrunk to fit) on top of another (box or
+        cylinder); both list each other in ``touches``.
     depth_dropout : float
         Fraction of valid depth pixels set to 0 (invalid) at random.
     fov : float
@@ -618,7 +622,7 @@ def make_scene(
         raise ValueError(f"elevation must satisfy 0 < lo <= hi < 90 degrees, got {elevation}")
     params = dict(
         views=views, objects=objects, seed=seed, size=[W, H], depth_noise=depth_noise, color_noise=color_noise,
-        touching=touching, thin=thin, occlusion=occlusion, depth_dropout=depth_dropout, fov=fov,
+        touching=touching, thin=thin, occlusion=occlusion, stacked=stacked, depth_dropout=depth_dropout, fov=fov,
         elevation=list(elevation), floor=floor, shadows=shadows, shapes=list(shapes),
     )
     rng = np.random.default_rng(seed)
@@ -633,6 +637,15 @@ def make_scene(
         slots = rng.permutation(objects)[: min(2, objects)]
         for j, s in zip(slots, THIN_SHAPES):
             kinds[int(j)] = s
+    stack = None  # (base index, top index)
+    if stacked:
+        solid = [i for i in range(objects) if kinds[i] not in THIN_SHAPES]
+        if len(solid) < 2:
+            raise ValueError(f"stacked=True needs two non-thin objects, got objects={objects}, thin={thin}")
+        b, t = (int(x) for x in rng.choice(solid, size=2, replace=False))
+        kinds[b] = ("box", "cylinder")[int(rng.integers(2))]
+        kinds[t] = ("box", "cylinder", "sphere", "cone")[int(rng.integers(4))]
+        stack = (b, t)
     hue0 = rng.random()
     R_place = (0.12 + 0.075 * math.sqrt(max(objects, 1))) * (0.8 if occlusion else 1.0)
     canon = []
@@ -655,15 +668,31 @@ def make_scene(
             c["samples"] = np.concatenate([V, sample_surface(V, F, 3000, rng)])
         canon.append(c)
 
+    if stack is not None:  # shrink the top object so it rests inside the base's top face
+        cb, ct = canon[stack[0]], canon[stack[1]]
+        inscribed = min(cb["dims"]["x"], cb["dims"]["y"]) / 2 if cb["shape"] == "box" else cb["dims"]["radius"]
+        f = min(1.0, 0.8 * inscribed / ct["r"])
+        if f < 1.0:
+            ct["mesh"].scale(f, center=(0.0, 0.0, 0.0))
+            ct["dims"] = {k: v * f for k, v in ct["dims"].items()}
+            ct["r"] *= f
+        ct["z"] = float(np.asarray(cb["mesh"].vertices)[:, 2].max()) + _CONTACT_MARGIN
+        room = max(0.8 * inscribed - ct["r"], 0.0)
+        ct["offset"] = rng.uniform(-1, 1, size=2) * room / math.sqrt(2)
+
     # --- placement: rejection sampling of non-overlapping footprints (+ contacts)
     n_touch = max(1, objects // 3) if touching and objects >= 2 else 0
     touch_slots = set()
     if n_touch:
-        cand = rng.permutation(np.arange(1, objects))
+        cand = [i for i in rng.permutation(np.arange(1, objects)) if stack is None or i != stack[1]]
         touch_slots = {int(x) for x in cand[:n_touch]}
     placed = []
     touches: dict[int, list[int]] = {i: [] for i in range(objects)}
     for i, c in enumerate(canon):
+        c["index"] = i
+        c.setdefault("z", 0.0)
+        if stack is not None and i == stack[1]:
+            continue  # placed on its base below
         xy = None
         if i in touch_slots and placed:
             anchors = rng.permutation(len(placed))
@@ -671,8 +700,9 @@ def make_scene(
                 others = [p for k, p in enumerate(placed) if k != a]
                 xy = _place_touching(c, placed[a], rng, others, R_place)
                 if xy is not None:
-                    touches[i].append(int(a))
-                    touches[int(a)].append(i)
+                    ia = placed[a]["index"]
+                    touches[i].append(ia)
+                    touches[ia].append(i)
                     break
         tries = 0
         while xy is None:
@@ -686,15 +716,22 @@ def make_scene(
                 xy = p
         c["xy"] = np.asarray(xy, dtype=np.float64)
         placed.append(c)
+    if stack is not None:
+        cb, ct = canon[stack[0]], canon[stack[1]]
+        ct["xy"] = cb["xy"] + ct["offset"]
+        touches[stack[0]].append(stack[1])
+        touches[stack[1]].append(stack[0])
+        placed.append(ct)
+    placed.sort(key=lambda c: c["index"])
 
     objs: list[SynthObject] = []
     meshes: dict[int, object] = {}
     for i, c in enumerate(placed):
         T = np.eye(4)
         T[:3, :3] = o3d.geometry.get_rotation_matrix_from_xyz((0.0, 0.0, c["yaw"]))
-        T[:2, 3] = c["xy"]
+        T[:3, 3] = [c["xy"][0], c["xy"][1], c["z"]]
         m = o3d.geometry.TriangleMesh(c["mesh"])
-        m.translate((c["xy"][0], c["xy"][1], 0.0))
+        m.translate((c["xy"][0], c["xy"][1], c["z"]))
         m.compute_vertex_normals()
         m.paint_uniform_color(c["color"])
         oid = i + 1

@@ -199,6 +199,27 @@ def test_touching_and_thin_objects(synth_hard):
         assert max(np.sum(lab == o.id) for lab in s.labels) > 5  # and it is visible
 
 
+def test_stacked_object_rests_on_its_base():
+    s = make_scene(views=3, objects=4, seed=7, stacked=True, **SMALL)
+    pairs = [(o.id, t) for o in s.objects for t in o.touches]
+    assert len(pairs) == 2
+    lows = {i: np.asarray(s.meshes[i].vertices)[:, 2].min() for i in s.object_ids}
+    top = max(lows, key=lows.get)
+    base = s.object(top).touches[0]
+    assert s.object(base).shape in ("box", "cylinder")
+    base_top = np.asarray(s.meshes[base].vertices)[:, 2].max()
+    assert lows[top] == pytest.approx(base_top + 2e-4, abs=1e-9)
+    assert s.object(top).world_from_object[2, 3] == pytest.approx(lows[top], abs=1e-9)
+    # the top object's footprint lies within the base's top face
+    pts = s.gt_points(top, "surface", n=3000)
+    below = pts.copy()
+    below[:, 2] = base_top - 1e-3
+    occ = _mesh_scene(s.meshes[base]).compute_occupancy(o3d.core.Tensor(below.astype(np.float32))).numpy()
+    assert occ.all()
+    assert all(lows[i] == pytest.approx(0.0, abs=1e-9) for i in s.object_ids if i != top)
+    assert max(np.sum(lab == top) for lab in s.labels) > 20
+
+
 def test_occlusion_mode_occludes_objects():
     """Low cameras hide a sizeable part of some objects behind others."""
 
@@ -332,3 +353,6 @@ def test_cli_synth(tmp_path, capsys):
     assert e.value.code == 2
     assert main(["synth", str(tmp_path / "t"), "--views", "0"]) == 2
     assert "--views" in capsys.readouterr().err
+    assert main(["synth", str(tmp_path / "t"), "--objects", "2", "--thin", "--stacked", "--size", "32x24"]) == 2
+    assert "stacked=True needs two non-thin objects" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()

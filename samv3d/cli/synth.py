@@ -41,6 +41,7 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("--color-noise", type=float, default=0.0, metavar="S", help="Gaussian RGB noise std in 8-bit levels")
     p.add_argument("--touching", action="store_true", help="place some objects in contact")
     p.add_argument("--thin", action="store_true", help="include a thin standing plate and a thin rod")
+    p.add_argument("--stacked", action="store_true", help="rest one object on top of another")
     p.add_argument("--occlusion", action="store_true", help="low cameras and a tight layout (objects occlude each other)")
     p.add_argument("--no-floor", action="store_true", help="no floor under the table (background depth invalid)")
     p.add_argument("--no-shadows", action="store_true", help="no cast shadows")
@@ -62,8 +63,7 @@ def run(args) -> int:
         raise InputError(f"--depth-dropout must be in [0, 1), got {args.depth_dropout}")
     if not 1.0 <= args.fov <= 170.0:
         raise InputError(f"--fov must be in [1, 170] degrees, got {args.fov}")
-    t0 = time.perf_counter()
-    synth = make_scene(
+    options = dict(
         views=args.views,
         objects=args.objects,
         seed=args.seed,
@@ -73,12 +73,18 @@ def run(args) -> int:
         touching=args.touching,
         thin=args.thin,
         occlusion=args.occlusion,
+        stacked=args.stacked,
         depth_dropout=args.depth_dropout,
         fov=args.fov,
         floor=not args.no_floor,
         shadows=not args.no_shadows,
         progress=not args.quiet,
     )
+    t0 = time.perf_counter()
+    try:
+        synth = make_scene(**options)
+    except ValueError as e:  # inconsistent options (e.g. --stacked with only thin objects)
+        raise InputError(str(e)) from e
     out = write_synth(synth, args.out, depth_format=args.depth_format, progress=False if args.quiet else None)
     W, H = args.size
     log.info(
