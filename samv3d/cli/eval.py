@@ -59,7 +59,7 @@ def run(args) -> int:
     pred = read_predictions(args.pred, gt.names)
     check_frame_names(pred.frame_names if pred.kind == "tracks.json" else None, gt.names, gt.paths, str(pred.source))
     try:
-        res = score_tracks(pred.data, gt.labels, args.resize, ignore_ids=args.ignore_ids, frame_names=gt.names)
+        res = score_tracks(pred.data, gt.labels_for(args.resize), args.resize, ignore_ids=args.ignore_ids, frame_names=gt.names)
     except ValueError as e:  # frame-count mismatch and the like are input problems
         from samv3d.errors import InputError
 

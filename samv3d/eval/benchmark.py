@@ -117,7 +117,7 @@ def evaluate_scene_dir(
     gt = load_gt(scene_dir)
     pred = read_predictions(pred_path, gt.names)
     check_frame_names(pred.frame_names if pred.kind == "tracks.json" else None, gt.names, gt.paths, str(pred.source))
-    res = score_tracks(pred.data, gt.labels, resize, ignore_ids=ignore_ids, frame_names=gt.names, details=details)
+    res = score_tracks(pred.data, gt.labels_for(resize), resize, ignore_ids=ignore_ids, frame_names=gt.names, details=details)
     res["prediction_source"] = str(pred.source)
     res["prediction_kind"] = pred.kind
     res["prediction_meta"] = pred.meta

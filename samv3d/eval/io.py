@@ -64,11 +64,24 @@ class Predictions:
 
 @dataclass
 class GroundTruth:
+    """GT of one scene: ``labels`` at the scene's image size, frame ``names`` and ``paths``,
+    and (IGGT layout) the native ``label_paths``."""
+
     labels: list[np.ndarray]
     names: list[str]
     paths: list[str | None]
     label_paths: list[str] | None = None
     scene: Any = None
+
+    def labels_for(self, resize) -> list[np.ndarray]:
+        """The label maps to score against: with ``resize`` (the benchmark protocol) the native
+        label files when the layout keeps them (IGGT: GT is resized straight from its own
+        resolution to 1024, never via the image size), else :attr:`labels`."""
+        if resize is None or not self.label_paths:
+            return self.labels
+        from samv3d.io.images import read_labels_npy, read_labels_png
+
+        return [read_labels_npy(p) if str(p).endswith(".npy") else read_labels_png(p) for p in self.label_paths]
 
 
 # --------------------------------------------------------------------------------------------
