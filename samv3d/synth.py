@@ -537,6 +537,7 @@ def make_scene(
     occlusion: bool = False,
     stacked: bool = False,
     depth_dropout: float = 0.0,
+    depth_noise_model: str = "constant",
     fov: float = 60.0,
     elevation: tuple[float, float] | None = None,
     floor: bool = True,
@@ -560,7 +561,9 @@ def make_scene(
         Image size in pixels.
     depth_noise : float
         Std (metres) of Gaussian noise added to valid depth pixels (``depth_clean`` keeps the
-        exact render).
+        exact render); with ``depth_noise_model="quadratic"`` it is the std at 1 m and grows
+        as ``z**2`` (structured-light / stereo sensors).
+    depth_noise_model : "constant" or "quadratic"
     color_noise : float
         Std of Gaussian noise added to RGB, in 8-bit levels (0..255 scale).
     touching : bool
@@ -608,6 +611,8 @@ def make_scene(
         raise ValueError(f"objects must be >= 0, got {objects}")
     if depth_noise < 0 or color_noise < 0:
         raise ValueError("depth_noise and color_noise must be >= 0")
+    if depth_noise_model not in ("constant", "quadratic"):
+        raise ValueError(f"depth_noise_model must be 'constant' or 'quadratic', got {depth_noise_model!r}")
     if not 0.0 <= depth_dropout < 1.0:
         raise ValueError(f"depth_dropout must be in [0, 1), got {depth_dropout}")
     shapes = tuple(SHAPES if shapes is None else shapes)
@@ -622,7 +627,7 @@ def make_scene(
         raise ValueError(f"elevation must satisfy 0 < lo <= hi < 90 degrees, got {elevation}")
     params = dict(
         views=views, objects=objects, seed=seed, size=[W, H], depth_noise=depth_noise, color_noise=color_noise,
-        touching=touching, thin=thin, occlusion=occlusion, stacked=stacked, depth_dropout=depth_dropout, fov=fov,
+        touching=touching, thin=thin, occlusion=occlusion, stacked=stacked, depth_dropout=depth_dropout, depth_noise_model=depth_noise_model, fov=fov,
         elevation=list(elevation), floor=floor, shadows=shadows, shapes=list(shapes),
     )
     rng = np.random.default_rng(seed)
@@ -808,6 +813,8 @@ def make_scene(
     valid = depth > 0
     if depth_noise > 0:
         noise = rng.normal(0.0, depth_noise, size=depth.shape).astype(np.float32)
+        if depth_noise_model == "quadratic":
+            noise *= depth * depth
         depth = np.where(valid, np.maximum(depth + noise, 1e-3), 0.0).astype(np.float32)
     if depth_dropout > 0:
         drop = rng.random(depth.shape) < depth_dropout

@@ -253,6 +253,11 @@ def test_noise_options():
     both = (d > 0) & (d0 > 0)
     assert np.std(d[both] - d0[both]) == pytest.approx(0.005, rel=0.05)
     assert np.mean((d == 0) & (d0 > 0)) / np.mean(d0 > 0) == pytest.approx(0.1, abs=0.01)
+    quad = make_scene(views=2, objects=3, seed=5, depth_noise=0.004, depth_noise_model="quadratic", **SMALL)
+    dq = quad.scene.geometry.depth
+    r = (dq[both] - d0[both]) / d0[both] ** 2
+    assert np.std(r) == pytest.approx(0.004, rel=0.05)
+    assert abs(np.corrcoef(np.abs(dq[both] - d0[both]), d0[both])[0, 1]) > 0.1  # grows with depth
     im = noisy.scene.frames.images[0].astype(float)
     im0 = clean.scene.frames.images[0].astype(float)
     mid = (im0 > 30) & (im0 < 225)  # away from clipping

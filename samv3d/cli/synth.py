@@ -37,6 +37,10 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("--size", type=_size, default=(640, 480), help="image size WxH (default 640x480)")
     p.add_argument("--fov", type=float, default=60.0, help="horizontal field of view, degrees (default 60)")
     p.add_argument("--depth-noise", type=float, default=0.0, metavar="M", help="Gaussian depth noise std in metres")
+    p.add_argument(
+        "--depth-noise-model", choices=("constant", "quadratic"), default="constant",
+        help="constant std, or std growing as depth^2 (--depth-noise is then the std at 1 m)",
+    )
     p.add_argument("--depth-dropout", type=float, default=0.0, metavar="F", help="fraction of depth pixels set invalid")
     p.add_argument("--color-noise", type=float, default=0.0, metavar="S", help="Gaussian RGB noise std in 8-bit levels")
     p.add_argument("--touching", action="store_true", help="place some objects in contact")
@@ -75,6 +79,7 @@ def run(args) -> int:
         occlusion=args.occlusion,
         stacked=args.stacked,
         depth_dropout=args.depth_dropout,
+        depth_noise_model=args.depth_noise_model,
         fov=args.fov,
         floor=not args.no_floor,
         shadows=not args.no_shadows,
