@@ -5,6 +5,8 @@
   :func:`aggregate` pools per-scene results into dataset metrics (:mod:`samv3d.eval.metrics2d`).
 - :func:`evaluate_instances_3d`: class-agnostic AP / AP50 / AP25 and per-object 3D IoU
   (:mod:`samv3d.eval.metrics3d`).
+- :func:`score_methods` / :func:`write_comparison`: several methods on the same scene, one
+  table (markdown + CSV + JSON) for ``samv3d compare`` (:mod:`samv3d.eval.compare`).
 - :mod:`samv3d.eval.benchmark`: ``samv3d eval-benchmark`` over the IGGT layout;
   :mod:`samv3d.eval.io`: reading predictions; :mod:`samv3d.eval.resize`: the 1024 protocol.
 """
@@ -16,8 +18,10 @@ from samv3d.eval.metrics3d import (
     average_precision_3d,
     collect_matches_3d,
     evaluate_instances_3d,
+    evaluate_point_sets,
     transfer_labels_nearest,
 )
+from samv3d.eval.compare import score_methods, write_comparison
 
 __all__ = [
     "THRESHOLDS",
@@ -30,4 +34,7 @@ __all__ = [
     "collect_matches_3d",
     "average_precision_3d",
     "transfer_labels_nearest",
+    "evaluate_point_sets",
+    "score_methods",
+    "write_comparison",
 ]

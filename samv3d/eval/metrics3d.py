@@ -52,6 +52,7 @@ __all__ = [
     "collect_matches_3d",
     "average_precision_3d",
     "transfer_labels_nearest",
+    "evaluate_point_sets",
 ]
 
 #: ScanNet's overlaps: ``np.append(np.arange(0.5, 0.95, 0.05), 0.25)``
@@ -369,3 +370,34 @@ def transfer_labels_nearest(
     ok = np.isfinite(d)
     out[ok] = lab[i[ok]]
     return out
+
+
+def evaluate_point_sets(
+    pred_points: np.ndarray,
+    pred_ids: np.ndarray,
+    gt_points: np.ndarray,
+    gt_ids: np.ndarray,
+    scores=None,
+    *,
+    max_distance: float,
+    min_region_size: int = MIN_REGION_SIZE,
+    overlaps: Sequence[float] = SCANNET_OVERLAPS,
+    ignore_void: bool = True,
+) -> dict:
+    """:func:`evaluate_instances_3d` for a prediction on its own points (e.g. an instance map)
+    against a labelled GT point cloud or mesh vertices: predicted ids are first transferred onto
+    the GT points by :func:`transfer_labels_nearest` (within ``max_distance``), so IoU is
+    counted over GT points. ``scores`` as in :func:`evaluate_instances_3d` (id -> score);
+    predicted instances that land on no GT point are absent from the evaluation.
+
+    Conventions: both point sets in the same world frame and units (metres).
+    """
+    lab = transfer_labels_nearest(pred_points, pred_ids, gt_points, max_distance)
+    if isinstance(scores, Mapping):
+        present = set(int(i) for i in np.unique(lab) if i > 0)
+        scores = {i: s for i, s in scores.items() if int(i) in present}
+    elif scores is not None:
+        raise ValueError("evaluate_point_sets takes scores as a mapping id -> score")
+    return evaluate_instances_3d(
+        lab, np.asarray(gt_ids), scores, min_region_size=min_region_size, overlaps=overlaps, ignore_void=ignore_void
+    )
