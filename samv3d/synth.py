@@ -851,7 +851,7 @@ def write_synth(
     float32 ``.npy`` with ``depth_format="npy"``), ``labels/`` (uint16 PNG), ``cameras.json``)
     plus ``gt/objects.json`` (ids, shapes, dims, colours, poses, contacts, table, generator
     parameters), ``gt/meshes/<id:03d>.ply`` (world coordinates, metres) and
-    ``gt/depth_clean.npy`` (noise-free depth, (N, H, W) float32 metres). Everything appears at
+    ``gt/depth_clean.npz`` (key ``depth``: noise-free depth, (N, H, W) float32 metres). Everything appears at
     ``out_dir`` only when complete. An existing non-empty folder that is not a samv3d scene is
     never replaced (``InputError``); an existing scene is replaced when ``overwrite``.
     """
@@ -872,14 +872,18 @@ def write_synth(
                 raise InputError(f"{out_dir}: scene folder exists (pass overwrite=True to replace it)")
     check_writable(out_dir)
     with atomic_dir(out_dir) as tmp:
-        write_samv3d_layout(synth.scene, tmp, depth_format=depth_format, progress=progress)
+        # the synthetic confidence is all ones: not worth a conf/ file per frame
+        geom = synth.scene.geometry
+        lean = synth.scene.replace(geometry=Geometry(geom.depth, geom.cameras, None, geom.points, geom.metric, geom.source))
+        write_samv3d_layout(lean, tmp, depth_format=depth_format, progress=progress)
         gt = tmp / "gt"
         (gt / "meshes").mkdir(parents=True, exist_ok=True)
         for oid, m in synth.meshes.items():
             fn = gt / "meshes" / f"{oid:03d}.ply"
             if not o3d.io.write_triangle_mesh(str(fn), m, write_ascii=False):
                 raise OSError(f"could not write {fn}")
-        np.save(gt / "depth_clean.npy", synth.depth_clean)
+        with open(gt / "depth_clean.npz", "wb") as fh:
+            np.savez_compressed(fh, depth=synth.depth_clean)
         doc = {
             "generator": "samv3d.synth.make_scene",
             "params": synth.params,
@@ -917,7 +921,10 @@ def load_gt(scene_dir: str | Path) -> dict:
         if len(m.triangles) == 0:
             raise InputError(f"{mf}: missing or empty ground-truth mesh")
         meshes[int(o["id"])] = m
-    dc = root / "gt" / "depth_clean.npy"
+    dc = root / "gt" / "depth_clean.npz"
     doc["meshes"] = meshes
-    doc["depth_clean"] = np.load(dc) if dc.is_file() else None
+    doc["depth_clean"] = None
+    if dc.is_file():
+        with np.load(dc) as z:
+            doc["depth_clean"] = z["depth"]
     return doc

@@ -27,7 +27,7 @@ def add_parser(subparsers, common) -> None:
         description=(
             "Render a procedural tabletop scene (table, floor and objects of several shapes) from "
             "cameras on a ring around it, on the CPU with Open3D ray casting, and write it in the "
-            "samv3d layout plus gt/ (objects.json, meshes/<id>.ply, depth_clean.npy)."
+            "samv3d layout plus gt/ (objects.json, meshes/<id>.ply, depth_clean.npz)."
         ),
     )
     p.add_argument("out", metavar="OUT", help="output scene folder")
