@@ -77,7 +77,8 @@ def run(args) -> int:
                 print(f"{o['object_id']:6d}  {len(o['visible_frame_indices']):7d}  {100 * o['t_miou']:6.2f}  "
                       f"{100 * o['pooled_iou']:6.2f}  {'-' if o['matched_prediction_id'] is None else o['matched_prediction_id']}")
     if args.json:
-        res = dict(res)
+        head = ("t_miou", "o_iou", "precision", "recall", "num_gt", "num_pred", "num_matches", "t_sr", "t_sr_at_half")
+        res = {**{k: res[k] for k in head}, **{k: v for k, v in res.items() if k not in head}}
         res["matches"] = [list(m) for m in res["matches"]]
         with atomic_path(args.json) as tmp:
             with open(tmp, "w", encoding="utf-8") as fh:

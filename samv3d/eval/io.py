@@ -220,6 +220,11 @@ def read_predictions(path: str | Path, frame_names: Sequence[str] | None = None)
         raise InputError(f"{p}: unknown prediction file type (expected a .npz tracks file or a tracks.json)")
     if (p / "masks").is_dir():
         return read_predictions(p / "masks", frame_names)
+    if (p / "map.json").is_file():
+        raise InputError(
+            f"{p}: this instance map has no masks/ folder (per-frame label maps or tracks.npz) to score; "
+            "pass the tracks file or label maps of the run instead"
+        )
     for name in ("tracks.npz", "tracks.json", "annotations_with_masks.json"):
         if (p / name).is_file():
             return read_predictions(p / name, frame_names)
