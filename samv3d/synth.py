@@ -627,7 +627,8 @@ def make_scene(
         raise ValueError(f"elevation must satisfy 0 < lo <= hi < 90 degrees, got {elevation}")
     params = dict(
         views=views, objects=objects, seed=seed, size=[W, H], depth_noise=depth_noise, color_noise=color_noise,
-        touching=touching, thin=thin, occlusion=occlusion, stacked=stacked, depth_dropout=depth_dropout, depth_noise_model=depth_noise_model, fov=fov,
+        touching=touching, thin=thin, occlusion=occlusion, stacked=stacked, depth_dropout=depth_dropout,
+        depth_noise_model=depth_noise_model, fov=fov,
         elevation=list(elevation), floor=floor, shadows=shadows, shapes=list(shapes),
     )
     rng = np.random.default_rng(seed)
@@ -848,12 +849,14 @@ def write_synth(
     """Write a synthetic scene in the samv3d layout plus its ground truth, atomically.
 
     Layout: what ``samv3d.io.save_scene`` writes (``images/``, ``depth/`` (uint16 PNG mm, or
-    float32 ``.npy`` with ``depth_format="npy"``), ``labels/`` (uint16 PNG), ``cameras.json``)
-    plus ``gt/objects.json`` (ids, shapes, dims, colours, poses, contacts, table, generator
-    parameters), ``gt/meshes/<id:03d>.ply`` (world coordinates, metres) and
-    ``gt/depth_clean.npz`` (key ``depth``: noise-free depth, (N, H, W) float32 metres). Everything appears at
-    ``out_dir`` only when complete. An existing non-empty folder that is not a samv3d scene is
-    never replaced (``InputError``); an existing scene is replaced when ``overwrite``.
+    float32 ``.npy`` with ``depth_format="npy"``), ``labels/`` (uint16 PNG), ``cameras.json``;
+    no ``conf/``: the synthetic confidence is all ones) plus
+    - ``gt/objects.json``: ids, shapes, dims, colours, poses, contacts, table, parameters;
+    - ``gt/meshes/<id:03d>.ply``: the object meshes in world coordinates, metres;
+    - ``gt/depth_clean.npz`` (key ``depth``): noise-free depth, (N, H, W) float32 metres.
+    Everything appears at ``out_dir`` only when complete. An existing non-empty folder that is
+    not a samv3d scene is never replaced (``InputError``); an existing scene is replaced when
+    ``overwrite``. Returns ``out_dir``.
     """
     import open3d as o3d
 
