@@ -59,6 +59,8 @@ CHECKPOINTS: dict[str, Checkpoint] = {
             "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth",
             "Segment Anything ViT-H (facebookresearch/segment-anything release)",
         ),
+        Checkpoint("sam_vit_l", "sam_vit_l_0b3195.pth", "~1.25 GB (312 M params)", "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_l_0b3195.pth", "Segment Anything ViT-L (facebookresearch/segment-anything release)"),
+        Checkpoint("sam_vit_b", "sam_vit_b_01ec64.pth", "~375 MB (94 M params)", "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_b_01ec64.pth", "Segment Anything ViT-B (facebookresearch/segment-anything release)"),
         Checkpoint(
             "samv_stage2",
             "sam_v_stage2.pth",

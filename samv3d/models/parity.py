@@ -24,12 +24,14 @@ __all__ = ["RUNNERS", "MANIFESTS", "resolve", "run_case", "write_manifest", "mai
 # case name -> "module:function(case_dict) -> outputs dict"
 RUNNERS: dict[str, str] = {
     "vggt_tiny": "samv3d.models.vggt.parity:run",
+    "sam_tiny": "samv3d.models.sam.parity:run",
 }
 
 # manifest name -> "module:function(name) -> {"keys": {name: shape}, ...}"
 MANIFESTS: dict[str, str] = {
     "vggt_1b": "samv3d.models.vggt.parity:manifest",
     "vggt_1b_no_track": "samv3d.models.vggt.parity:manifest",
+    **{f"sam_vit_{v}": "samv3d.models.sam.parity:manifest" for v in "blh"},
 }
 
 

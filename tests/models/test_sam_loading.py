@@ -48,8 +48,11 @@ def test_wrong_keys_are_listed(tmp_path, sam_case):
 
 
 def test_checkpoint_for_another_variant_is_refused(ckpt):
-    with pytest.raises(InputError, match="vit_b.*missing keys|shape mismatches"):
+    with pytest.raises(InputError) as e:
         load_sam(ckpt, variant="vit_b")
+    msg = str(e.value)
+    assert "vit_b" in msg and "image_encoder.blocks.4.norm1.weight" in msg  # first missing block
+    assert "image_encoder.pos_embed" in msg  # mis-shaped
 
 
 def test_truncated_file_is_refused(tmp_path, ckpt):
@@ -77,5 +80,12 @@ def test_missing_file_says_where_to_get_it(tmp_path, monkeypatch):
     with pytest.raises(MissingWeightsError) as e:
         load_sam(None, variant="vit_h")
     assert "sam_vit_h_4b8939.pth" in str(e.value)
-    with pytest.raises(MissingWeightsError):
+    assert "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth" in str(e.value)
+    with pytest.raises(MissingWeightsError, match="sam_vit_l_0b3195.pth"):
         load_sam(tmp_path / "nope.pth", variant="vit_l")
+
+
+def test_folder_path_finds_the_released_file_name(tmp_path, sam_case):
+    torch.save(sam_case["state_dict"], tmp_path / "sam_vit_b_01ec64.pth")
+    sam = load_sam(tmp_path, variant="vit_b", config=sam_case["config"])
+    assert sam.image_encoder.img_size == sam_case["config"]["image_encoder"]["kwargs"]["img_size"]

@@ -70,3 +70,17 @@ def test_full_size_layout_matches_manifest(golden_dir, variant):
     assert got["keys"] == {k: list(v) for k, v in want["keys"].items()}
     assert got["num_tensors"] == want["num_tensors"]
     assert got["num_elements"] == want["num_elements"]
+
+
+def test_parity_cli_runs_the_case_and_writes_manifests(golden_dir, tmp_path, sam_case):
+    from samv3d.models.parity import main
+
+    out = tmp_path / "sam_out.pt"
+    assert main([str(golden_dir / "sam_tiny.pt"), "-o", str(out)]) == 0
+    ours = torch.load(out, weights_only=True)
+    errs = compare(ours, sam_case["outputs"])
+    assert max(v for k, v in errs.items() if not k.endswith(".masks")) < 1e-5
+    m = tmp_path / "vit_h.json"
+    assert main(["--manifest", "sam_vit_h", "-o", str(m)]) == 0
+    want = json.loads((golden_dir / "sam_vit_h.json").read_text())
+    assert json.loads(m.read_text())["keys"] == want["keys"]

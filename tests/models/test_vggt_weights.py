@@ -84,6 +84,7 @@ def test_cli_lists_every_checkpoint(homes, tmp_path, capsys):
     for c in CHECKPOINTS.values():
         assert c.filename in out
     assert f"found: {home / 'sam_vit_h_4b8939.pth'}" in out
-    assert out.count("MISSING") == 2 and "https://huggingface.co/Frank-Gong123/SAM-V" in out
+    n_missing = len(CHECKPOINTS) - 1  # every registered checkpoint but the one placed above
+    assert out.count("MISSING") == n_missing and "https://huggingface.co/Frank-Gong123/SAM-V" in out
     assert main(["weights", "--check"]) == 2
-    assert "2 checkpoint(s) missing" in capsys.readouterr().err
+    assert f"{n_missing} checkpoint(s) missing" in capsys.readouterr().err

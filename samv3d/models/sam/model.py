@@ -10,16 +10,13 @@ identical to the official checkpoints ``sam_vit_{b_01ec64,l_0b3195,h_4b8939}.pth
 
 from __future__ import annotations
 
-import copy
 import os
 import re
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import torch
 from torch import nn
 
-from ...errors import InputError, MissingWeightsError
 from .common import resolve_activation
 from .image_encoder import ImageEncoderViT
 from .mask_decoder import MaskDecoder
@@ -35,7 +32,6 @@ __all__ = [
     "build_sam",
     "build_sam_from_config",
     "load_sam",
-    "load_sam_state_dict",
 ]
 
 
@@ -130,12 +126,8 @@ SAM_VARIANTS: dict[str, dict[str, Any]] = {
     "vit_h": {"embed_dim": 1280, "depth": 32, "num_heads": 16, "global_attn_indexes": [7, 15, 23, 31]},
 }
 
-#: Released checkpoints: variant -> (file name, download URL).
-SAM_CHECKPOINTS: dict[str, tuple[str, str]] = {
-    "vit_h": ("sam_vit_h_4b8939.pth", "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_h_4b8939.pth"),
-    "vit_l": ("sam_vit_l_0b3195.pth", "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_l_0b3195.pth"),
-    "vit_b": ("sam_vit_b_01ec64.pth", "https://dl.fbaipublicfiles.com/segment_anything/sam_vit_b_01ec64.pth"),
-}
+#: Released checkpoints: variant -> name in the ``samv3d.weights`` registry.
+SAM_CHECKPOINTS: dict[str, str] = {v: f"sam_{v}" for v in SAM_VARIANTS}
 
 
 def _check_variant(variant: str) -> str:
@@ -236,105 +228,32 @@ def build_sam(variant: str = "vit_h", **config_overrides: Any) -> Sam:
 # checkpoints
 # ---------------------------------------------------------------------------------------------
 
-def _samv3d_home() -> Path:
-    return Path(os.environ.get("SAMV3D_HOME", Path.home() / ".cache" / "samv3d")).expanduser()
-
-
-def _weights_module():
-    """The project-wide checkpoint module (registry, safe loading), when present."""
-    try:
-        from ... import weights
-    except ImportError:  # pragma: no cover - only while the module does not exist
-        return None
-    return weights
-
-
-def _resolve_checkpoint(path: str | os.PathLike | None, variant: str) -> Path:
-    fname, url = SAM_CHECKPOINTS[variant]
-    w = _weights_module()
-    if w is not None and f"sam_{variant}" in getattr(w, "CHECKPOINTS", {}):
-        return Path(w.find_weights(f"sam_{variant}", path))
-    p = Path(path).expanduser() if path is not None else _samv3d_home() / fname
-    if p.is_dir():
-        p = p / fname
-    if not p.is_file():
-        raise MissingWeightsError(
-            f"SAM {variant} checkpoint not found: {p} (download {fname} from {url}"
-            + ("" if path is not None else f" into {p.parent} or set SAMV3D_HOME") + ")"
-        )
-    return p
-
-
-def load_sam_state_dict(path: str | os.PathLike) -> dict[str, torch.Tensor]:
-    """Read a checkpoint with ``torch.load(weights_only=True)``; refuse anything but tensors."""
-    p = Path(path)
-    try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise MissingWeightsError(f"{p}: checkpoint file does not exist") from None
-    except Exception as exc:  # UnpicklingError (not plain tensors), truncated zip, ...
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise InputError(
-            f"{p}: not a loadable plain-tensor checkpoint (torch.load weights_only=True "
-            f"failed: {first[:300]})"
-        ) from None
-    if isinstance(obj, Mapping) and not any(torch.is_tensor(v) for v in obj.values()):
-        for wrapper in ("model", "state_dict", "model_state_dict"):
-            if isinstance(obj.get(wrapper), Mapping):
-                obj = obj[wrapper]
-                break
-    if not isinstance(obj, Mapping):
-        raise InputError(f"{p}: expected a state dict (name -> tensor), got {type(obj).__name__}")
-    bad = [k for k, v in obj.items() if not torch.is_tensor(v)]
-    if bad:
-        raise InputError(f"{p}: entries that are not tensors: {bad[:10]}")
-    return dict(obj)
-
-
-def _check_keys(module: nn.Module, state_dict: Mapping[str, torch.Tensor], what: str) -> None:
-    expected = module.state_dict()
-    missing = [k for k in expected if k not in state_dict]
-    unexpected = [k for k in state_dict if k not in expected]
-    shape = [
-        f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(v.shape)}"
-        for k, v in expected.items()
-        if k in state_dict and tuple(state_dict[k].shape) != tuple(v.shape)
-    ]
-    if missing or unexpected or shape:
-        def fmt(name, items):
-            if not items:
-                return ""
-            more = f" (+{len(items) - 20} more)" if len(items) > 20 else ""
-            return f"; {len(items)} {name}: " + ", ".join(items[:20]) + more
-        raise InputError(
-            f"{what} does not match the model"
-            + fmt("missing keys", missing) + fmt("unexpected keys", unexpected)
-            + fmt("shape mismatches", shape)
-        )
-
-
 def load_sam(
     path: str | os.PathLike | None = None,
     variant: str = "vit_h",
     device: str | torch.device = "cpu",
     config: Mapping[str, Any] | None = None,
 ) -> Sam:
-    """Build ``variant`` and load the official checkpoint at ``path`` strictly.
+    """Build ``variant`` and load the official checkpoint strictly (``weights_only=True``).
 
-    ``path=None`` looks for the released file name (e.g. ``sam_vit_h_4b8939.pth``) in
-    ``$SAMV3D_HOME`` (default ``~/.cache/samv3d``). Raises ``MissingWeightsError`` when the file
-    is absent and ``InputError`` (listing the mismatched keys) for a wrong or truncated file.
-    The model is returned in ``eval()`` mode, float32, on ``device``. ``config`` (official
-    layout, see :func:`build_sam_from_config`) builds a custom size instead of ``variant``.
+    ``path``: the checkpoint file (or a folder holding it); ``None`` searches ``$SAMV3D_HOME``
+    and ``~/.cache/samv3d`` for the released file name (``sam_vit_h_4b8939.pth`` etc., see
+    ``samv3d.weights.CHECKPOINTS``). Raises ``MissingWeightsError`` (naming the file and where to
+    download it) when absent, ``InputError`` for a file that is truncated or pickles anything
+    but tensors, and ``CheckpointMismatchError`` (an ``InputError``) listing missing, unexpected
+    and mis-shaped keys. ``config`` (official layout, see :func:`build_sam_from_config`) builds a
+    custom size instead of ``variant``. Returns the model in ``eval()`` mode, float32, on
+    ``device``.
     """
+    from ... import weights
+
     variant = _check_variant(variant)
-    ckpt = _resolve_checkpoint(path, variant)
-    state_dict = load_sam_state_dict(ckpt)
+    ckpt = weights.find_weights(SAM_CHECKPOINTS[variant], path)
+    state_dict = weights.load_state_dict_file(ckpt)
     with torch.device("meta"):
         sam = build_sam_from_config(config) if config is not None else build_sam(variant)
     what = f"{ckpt} (SAM {'custom config' if config is not None else variant})"
-    _check_keys(sam, state_dict, what)
-    sam.load_state_dict(state_dict, strict=True, assign=True)
+    weights.strict_load(sam, state_dict, what, assign=True)
     # Non-persistent buffers were built on meta: recreate them for real.
     sam_cfg = (config or {}).get("sam", {}) or {}
     mean = sam_cfg.get("pixel_mean", PIXEL_MEAN)
