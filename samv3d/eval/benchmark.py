@@ -55,7 +55,9 @@ __all__ = [
 log = logging.getLogger("samv3d.eval")
 
 SPLITS = ("scannetpp", "scannet")
-PRED_CANDIDATES = ("tracks.json", "tracks.npz", "scene.map", "masks")
+#: looked up in PRED_ROOT/<scene_id>/, in this order (the last: a SAM-V benchmark run's output,
+#: for the round-trip re-scoring of spec 4.8)
+PRED_CANDIDATES = ("tracks.json", "tracks.npz", "scene.map", "masks", "best_run/annotations_with_masks.json")
 
 
 def _is_scene_dir(d: Path) -> bool:

@@ -118,8 +118,12 @@ def encode_rle(mask: np.ndarray) -> dict:
     return {"size": [h, w], "counts": counts}
 
 
-def tracks_from_json(payload: Any, source: str = "tracks.json"):
-    """``Tracks`` (+ declared frame names and metadata) from a tracks.json / annotations payload."""
+def tracks_from_json(payload: Any, source: str = "tracks.json", n_frames: int | None = None):
+    """``Tracks`` (+ declared frame names and metadata) from a tracks.json / annotations payload.
+
+    An annotations list (a SAM-V run's ``best_run/annotations_with_masks.json``) declares no
+    frames: ``n_frames`` (the scene's frame count) sizes it, else the largest frame key + 1.
+    """
     from samv3d.scene import Tracks
 
     if isinstance(payload, list):
@@ -131,7 +135,10 @@ def tracks_from_json(payload: Any, source: str = "tracks.json"):
     else:
         raise InputError(f"{source}: expected a tracks.json object with 'tracks' or a list of annotations")
     decoded = []
-    n_frames = len(names) if names is not None else 0
+    n_hint = None if names is not None else n_frames
+    if names is not None:
+        n_frames = len(names)
+    n_frames = int(n_frames or 0)
     size = None
     for j, t in enumerate(tracks):
         pv = t.get("per_view_masks", {}) if isinstance(t, dict) else None
@@ -139,14 +146,17 @@ def tracks_from_json(payload: Any, source: str = "tracks.json"):
             raise InputError(f"{source}: track {j} has no per_view_masks")
         masks = {}
         for key, rle in pv.items():
-            f = int(key)
+            try:
+                f = int(key)
+            except (TypeError, ValueError):
+                raise InputError(f"{source}: track {j} has a non-integer frame key {key!r}") from None
             m = decode_rle(rle, f"{source}: track {j} frame {key}")
             if size is None:
                 size = m.shape
             elif m.shape != size:
                 raise InputError(f"{source}: track {j} frame {key} mask is {m.shape}, others are {size}")
             masks[f] = m
-            if names is None:
+            if names is None and n_hint is None:
                 n_frames = max(n_frames, f + 1)
         score = float(t.get("score", t.get("predicted_iou", 1.0)))
         decoded.append((score, masks))
@@ -215,7 +225,7 @@ def read_predictions(path: str | Path, frame_names: Sequence[str] | None = None)
                 payload = json.loads(p.read_text())
             except (OSError, json.JSONDecodeError) as e:
                 raise InputError(f"{p}: cannot read JSON ({e})") from e
-            tr, names, meta = tracks_from_json(payload, str(p))
+            tr, names, meta = tracks_from_json(payload, str(p), None if frame_names is None else len(frame_names))
             return Predictions(tr, p, "tracks.json", names, meta)
         raise InputError(f"{p}: unknown prediction file type (expected a .npz tracks file or a tracks.json)")
     if (p / "masks").is_dir():
@@ -225,7 +235,7 @@ def read_predictions(path: str | Path, frame_names: Sequence[str] | None = None)
             f"{p}: this instance map has no masks/ folder (per-frame label maps or tracks.npz) to score; "
             "pass the tracks file or label maps of the run instead"
         )
-    for name in ("tracks.npz", "tracks.json", "annotations_with_masks.json"):
+    for name in ("tracks.npz", "tracks.json", "annotations_with_masks.json", "best_run/annotations_with_masks.json"):
         if (p / name).is_file():
             return read_predictions(p / name, frame_names)
     return _label_folder(p, frame_names)

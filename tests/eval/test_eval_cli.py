@@ -76,6 +76,15 @@ def test_read_predictions_formats(tmp_path):
     assert p.data.frame_sizes.tolist() == [[1024, 1024]] * 2
     assert np.allclose(p.data.scores, [0.6, 0.7])
     assert np.array_equal(p.data.mask(1, 0), resize_labels_benchmark(maps[0]) == 2)
+    # a SAM-V run's annotations list: no frame names; the scene's frame count sizes it
+    ann = tracks_json(maps, ["a.jpg", "b.jpg"])["tracks"]
+    for a in ann:
+        a["predicted_iou"] = a.pop("score")
+        a["per_view_masks"].pop("1", None)  # nothing in the last frame
+    (tmp_path / "r" / "best_run").mkdir(parents=True)
+    (tmp_path / "r" / "best_run" / "annotations_with_masks.json").write_text(json.dumps(ann))
+    p = read_predictions(tmp_path / "r", ["a", "b"])
+    assert p.data.n_frames == 2 and np.allclose(p.data.scores, [0.6, 0.7]) and not p.data.has_mask(0, 1)
     lab = tmp_path / "scene.map" / "masks"
     lab.mkdir(parents=True)
     for n, m in zip(["a", "b"], maps):
