@@ -116,8 +116,9 @@ class FuseConfig:
     ----------
     voxel_size : float or None
         Voxel edge length (geometry units: metres when metric). ``None`` derives it from the
-        data (:func:`mapping.fuse.auto_voxel_size`): ``max(diagonal / 256, 2 x median pixel
-        footprint)`` over a sample of frames, so non-metric (VGGT) scenes get a sensible size.
+        data (:func:`mapping.fuse.auto_voxel_size`): ``max(median depth / 200, 1.5 x median
+        pixel footprint)`` over a sample of frames, so non-metric (VGGT) scenes get a sensible
+        size too (0.5 cm at 1 m, 1.5 cm at 3 m at high resolution).
     use_confidence : bool
         Weight every vote by the point's depth confidence (vote weight = confidence x mask
         score). False: weight = mask score.

@@ -75,34 +75,27 @@ def _bits(x: int) -> int:
 
 
 def auto_voxel_size(geometry: Geometry, max_frames: int = 8, stride: int = 4) -> float:
-    """A data-derived voxel size: ``max(diagonal / 256, 2 x median pixel footprint)``.
+    """A data-derived voxel size: ``max(median_depth / 200, 1.5 x median pixel footprint)``.
 
-    ``diagonal`` is the diagonal of the 2nd-98th percentile box of points lifted from up to
-    ``max_frames`` evenly spaced frames (every ``stride``-th pixel); the pixel footprint is
-    ``z / fx``. Works for metric and non-metric (VGGT) scales alike.
+    Over up to ``max_frames`` evenly spaced frames (every ``stride``-th pixel): the median valid
+    z-depth sets the scale of the scene (0.5 cm at 1 m, 1.5 cm at 3 m; works unchanged for
+    non-metric VGGT depth) and the pixel footprint ``z / fx`` bounds it from below so that every
+    view puts at least one point in each surface voxel (no holes at low resolution).
     """
     n = len(geometry)
     idx = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
-    P, F = [], []
+    Z, F = [], []
     for f in idx:
         d = geometry.depth[f, ::stride, ::stride]
         ok = np.isfinite(d) & (d > 0)
-        if not ok.any():
-            continue
-        H, W = geometry.size
-        v, u = np.nonzero(ok)
-        uv = np.stack([u * stride, v * stride], axis=1).astype(np.float64)
-        P.append(geometry.cameras.unproject(uv, d[ok].astype(np.float64), int(f)))
-        F.append(d[ok] / geometry.cameras.K[f, 0, 0])
-    if not P:
+        if ok.any():
+            Z.append(d[ok].astype(np.float64))
+            F.append(d[ok] / geometry.cameras.K[f, 0, 0])
+    if not Z:
         raise ValueError("auto_voxel_size: no valid depth in the sampled frames")
-    P = np.concatenate(P)
-    lo, hi = np.percentile(P, 2, axis=0), np.percentile(P, 98, axis=0)
-    diag = float(np.linalg.norm(hi - lo))
-    foot = float(np.median(np.concatenate(F)))
-    vs = max(diag / 256.0, 2.0 * foot)
-    if not vs > 0:
-        raise ValueError("auto_voxel_size: degenerate scene extent")
+    vs = max(float(np.median(np.concatenate(Z))) / 200.0, 1.5 * float(np.median(np.concatenate(F))))
+    if not (vs > 0 and np.isfinite(vs)):
+        raise ValueError("auto_voxel_size: degenerate depth")
     return vs
 
 
@@ -189,101 +182,107 @@ class VoxelVotes:
         K = len(pts.track_ids)
         if code_of_track is None:
             code_of_track = np.arange(1, K + 1, dtype=np.int64)
-        # per-track pixel counts in this frame (labelled points only)
+        # per-track pixel counts in this batch (labelled points only)
         if len(pts.mask_track):
             fr = pts.frame[np.repeat(np.arange(M), nm)]
-            key = pts.mask_track.astype(np.int64) * (int(fr.max()) + 1) + fr
-            uk, c = np.unique(key, return_counts=True)
-            F = int(fr.max()) + 1
-            self.track_frame_counts.append(np.stack([uk // F, uk % F, c], axis=1))
-        conf = pts.conf.astype(np.float64) if self.use_confidence else np.ones(M)
-        # one row per (point, covering mask); one background/abstain row for uncovered points
+            f0, f1 = int(fr.min()), int(fr.max())
+            if f0 == f1:
+                c = np.bincount(pts.mask_track, minlength=K)
+                k = np.flatnonzero(c)
+                self.track_frame_counts.append(np.stack([k, np.full(len(k), f0), c[k]], axis=1).astype(np.int64))
+            else:
+                F = f1 + 1
+                uk, c = np.unique(pts.mask_track.astype(np.int64) * F + fr, return_counts=True)
+                self.track_frame_counts.append(np.stack([uk // F, uk % F, c], axis=1))
+        conf = pts.conf if self.use_confidence else np.ones(M, np.float32)
+        bg = np.where(pts.labelled, np.float32(self.background_weight), np.float32(0.0))
+        # rows: one per (point, covering mask); one background/abstain row for uncovered points.
+        # S rows (float32, one column per row): x y z r g b conf weight [first-row flag]
         if nm.max(initial=0) <= 1:
             has = nm > 0
             code = np.zeros(M, np.int64)
-            w = conf * np.where(pts.labelled, self.background_weight, 0.0)
+            S = np.empty((8, M), np.float32)
+            S[0:3] = pts.xyz.T
+            S[3:6] = pts.rgb.T
+            S[6] = pts.conf
+            np.multiply(conf, bg, out=S[7])
             if has.any():
                 code[has] = code_of_track[pts.mask_track]
-                w[has] = conf[has] * pts.mask_score
-            row_pt = None
-            prim = None
+                S[7, has] = conf[has] * pts.mask_score
+            rp = None
         else:
             nrow = np.maximum(nm, 1)
-            row_pt = np.repeat(np.arange(M), nrow)
-            has_row = nm[row_pt] > 0
-            code = np.zeros(len(row_pt), np.int64)
+            rp = np.repeat(np.arange(M), nrow)
+            has_row = nm[rp] > 0
+            code = np.zeros(len(rp), np.int64)
             code[has_row] = code_of_track[pts.mask_track]
-            w = conf[row_pt] * np.where(pts.labelled[row_pt], self.background_weight, 0.0)
-            w[has_row] = conf[row_pt][has_row] * pts.mask_score
-            prim = np.zeros(len(row_pt), dtype=bool)
-            prim[np.r_[0, np.cumsum(nrow)[:-1]]] = True
-        R = len(code)
-        g = np.floor(pts.xyz.astype(np.float64) / self.voxel_size).astype(np.int64)
-        lo = g.min(axis=0)
-        gl = g - lo
-        ext = gl.max(axis=0)
-        bx, by, bz = (_bits(int(e)) for e in ext)
-        # local label codes 0..C-1 (background 0 stays 0 when present)
-        uc, cl = np.unique(code, return_inverse=True) if code.max() > 0 else (np.zeros(1, np.int64), np.zeros(R, np.int64))
-        cb = _bits(len(uc) - 1)
-        ib = _bits(R - 1)
-        gr = gl if row_pt is None else gl[row_pt]
-        vloc = (((gr[:, 0] << by) | gr[:, 1]) << bz) | gr[:, 2]
-        if bx + by + bz + cb + ib <= 63:
-            s = np.sort((((vloc << cb) | cl) << ib) | np.arange(R, dtype=np.int64))
-            order = s & ((1 << ib) - 1)
-            k2 = s >> ib
-        elif bx + by + bz + cb <= 63:
-            comp = (vloc << cb) | cl
-            order = np.argsort(comp, kind="stable")
-            k2 = comp[order]
-        else:  # pragma: no cover - frames spanning > 2^50 voxels
+            prim = np.zeros(len(rp), np.float32)
+            prim[np.r_[0, np.cumsum(nrow)[:-1]]] = 1.0
+            S = np.empty((9, len(rp)), np.float32)
+            S[0:3] = pts.xyz[rp].T * prim
+            S[3:6] = pts.rgb[rp].T * prim
+            S[6] = pts.conf[rp] * prim
+            S[7] = conf[rp] * bg[rp]
+            S[7, has_row] = conf[rp][has_row] * pts.mask_score
+            S[8] = prim
+        g = np.floor(S[0:3] / np.float32(self.voxel_size)).astype(np.int64) if rp is None else \
+            np.floor(pts.xyz.T / np.float32(self.voxel_size)).astype(np.int64)  # (3, M) rows
+        lo = np.array([g[0].min(), g[1].min(), g[2].min()], dtype=np.int64)
+        g -= lo[:, None]
+        ext = [int(g[0].max()), int(g[1].max()), int(g[2].max())]
+        bx, by, bz = (_bits(e) for e in ext)
+        if bx + by + bz > 55:  # pragma: no cover - frames spanning > 2^55 voxels
             raise ValueError("frame spans too many voxels for the packed keys; use a larger voxel_size")
-        kv = k2 >> cb
-        pstart = np.flatnonzero(np.r_[True, k2[1:] != k2[:-1]])
-        vstart_rows = np.flatnonzero(np.r_[True, kv[1:] != kv[:-1]])
-        # voxel of each pair
-        pair_vox = np.searchsorted(vstart_rows, pstart, side="right") - 1
-        pw = np.add.reduceat(w[order], pstart) if R else np.zeros(0)
-        pcode = uc[k2[pstart] & ((1 << cb) - 1)]
-        # voxel statistics over points (primary rows)
-        if row_pt is None:
-            pidx = order
-            xyz_s = pts.xyz[pidx].astype(np.float64)
-            rgb_s = pts.rgb[pidx].astype(np.float64)
-            conf_s = pts.conf[pidx].astype(np.float64)
-            msk_s = (nm[pidx] > 0).astype(np.int64)
-            cnt = np.diff(np.r_[vstart_rows, R])
-        else:
-            pm = prim[order]
-            pidx = row_pt[order]
-            f = pm.astype(np.float64)
-            xyz_s = pts.xyz[pidx].astype(np.float64) * f[:, None]
-            rgb_s = pts.rgb[pidx].astype(np.float64) * f[:, None]
-            conf_s = pts.conf[pidx].astype(np.float64) * f
-            msk_s = ((nm[pidx] > 0) & pm).astype(np.int64)
-            cnt = np.add.reduceat(pm.astype(np.int64), vstart_rows)
-        vxyz = np.add.reduceat(xyz_s, vstart_rows, axis=0)
-        vrgb = np.add.reduceat(rgb_s, vstart_rows, axis=0)
-        vconf = np.add.reduceat(conf_s, vstart_rows)
-        vmsk = np.add.reduceat(msk_s, vstart_rows)
-        # global keys of this frame's voxels (already sorted: same x-major bit order)
-        vl = kv[vstart_rows]
+        vloc = (((g[0] << by) | g[1]) << bz) | g[2]
+        if rp is not None:
+            vloc = vloc[rp]
+        # local label codes 0..C-1 via a lookup table (no sort)
+        cmax = int(code.max())
+        present = np.zeros(cmax + 1, dtype=bool)
+        present[code] = True
+        present[0] = True
+        uc = np.flatnonzero(present)
+        lut = np.cumsum(present) - 1
+        cb = _bits(len(uc) - 1)
+        if bx + by + bz + cb > 63:  # pragma: no cover
+            raise ValueError("too many labels in one frame for the packed keys")
+        key = (vloc << cb) | lut[code]
+        # run-length pre-reduction in raster order (neighbouring pixels share voxels), then sort
+        brk = np.flatnonzero(key[1:] != key[:-1]) + 1
+        rs = np.r_[0, brk]
+        Sr = np.add.reduceat(S, rs, axis=1)
+        if rp is None:  # point count of each run
+            Sr = np.concatenate([Sr, np.diff(np.r_[rs, len(key)])[None].astype(np.float32)])
+        kr = key[rs]
+        o = np.argsort(kr, kind="stable")
+        kr = kr[o]
+        Sr = Sr[:, o].astype(np.float64)
+        ps = np.flatnonzero(np.r_[True, kr[1:] != kr[:-1]])
+        Sp = np.add.reduceat(Sr, ps, axis=1)  # per (voxel, label): x y z r g b conf w n
+        kp = kr[ps]
+        kv = kp >> cb
+        pcode = uc[kp & ((1 << cb) - 1)]
+        vs_ = np.flatnonzero(np.r_[True, kv[1:] != kv[:-1]])
+        Sv = np.add.reduceat(Sp, vs_, axis=1)  # per voxel
+        pair_vox = np.repeat(np.arange(len(vs_)), np.diff(np.r_[vs_, len(kv)]))
+        masked_v = np.bincount(pair_vox, weights=np.where(pcode > 0, Sp[8], 0.0), minlength=len(vs_))
+        # global keys of this frame's voxels (sorted: the local packing is x-major like pack_keys)
+        vl = kv[vs_]
         gz = vl & ((1 << bz) - 1)
         gy = (vl >> bz) & ((1 << by) - 1)
         gx = vl >> (by + bz)
         gk = pack_keys(np.stack([gx, gy, gz], axis=1) + lo)
         ids = self._voxel_ids(gk)
-        self.sum_xyz[ids] += vxyz
-        self.sum_rgb[ids] += vrgb
-        self.count[ids] += cnt
-        self.sum_conf[ids] += vconf
-        self.masked[ids] += vmsk
-        if pcode.max(initial=0) > _CODE_MASK:
+        self.sum_xyz[ids] += Sv[0:3].T
+        self.sum_rgb[ids] += Sv[3:6].T
+        self.sum_conf[ids] += Sv[6]
+        self.masked[ids] += np.rint(masked_v).astype(np.int64)
+        self.count[ids] += np.rint(Sv[8]).astype(np.int64)
+        if cmax > _CODE_MASK:
             raise ValueError(f"more than {_CODE_MASK} labels are not supported")
         self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
-        self._vw.append(pw)
-        self._buffered += len(pw)
+        self._vw.append(Sp[7])
+        self._buffered += len(kp)
         if self._buffered > max(4_000_000, 2 * len(self._tab_k)):
             self._consolidate()
 
@@ -433,6 +432,45 @@ def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int) -> tuple[np.n
 # --------------------------------------------------------------------------------------------
 
 
+def _prefetch(it: Iterable, depth: int = 2):
+    """Run an iterator in a background thread, ``depth`` items ahead (numpy releases the GIL,
+    so lifting frame f+1 overlaps fusing frame f; memory stays bounded by ``depth`` frames)."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def work():
+        try:
+            for x in it:
+                while not stop.is_set():
+                    try:
+                        q.put((True, x), timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put((True, done))
+        except BaseException as e:  # forwarded to the consumer
+            q.put((False, e))
+
+    t = threading.Thread(target=work, name="samv3d-lift", daemon=True)
+    t.start()
+    try:
+        while True:
+            ok, x = q.get()
+            if not ok:
+                raise x
+            if x is done:
+                return
+            yield x
+    finally:
+        stop.set()
+
+
 def fuse_points(
     batches: Iterable[LiftedPoints],
     voxel_size: float,
@@ -466,7 +504,7 @@ def fuse_points(
     acc = VoxelVotes(voxel_size, cfg.use_confidence, cfg.background_weight)
     lrep: dict[str, int] = dict(lift_report or {})
     ids_seen = None
-    for b in batches:
+    for b in _prefetch(batches):
         if ids_seen is None:
             ids_seen = b.track_ids
         acc.add(b)

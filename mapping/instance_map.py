@@ -261,10 +261,11 @@ def _jsonable(x):
         return _jsonable(x.tolist())
     if isinstance(x, np.integer):
         return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
     if isinstance(x, np.bool_):
         return bool(x)
+    if isinstance(x, (float, np.floating)):
+        x = float(x)
+        return x if np.isfinite(x) else str(x)  # JSON has no inf/nan: "inf", "-inf", "nan"
     return x
 
 
