@@ -212,7 +212,8 @@ def topdown_camera(lo, hi, up, size: int | tuple[int, int] = 800, margin: float 
     ``size`` is the longer image side (int; the other side follows the box's aspect ratio) or an
     explicit (H, W). The camera sits above the box, so depth grows downwards from the top.
 
-    Conventions: OpenCV camera axes; image up = the plane direction of the box's longer side.
+    Conventions: OpenCV camera axes; image up = the ground-plane world axis along which the box is
+    shorter (landscape maps).
     """
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
@@ -221,24 +222,28 @@ def topdown_camera(lo, hi, up, size: int | tuple[int, int] = 800, margin: float 
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     ext_up = float(np.ptp(corners @ up))
     eye = center + up * (ext_up + 1.0)
-    # image "up" = the world axis most perpendicular to ``up`` (z, then x, then y on ties),
-    # projected into the ground plane: stable and axis-aligned for axis-aligned scenes
+    # image "up" = one of the two world axes most perpendicular to ``up`` (projected into the
+    # ground plane): the one along which the box is shorter, so the map is landscape
     axes = np.eye(3)[[2, 0, 1]]
-    a = axes[int(np.argmin(np.abs(axes @ up)))]
-    a = _unit(a - np.dot(a, up) * up, "image up")
+    two = np.argsort(np.abs(axes @ up), kind="stable")[:2]
+    cand = [_unit(axes[i] - np.dot(axes[i], up) * up, "image up") for i in two]
+    ext = [float(np.ptp(corners @ c)) for c in cand]
+    a = cand[1] if ext[1] < ext[0] - 1e-12 else cand[0]
     T = look_at(eye, center, up=a)
     pc = corners @ T[:3, :3].T + T[:3, 3]
     ext_x = float(np.ptp(pc[:, 0])) or 1e-3
     ext_y = float(np.ptp(pc[:, 1])) or 1e-3
+    ex, ey = ext_x * (1 + 2 * margin), ext_y * (1 + 2 * margin)
     if isinstance(size, (int, np.integer)):
         long_side = int(size)
-        if ext_x >= ext_y:
-            W, H = long_side, max(16, int(round(long_side * ext_y / ext_x)))
+        scale = (long_side - 1) / max(ex, ey)
+        if ex >= ey:
+            W, H = long_side, max(16, int(np.ceil(scale * ey - 1e-9)) + 1)
         else:
-            H, W = long_side, max(16, int(round(long_side * ext_x / ext_y)))
+            H, W = long_side, max(16, int(np.ceil(scale * ex - 1e-9)) + 1)
     else:
         H, W = (int(s) for s in size)
-    scale = min((W - 1) / (ext_x * (1 + 2 * margin)), (H - 1) / (ext_y * (1 + 2 * margin)))
+        scale = min((W - 1) / ex, (H - 1) / ey)
     mid = 0.5 * (pc.min(axis=0) + pc.max(axis=0))
     cx = (W - 1) / 2 - scale * mid[0]
     cy = (H - 1) / 2 - scale * mid[1]

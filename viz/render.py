@@ -92,9 +92,25 @@ def _camera_at(camera: Cameras | OrthoCamera, frame: int, size: tuple[int, int] 
 
 
 def _project(cam, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(uv (M, 2) float64, z (M,) float64); same maths as ``Cameras.project`` but written per
+    coordinate (an (M, 3) @ (3, 3) matmul is ~50x slower than this for millions of points)."""
     if isinstance(cam, OrthoCamera):
         return cam.project(xyz)
-    return cam.project(xyz, 0)
+    T = cam.cam_from_world[0]
+    K = cam.K[0]
+    X = xyz[:, 0].astype(np.float64)
+    Y = xyz[:, 1].astype(np.float64)
+    Z = xyz[:, 2].astype(np.float64)
+    xc = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * Z + T[0, 3]
+    yc = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * Z + T[1, 3]
+    zc = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * Z + T[2, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xn = xc / zc
+        yn = yc / zc
+    uv = np.empty((len(X), 2), dtype=np.float64)
+    uv[:, 0] = K[0, 0] * xn + K[0, 1] * yn + K[0, 2]
+    uv[:, 1] = K[1, 1] * yn + K[1, 2]
+    return uv, zc
 
 
 def _splat_sizes(cam, z: np.ndarray, point_size: int | None, voxel_size: float | None, splat_scale: float):
@@ -241,29 +257,25 @@ def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6) -> 
     -------
     (H, W) int64 index image.
     """
+    import cv2
+
     H, W = index.shape
     empty = index < 0
     if not empty.any() or empty.all():
         return index
+    drawn = (~empty).astype(np.uint8)
+    # neighbours drawn, per pixel (3x3 box sum minus the centre)
+    count = cv2.boxFilter(drawn, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT) - drawn
+    vy, vx = np.nonzero(empty & (count >= min_neighbours))
+    if len(vy) == 0:
+        return index
     pad = np.pad(index, 1, constant_values=-1)
     zz = np.asarray(z, dtype=np.float64)
-    best = np.full((H, W), -1, dtype=np.int64)
-    bestz = np.full((H, W), np.inf)
-    count = np.zeros((H, W), dtype=np.int32)
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            if dy == 1 and dx == 1:
-                continue
-            nb = pad[dy : dy + H, dx : dx + W]
-            has = nb >= 0
-            count += has
-            nz = np.where(has, zz[np.where(has, nb, 0)], np.inf)
-            better = nz < bestz
-            best = np.where(better, nb, best)
-            bestz = np.where(better, nz, bestz)
-    fill = empty & (count >= min_neighbours)
+    nb = np.stack([pad[vy + dy, vx + dx] for dy in (0, 1, 2) for dx in (0, 1, 2) if not (dy == 1 and dx == 1)], axis=1)
+    nz = np.where(nb >= 0, zz[np.maximum(nb, 0)], np.inf)
+    best = nb[np.arange(len(nb)), np.argmin(nz, axis=1)]
     out = index.copy()
-    out[fill] = best[fill]
+    out[vy, vx] = best
     return out
 
 

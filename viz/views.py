@@ -78,15 +78,16 @@ def draw_labels(image: np.ndarray, points_uv: np.ndarray, texts: Sequence[str], 
 
     img = np.ascontiguousarray(image.copy())
     H, W = img.shape[:2]
-    fs = scale if scale is not None else max(0.35, min(H, W) / 900.0)
+    fs = scale if scale is not None else max(0.4, min(H, W) / 600.0)
     th = max(1, int(round(fs * 2)))
+    line = cv2.LINE_AA
     for (u, v), t in zip(np.asarray(points_uv, dtype=np.float64), texts):
         if not (np.isfinite(u) and np.isfinite(v)) or not (0 <= u < W and 0 <= v < H):
             continue
         (tw, tht), _ = cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, fs, th)
         org = (int(round(u - tw / 2)), int(round(v + tht / 2)))
-        cv2.putText(img, t, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (0, 0, 0), th + 2, cv2.LINE_AA)
-        cv2.putText(img, t, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), th, cv2.LINE_AA)
+        cv2.putText(img, t, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (0, 0, 0), th + 2, line)
+        cv2.putText(img, t, org, cv2.FONT_HERSHEY_SIMPLEX, fs, (255, 255, 255), th, line)
     return img
 
 

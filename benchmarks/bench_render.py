@@ -1,0 +1,96 @@
+"""Render speed: a 1280x960 view of a 1M-point instance map (numpy splatter, flat and shaded),
+the RaycastingScene mesh path at the same size, and Open3D's OffscreenRenderer when it can start.
+
+    python benchmarks/bench_render.py [--points 1000000] [--size 1280x960] [--repeat 3]
+
+Prints seconds per render (best of ``--repeat``, after one warm-up) and what fraction of the
+image was drawn. Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from viz.camera import look_at, intrinsics_from_fov  # noqa: E402
+from viz.render import RendererUnavailable, render_meshes, render_points, render_points_open3d  # noqa: E402
+from samv3d.scene import Cameras  # noqa: E402
+
+
+def make_points(n: int, seed: int = 0):
+    """n points on a floor plane plus 20 spheres (ids 1..20), voxel spacing from the density."""
+    rng = np.random.default_rng(seed)
+    n_floor = n // 2
+    floor = np.c_[rng.uniform(-2, 2, n_floor), rng.uniform(-2, 2, n_floor), np.zeros(n_floor)]
+    centers = np.c_[rng.uniform(-1.5, 1.5, 20), rng.uniform(-1.5, 1.5, 20), rng.uniform(0.15, 0.4, 20)]
+    radii = rng.uniform(0.1, 0.3, 20)
+    k = rng.integers(0, 20, n - n_floor)
+    d = rng.normal(size=(n - n_floor, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    sph = centers[k] + radii[k, None] * d
+    xyz = np.concatenate([floor, sph]).astype(np.float32)
+    ids = np.concatenate([np.full(n_floor, -1), k + 1]).astype(np.int32)
+    voxel = float(np.sqrt(16.0 / n_floor))  # mean spacing of the floor samples
+    return xyz, ids, voxel, centers, radii
+
+
+def best_of(fn, repeat: int) -> tuple[float, object]:
+    fn()  # warm-up
+    ts, out = [], None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t)
+    return min(ts), out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--points", type=int, default=1_000_000)
+    ap.add_argument("--size", default="1280x960")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--open3d-timeout", type=float, default=120.0)
+    a = ap.parse_args()
+    W, H = (int(x) for x in a.size.split("x"))
+    xyz, ids, voxel, centers, radii = make_points(a.points)
+    K = intrinsics_from_fov((H, W), 60.0)
+    T = look_at([3.2, -3.2, 2.6], [0, 0, 0.2], up=[0, 0, 1])
+    cam = Cameras(K, T, (H, W))
+    print(f"{len(xyz):,} points, {W}x{H}, voxel {voxel:.4f} m, {os.cpu_count()} CPUs visible")
+    for label, kw in (
+        ("points flat, voxel splats", dict(voxel_size=voxel)),
+        ("points flat, 3 px splats", dict(point_size=3)),
+        ("points shaded, voxel splats", dict(voxel_size=voxel, mode="shaded")),
+    ):
+        t, r = best_of(lambda: render_points(xyz, cam, 0, ids=ids, **kw), a.repeat)
+        print(f"{label:34s} {t:6.3f} s   drawn {np.mean(r.depth > 0):.1%}")
+    import open3d as o3d
+
+    meshes = []
+    for c, rad in zip(centers, radii):
+        m = o3d.geometry.TriangleMesh.create_sphere(radius=float(rad), resolution=40)
+        m.translate(c)
+        meshes.append(m)
+    meshes.append((np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], np.float32), np.array([[0, 1, 2], [0, 2, 3]], np.uint32)))
+    mids = list(range(1, 21)) + [-1]
+    t, r = best_of(lambda: render_meshes(meshes, cam, 0, ids=mids), a.repeat)
+    nt = sum(len(np.asarray(m.triangles)) for m in meshes[:-1]) + 2
+    print(f"{'meshes ray-cast (' + format(nt, ',') + ' tris)':34s} {t:6.3f} s   drawn {np.mean(r.depth > 0):.1%}")
+    t0 = time.perf_counter()
+    try:
+        r = render_points_open3d(xyz, cam, 0, ids=ids, point_size=3, timeout=a.open3d_timeout)
+        print(f"{'Open3D OffscreenRenderer (1 call)':34s} {time.perf_counter() - t0:6.3f} s   drawn {np.mean(r.depth > 0):.1%} (incl. process + renderer start)")
+    except RendererUnavailable as e:
+        print(f"{'Open3D OffscreenRenderer':34s} unavailable: {e}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,176 @@
+"""Software splatter and ray-cast renders: exact pixels on hand-made scenes."""
+
+import numpy as np
+import pytest
+
+from samv3d.scene import Cameras
+from viz.camera import OrthoCamera, intrinsics_from_fov, look_at
+from viz.colors import BACKGROUND, id_colors, ids_from_colors
+from viz.render import fill_pinholes, render_meshes, render_points, splat
+
+H, W = 48, 64
+
+
+def _camera():
+    K = intrinsics_from_fov((H, W), 60)
+    T = look_at([0.3, -0.2, -3.0], [0.3, -0.2, 0.0], up=[0, -1, 0])
+    return Cameras(K, T, (H, W))
+
+
+def _hand_scene():
+    """A wall at 3 m with two boxes in front (ids 5 at 2 m, 9 at 1.5 m overlapping it)."""
+    cam = _camera()
+    depth = np.full((H, W), 3.0)
+    lab = np.full((H, W), -1, np.int32)
+    depth[10:30, 12:40] = 2.0
+    lab[10:30, 12:40] = 5
+    depth[20:40, 30:50] = 1.5
+    lab[20:40, 30:50] = 9
+    depth[0:3, :] = 0  # invalid rows: nothing there
+    pts = cam.unproject_depth(depth, 0)
+    ok = np.isfinite(pts[..., 0])
+    return cam, depth, lab, pts[ok], lab[ok]
+
+
+def test_same_camera_one_pixel_splats_reproduce_labels_and_depth_exactly():
+    cam, depth, lab, xyz, ids = _hand_scene()
+    # shuffle: the z-buffer, not the point order, must decide
+    perm = np.random.default_rng(0).permutation(len(xyz))
+    r = render_points(xyz[perm], cam, 0, ids=ids[perm], point_size=1)
+    expect_ids = np.where(depth > 0, lab, 0)
+    np.testing.assert_array_equal(r.ids, expect_ids)
+    np.testing.assert_allclose(r.depth, depth, atol=1e-6)
+    # flat render decodes back to the id image
+    np.testing.assert_array_equal(ids_from_colors(r.rgb), expect_ids)
+    assert np.all(r.rgb[:3] == BACKGROUND)
+
+
+def test_zbuffer_nearest_wins_whatever_the_order():
+    # two points on the same pixel ray: the nearer one wins, in both orders
+    cam = _camera()
+    far = cam.unproject(np.array([[20.0, 30.0]]), np.array([4.0]), 0)
+    near = cam.unproject(np.array([[20.0, 30.0]]), np.array([2.0]), 0)
+    for xyz, ids in ((np.r_[far, near], [1, 2]), (np.r_[near, far], [2, 1])):
+        r = render_points(xyz, cam, 0, ids=np.array(ids), point_size=3)
+        assert r.ids[30, 20] == 2 and r.depth[30, 20] == pytest.approx(2.0)
+        # a 3x3 square around (20, 30) and nothing else
+        assert set(map(tuple, np.argwhere(r.ids > 0))) == {(y, x) for y in (29, 30, 31) for x in (19, 20, 21)}
+        assert np.all(r.ids[29:32, 19:22] == 2)
+
+
+def test_splat_conventions_even_size_and_footprint():
+    uv = np.array([[10.0, 5.0], [3.4, 7.6]])
+    z = np.array([1.0, 1.0])
+    idx = splat(uv, z, (12, 16), k=2)
+    # k=2 covers i-1..i (and rows alike); 3.4 rounds to 3, 7.6 to 8
+    assert set(map(tuple, np.argwhere(idx == 0))) == {(4, 9), (4, 10), (5, 9), (5, 10)}
+    assert set(map(tuple, np.argwhere(idx == 1))) == {(7, 2), (7, 3), (8, 2), (8, 3)}
+    # footprint 2.0 at u=10.0: pixel centres in [9, 11] -> 3 columns; at u=10.5: [9.5, 11.5] -> 10, 11
+    idx = splat(np.array([[10.0, 5.0], [10.5, 9.5]]), z, (12, 16), footprint=2.0)
+    assert sorted(set(np.argwhere(idx == 0)[:, 1])) == [9, 10, 11]
+    assert sorted(set(np.argwhere(idx == 1)[:, 1])) == [10, 11]
+    assert sorted(set(np.argwhere(idx == 1)[:, 0])) == [9, 10]
+    # tiny footprints still draw their own pixel; points behind the camera draw nothing
+    idx = splat(np.array([[2.2, 3.9], [5.0, 5.0]]), np.array([1.0, -1.0]), (12, 16), footprint=0.1)
+    assert list(map(tuple, np.argwhere(idx >= 0))) == [(4, 2)]
+
+
+def test_voxel_footprint_splats_cover_a_wall_without_holes_or_growth():
+    # a fronto-parallel square of points on a 1 cm grid at 2 m; f*voxel/z = footprint
+    cam = _camera()
+    f = cam.K[0, 0, 0]
+    g = np.arange(-0.2, 0.2001, 0.01)
+    X, Y = np.meshgrid(g, g)
+    c = cam.centers[0]
+    xyz = np.c_[X.ravel() + c[0], Y.ravel() + c[1], np.full(X.size, 2.0 + c[2])]
+    r = render_points(xyz, cam, 0, ids=np.full(len(xyz), 3), voxel_size=0.01)
+    mask = r.ids == 3
+    # the square spans 0.41 m (41 cells of 1 cm) -> 0.41 * f / 2 px on each axis
+    expect = 0.41 * f / 2.0
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    assert abs(len(cols) - expect) <= 1.0 and abs(len(rows) - expect) <= 1.0
+    inner = mask[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+    assert inner.all()  # no holes
+
+
+def test_rescaled_render_and_orthographic_camera():
+    cam, depth, lab, xyz, ids = _hand_scene()
+    # half resolution: the camera is rescaled, the boxes land on the downsampled label map
+    r = render_points(xyz, cam, 0, ids=ids, size=(H // 2, W // 2), point_size=1)
+    small = np.where(depth > 0, lab, 0)[::2, ::2]
+    for i in (5, 9):
+        a, b = r.ids == i, small == i
+        assert (a & b).sum() / (a | b).sum() > 0.8
+    # orthographic: a point at camera-frame (x, y) lands at scale * (x, y) + (cx, cy)
+    T = look_at([0, 0, 5], [0, 0, 0], up=[0, 1, 0])
+    ortho = OrthoCamera(T, scale=10.0, cx=20.0, cy=15.0, size=(31, 41))
+    pts = np.array([[0.0, 0.0, 0.0], [1.0, 0.5, 0.0]])
+    pc = pts @ T[:3, :3].T + T[:3, 3]
+    r = render_points(pts, ortho, ids=np.array([1, 2]), point_size=1)
+    assert r.ids[15, 20] == 1
+    v, u = int(round(10 * pc[1, 1] + 15)), int(round(10 * pc[1, 0] + 20))
+    assert r.ids[v, u] == 2 and (r.ids > 0).sum() == 2
+    np.testing.assert_allclose(r.depth[15, 20], 5.0)
+
+
+def test_fill_pinholes_closes_gaps_not_edges():
+    idx = np.full((7, 7), -1, np.int64)
+    idx[1:6, 1:6] = 0
+    idx[3, 3] = -1  # a one-pixel hole
+    z = np.array([1.0])
+    out = fill_pinholes(idx, z)
+    assert out[3, 3] == 0
+    assert (out >= 0).sum() == 25  # the silhouette did not grow
+
+
+def test_shaded_mode_keeps_ids_and_varies_brightness():
+    cam, depth, lab, xyz, ids = _hand_scene()
+    flat = render_points(xyz, cam, 0, ids=ids, point_size=1)
+    sh = render_points(xyz, cam, 0, ids=ids, point_size=1, mode="shaded")
+    np.testing.assert_array_equal(sh.ids, flat.ids)
+    np.testing.assert_array_equal(sh.depth, flat.depth)
+    m = flat.ids == 5
+    ratio = sh.rgb[m].astype(float).sum(1) / np.maximum(flat.rgb[m].astype(float).sum(1), 1)
+    assert ratio.max() <= 1.0 + 1e-6 and ratio.min() < 0.8  # lit interior, darkened outline
+    assert np.median(ratio) > 0.6
+
+
+def test_bad_inputs():
+    cam = _camera()
+    with pytest.raises(ValueError, match="xyz must have shape"):
+        render_points(np.zeros((4, 2)), cam)
+    with pytest.raises(ValueError, match="mode"):
+        render_points(np.zeros((4, 3)), cam, mode="pretty")
+    with pytest.raises(ValueError, match="colors must be uint8"):
+        render_points(np.zeros((4, 3)), cam, colors=np.zeros((4, 3)))
+    with pytest.raises(IndexError):
+        render_points(np.zeros((4, 3)), cam, frame=3)
+
+
+def test_mesh_raycast_matches_plane_depth_and_point_render():
+    cam, depth, lab, xyz, ids = _hand_scene()
+
+    def quad(z, x0, x1, y0, y1):
+        # world = camera-frame offset by the centre (camera axes = world axes here, up to signs)
+        T = cam.cam_from_world[0]
+        corners_cam = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+        Rt = T[:3, :3].T
+        V = (corners_cam - T[:3, 3]) @ Rt.T
+        return V.astype(np.float32), np.array([[0, 1, 2], [0, 2, 3]], np.uint32)
+
+    wall = quad(3.0, -5, 5, -5, 5)
+    r = render_meshes([wall], cam, 0, ids=[4])
+    np.testing.assert_allclose(r.depth, 3.0, atol=1e-5)  # t_hit is z-depth: rays have camera z = 1
+    assert np.all(r.ids == 4)
+    np.testing.assert_array_equal(ids_from_colors(r.rgb), r.ids)
+    # a box face whose pixel-centre footprint matches columns 12..39 / rows 10..29 at z = 2
+    K = cam.K[0]
+    x0, x1 = (11.5 - K[0, 2]) / K[0, 0] * 2, (39.5 - K[0, 2]) / K[0, 0] * 2
+    y0, y1 = (9.5 - K[1, 2]) / K[1, 1] * 2, (29.5 - K[1, 2]) / K[1, 1] * 2
+    r = render_meshes([wall, quad(2.0, x0, x1, y0, y1)], cam, 0, ids=[-1, 5])
+    expect = np.full((H, W), -1)
+    expect[10:30, 12:40] = 5
+    np.testing.assert_array_equal(r.ids, expect)
+    sh = render_meshes([wall], cam, 0, mode="shaded")
+    assert sh.rgb.mean() > 0 and not np.array_equal(sh.rgb, r.rgb)
