@@ -308,6 +308,35 @@ class SynthScene:
         ids = np.unique(self.scene.labels[frame])
         return [int(i) for i in ids if i > 0]
 
+    def amodal_mask(self, obj_id: int, frame: int) -> np.ndarray:
+        """(H, W) bool: the pixels object ``obj_id`` would cover in ``frame`` if nothing else
+        were there (its full silhouette, occluded parts included). Cached per (id, frame)."""
+        import open3d as o3d
+
+        obj = self.object(obj_id)
+        cache = self.__dict__.setdefault("_amodal", {})
+        key = (obj.id, int(frame))
+        if key not in cache:
+            H, W = (int(x) for x in self.cameras.sizes[frame])
+            rs = o3d.t.geometry.RaycastingScene()
+            rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(self.meshes[obj.id]))
+            origin, dirs = camera_rays(self.cameras.K[frame], self.cameras.cam_from_world[frame], W, H)
+            rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1).astype(np.float32)
+            t = rs.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))["t_hit"].numpy()
+            cache[key] = np.isfinite(t).reshape(H, W)
+        return cache[key]
+
+    def visible_fraction(self) -> np.ndarray:
+        """(K, N) float64: visible pixels / amodal pixels of each object (rows in
+        ``object_ids`` order) in each frame; NaN where the object is outside the view."""
+        out = np.full((len(self.objects), len(self.cameras)), np.nan)
+        for k, o in enumerate(self.objects):
+            for f in range(len(self.cameras)):
+                n = int(self.amodal_mask(o.id, f).sum())
+                if n:
+                    out[k, f] = float(np.sum(self.scene.labels[f] == o.id)) / n
+        return out
+
     def gt_points(
         self,
         obj_id: int,

@@ -222,26 +222,25 @@ def test_stacked_object_rests_on_its_base():
 
 def test_occlusion_mode_occludes_objects():
     """Low cameras hide a sizeable part of some objects behind others."""
-
-    def occluded_fraction(s):
-        fr = []
-        for f in range(len(s.cameras)):
-            d = s.depth_clean[f]
-            for i in s.object_ids:
-                rs = _mesh_scene(s.meshes[i])
-                origin, dirs = camera_rays(s.cameras.K[f], s.cameras.cam_from_world[f], d.shape[1], d.shape[0])
-                rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], -1).reshape(-1, 6).astype(np.float32)
-                hit = np.isfinite(rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy())
-                n_alone = hit.sum()
-                if n_alone:
-                    fr.append(1.0 - np.sum(s.labels[f] == i) / n_alone)
-        return np.array(fr)
-
-    low = occluded_fraction(make_scene(views=3, objects=6, seed=2, occlusion=True, **SMALL))
-    high = occluded_fraction(make_scene(views=3, objects=6, seed=2, elevation=(70.0, 80.0), **SMALL))
-    assert low.min() >= -1e-9 and high.min() >= -1e-9  # never more pixels than the object alone
-    assert (low > 0.25).sum() >= 2
-    assert low.mean() > 2 * high.mean()
+    low_s = make_scene(views=3, objects=6, seed=2, occlusion=True, **SMALL)
+    high_s = make_scene(views=3, objects=6, seed=2, elevation=(70.0, 80.0), **SMALL)
+    low, high = 1 - low_s.visible_fraction(), 1 - high_s.visible_fraction()
+    assert low.shape == (6, 3)
+    assert np.nanmin(low) >= 0 and np.nanmin(high) >= 0  # never more pixels than the object alone
+    assert np.sum(low > 0.25) >= 2
+    assert np.nanmean(low) > 2 * np.nanmean(high)
+    # amodal masks contain the visible ones and match an independent single-object render
+    for f in range(3):
+        for i in low_s.object_ids:
+            am = low_s.amodal_mask(i, f)
+            assert not np.any((low_s.labels[f] == i) & ~am)
+    i = int(np.nanargmax(low.max(axis=1))) + 1
+    f = int(np.nanargmax(low[i - 1]))
+    rs = _mesh_scene(low_s.meshes[i])
+    origin, dirs = camera_rays(low_s.cameras.K[f], low_s.cameras.cam_from_world[f], 160, 120)
+    rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], -1).reshape(-1, 6).astype(np.float32)
+    alone = np.isfinite(rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).reshape(120, 160)
+    np.testing.assert_array_equal(low_s.amodal_mask(i, f), alone)
 
 
 def test_noise_options():
