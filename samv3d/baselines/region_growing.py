@@ -105,7 +105,17 @@ def voxelize(xyz: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray, np.n
     if not edge > 0:
         raise ValueError(f"voxel edge must be > 0, got {edge}")
     keys = np.floor(p / edge).astype(np.int64)
-    uk, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    if len(keys) == 0:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64)
+    lo = keys.min(axis=0)
+    dims = keys.max(axis=0) - lo + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0**62:
+        # one int64 per key; row-major ravel keeps the lexicographic order of the keys
+        flat = np.ravel_multi_index((keys - lo).T, dims)
+        uf, inv, counts = np.unique(flat, return_inverse=True, return_counts=True)
+        uk = np.stack(np.unravel_index(uf, dims), axis=1).astype(np.int64) + lo
+    else:
+        uk, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     return uk, inv.reshape(-1).astype(np.int64), counts.astype(np.int64)
 
 
@@ -115,12 +125,11 @@ def _mean_by(inv: np.ndarray, values: np.ndarray, counts: np.ndarray) -> np.ndar
     return out / counts[:, None]
 
 
-def _pca_normals(pos: np.ndarray, tree, k: int) -> np.ndarray:
-    k = min(k, len(pos))
-    _, nb = tree.query(pos, k=k)
-    nb = np.asarray(nb).reshape(len(pos), k)
-    q = pos[nb] - pos[nb].mean(axis=1, keepdims=True)
-    cov = np.einsum("vki,vkj->vij", q, q)
+def _pca_normals(pos: np.ndarray, nb: np.ndarray) -> np.ndarray:
+    """Unit normals from the covariance of each voxel's neighbourhood ``nb`` (V, k)."""
+    q = pos[nb]
+    q -= q.mean(axis=1, keepdims=True)
+    cov = np.matmul(q.transpose(0, 2, 1), q)
     _, vec = np.linalg.eigh(cov)
     return vec[:, :, 0]  # eigenvector of the smallest eigenvalue
 
@@ -135,7 +144,8 @@ class SceneGraph:
     colors : (V, 3) float32 mean colours in 0..1
     normals : (V, 3) float64 unit normals (oriented)
     point_voxel : (P,) int64 voxel of every input point
-    indptr, indices, cost : CSR adjacency (symmetric) with the per-edge growing cost
+    adjacency : (V, V) scipy CSR matrix, symmetric; ``cost + 1`` on every edge that passed
+        the bending gate (``+ 1`` so that no edge is an explicit zero)
     voxel_edge, spacing, crop_radius, diagonal : scene scales
     """
 
@@ -143,16 +153,13 @@ class SceneGraph:
     colors: np.ndarray
     normals: np.ndarray
     point_voxel: np.ndarray
-    indptr: np.ndarray
-    indices: np.ndarray
-    cost: np.ndarray
+    adjacency: object
     voxel_edge: float
     spacing: float
     crop_radius: float
     diagonal: float
     config: RegionGrowingConfig
     _tree: object = None
-    _adjacency: object = None
 
     @property
     def n_voxels(self) -> int:
@@ -161,14 +168,6 @@ class SceneGraph:
     @property
     def n_points(self) -> int:
         return len(self.point_voxel)
-
-    def adjacency(self):
-        """(V, V) scipy CSR matrix with ``cost + 1`` on every edge (built once, cached)."""
-        if self._adjacency is None:
-            from scipy.sparse import csr_matrix
-
-            self._adjacency = csr_matrix((self.cost + 1.0, self.indices, self.indptr), shape=(self.n_voxels,) * 2)
-        return self._adjacency
 
     def crop(self, anchor: np.ndarray) -> np.ndarray:
         """(V,) bool: voxels whose centroid lies within ``crop_radius`` of ``anchor``."""
@@ -213,7 +212,15 @@ def encode_scene(
     vcol = _mean_by(inv, col.astype(np.float64), counts).astype(np.float32)
     V = len(pos)
     tree = cKDTree(pos)
-    normals = _pca_normals(pos, tree, config.normal_k) if V >= 3 else np.tile([0.0, 0.0, 1.0], (V, 1))
+    # one neighbour query serves the normals and the graph (the first neighbour is the voxel itself)
+    kq = min(max(config.normal_k, config.k + 1), V)
+    dist_all, nb_all = tree.query(pos, k=kq, workers=-1)
+    dist_all = np.asarray(dist_all).reshape(V, kq)
+    nb_all = np.asarray(nb_all).reshape(V, kq)
+    if V >= 3:
+        normals = _pca_normals(pos, nb_all[:, : min(config.normal_k, kq)])
+    else:
+        normals = np.tile([0.0, 0.0, 1.0], (V, 1))
     if view_points is not None:
         vp = np.asarray(view_points, dtype=np.float64)
         if vp.shape != p.shape:
@@ -224,10 +231,8 @@ def encode_scene(
     flip = np.einsum("vi,vi->v", normals, toward) < 0
     normals[flip] *= -1
     # k-NN graph (symmetrised), spacing from the median nearest-neighbour distance
-    k = min(config.k + 1, V)
-    dist, nb = tree.query(pos, k=k)
-    dist = np.asarray(dist).reshape(V, k)[:, 1:]
-    nb = np.asarray(nb).reshape(V, k)[:, 1:]
+    k = min(config.k + 1, kq)
+    dist, nb = dist_all[:, 1:k], nb_all[:, 1:k]
     spacing = float(np.median(dist[:, 0])) if dist.shape[1] else edge
     spacing = max(spacing, edge)
     d0 = config.dist_factor * spacing
@@ -236,9 +241,9 @@ def encode_scene(
     d = dist.reshape(-1)
     ok = np.isfinite(d) & (d <= d0 * config.level_scale)  # longer edges never pass any level
     i, j, d = i[ok], j[ok], d[ok]
-    a, b = np.minimum(i, j), np.maximum(i, j)
-    pair = np.unique(np.stack([a, b], 1), axis=0)
-    a, b = pair[:, 0], pair[:, 1]
+    pair = np.sort(np.minimum(i, j) * V + np.maximum(i, j))  # each undirected edge once
+    pair = pair[np.r_[True, pair[1:] != pair[:-1]]] if len(pair) else pair
+    a, b = pair // V, pair % V
     d = np.linalg.norm(pos[a] - pos[b], axis=1)
     dc = np.linalg.norm(vcol[a] - vcol[b], axis=1)
     cosang = np.clip(np.einsum("ei,ei->e", normals[a], normals[b]), -1.0, 1.0)
@@ -249,17 +254,12 @@ def encode_scene(
     cost = np.where(ang_cost <= 1.0, np.maximum(d / d0, dc / config.color_tol), np.inf)
     fin = np.isfinite(cost)
     a, b, cost = a[fin], b[fin], cost[fin]
-    # symmetric CSR
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    cst = np.concatenate([cost, cost])
-    order = np.lexsort((dst, src))
-    src, dst, cst = src[order], dst[order], cst[order]
-    indptr = np.zeros(V + 1, np.int64)
-    np.add.at(indptr, src + 1, 1)
-    indptr = np.cumsum(indptr)
-    return SceneGraph(pos, vcol, normals, inv, indptr, dst.astype(np.int64), cst, float(edge), float(spacing),
-                      float(crop_radius), diag, config, tree)
+    # symmetric CSR with cost + 1 as data (no edge is an explicit zero)
+    from scipy.sparse import coo_matrix
+
+    data = np.concatenate([cost, cost]) + 1.0
+    adj = coo_matrix((data, (np.concatenate([a, b]), np.concatenate([b, a]))), shape=(V, V)).tocsr()
+    return SceneGraph(pos, vcol, normals, inv, adj, float(edge), float(spacing), float(crop_radius), diag, config, tree)
 
 
 @dataclass
@@ -320,7 +320,7 @@ def grow(graph: SceneGraph, prompt_xyz: np.ndarray, labels: np.ndarray | None = 
     seeds_local = np.unique(nearest)
     snap = float(np.sqrt(d2[np.arange(len(pos_q)), nearest].max()))
     # the crop's subgraph (edge data = cost + 1 so that no edge is an explicit zero)
-    sub = graph.adjacency()[crop_idx][:, crop_idx]
+    sub = graph.adjacency[crop_idx][:, crop_idx]
     g = graph.config.level_scale
     masks = np.zeros((3, V), bool)
     for lvl, s in enumerate((1.0 / g, 1.0, g)):
