@@ -1,0 +1,134 @@
+"""3D consistency checks: injected faults are flagged with the right verdict; repair restores IoU."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from mapping.config import FuseConfig
+from mapping.consistency import ConsistencyConfig, check_consistency, projection_labels, repair_tracks
+from mapping.fuse import fuse
+from mapping.instance_map import InstanceMap, voxel_iou
+from samv3d.scene import Cameras, Geometry, Tracks
+
+VOXEL = 0.01
+
+
+def _largest_frames(tracks: Tracks, k: int) -> list[int]:
+    a = tracks.areas()[k]
+    return [int(f) for f in np.argsort(-a)]
+
+
+def _inject(synth, tracks: Tracks, rng):
+    """Swap two objects in one frame, dilate one by 15 px into the background, delete one."""
+    bad = tracks.copy()
+    K, N = tracks.n_objects, tracks.n_frames
+    ks = rng.permutation(K)
+    a, b, c, d = (int(x) for x in ks[:4])
+    fa = _largest_frames(tracks, a)[0]
+    fb = [f for f in _largest_frames(tracks, b) if tracks.area(a, f) > 0][0]
+    f_swap = fa if tracks.area(b, fa) > 0 else fb
+    ma, mb = tracks.mask(a, f_swap), tracks.mask(b, f_swap)
+    bad.set_mask(a, f_swap, mb)
+    bad.set_mask(b, f_swap, ma)
+    f_dil = [f for f in _largest_frames(tracks, c) if f != f_swap][0]
+    m = tracks.mask(c, f_dil)
+    ring = cv2.dilate(m.astype(np.uint8), np.ones((31, 31), np.uint8)).astype(bool) & (synth.labels[f_dil] == 0)
+    bad.set_mask(c, f_dil, m | ring)
+    f_del = [f for f in _largest_frames(tracks, d) if f not in (f_swap, f_dil)][0]
+    bad.set_mask(d, f_del, np.zeros_like(m))
+    ids = tracks.ids
+    faults = {(int(ids[a]), f_swap): "swap", (int(ids[b]), f_swap): "swap", (int(ids[c]), f_dil): "leak", (int(ids[d]), f_del): "miss"}
+    return bad, faults
+
+
+@pytest.fixture(scope="module", params=[4, 7])
+def case(request):
+    from samv3d.synth import make_scene
+
+    synth = make_scene(views=6, objects=5, seed=request.param, size=(160, 120))
+    tracks = Tracks.from_label_maps(synth.labels)
+    cfg = FuseConfig(voxel_size=VOXEL)
+    clean = fuse(synth.scene.geometry, tracks, synth.scene.frames, fuse_config=cfg)
+    bad, faults = _inject(synth, tracks, np.random.default_rng(request.param))
+    faulty = fuse(synth.scene.geometry, bad, synth.scene.frames, fuse_config=cfg)
+    return synth, tracks, bad, faults, clean, faulty, cfg
+
+
+def test_clean_masks_are_not_flagged(case):
+    synth, tracks, _, _, clean, _, _ = case
+    rep = check_consistency(clean, synth.scene.geometry, tracks)
+    n = rep.summary["n_checked"]
+    assert n >= tracks.n_objects * 4
+    assert len(rep.flagged()) < 0.05 * n, rep.flagged()
+    for o in rep.objects:
+        assert o["source_id"] == o["id"]
+        for f in o["frames"]:
+            assert f["iou"] > 0.7
+
+
+def test_injected_faults_flagged_with_right_verdict(case):
+    synth, tracks, bad, faults, _, faulty, _ = case
+    rep = check_consistency(faulty, synth.scene.geometry, bad)
+    got = {(oid, f): v for oid, f, v in rep.flagged()}
+    right = sum(got.get(key) == v for key, v in faults.items())
+    assert right >= 0.9 * len(faults), (faults, got)
+    clean_pairs = rep.summary["n_checked"] - len(faults)
+    false = [k for k in got if k not in faults]
+    assert len(false) < 0.05 * clean_pairs, false
+    # JSON schema
+    js = json.loads(json.dumps(rep.to_json()))
+    o = js["objects"][0]
+    assert {"id", "source_id", "score", "frames"} <= set(o)
+    assert {"frame", "verdict", "iou"} <= set(o["frames"][0])
+    # the object score is the share of ok frames
+    for ob in js["objects"]:
+        assert ob["score"] == pytest.approx(np.mean([f["verdict"] == "ok" for f in ob["frames"]]))
+
+
+def test_repair_restores_3d_iou(case):
+    synth, tracks, bad, faults, clean, faulty, cfg = case
+    rep = check_consistency(faulty, synth.scene.geometry, bad)
+    fixed, done = repair_tracks(bad, rep, faulty, synth.scene.geometry, frames=synth.scene.frames)
+    repaired = fuse(synth.scene.geometry, fixed, synth.scene.frames, fuse_config=cfg)
+    for oid in sorted({k[0] for k in faults}):
+        g = synth.gt_points(oid, voxel_size=VOXEL)
+        i_clean = voxel_iou(clean.object(oid).points, g, VOXEL)
+        i_rep = voxel_iou(repaired.object(oid).points, g, VOXEL)
+        assert i_rep >= i_clean - 0.03, (oid, i_clean, i_rep)
+
+
+def test_projection_uses_frame_depth_as_zbuffer():
+    # object 1: a far plane at z=2 filling the view; object 2: a near plane at z=1, left half only
+    H, W = 40, 60
+    K = np.array([[50.0, 0, 29.5], [0, 50.0, 19.5], [0, 0, 1]])
+    cams = Cameras(K[None], np.eye(4)[None], [[H, W]])
+    depth = np.full((H, W), 2.0, np.float32)
+    depth[:, : W // 2] = 1.0
+    g = Geometry(depth[None], cams)
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    far = cams.unproject(np.c_[u.ravel(), v.ravel()].astype(float), np.full(H * W, 2.0), 0)  # whole far plane, also behind
+    near = cams.unproject(np.c_[u[:, : W // 2].ravel(), v[:, : W // 2].ravel()].astype(float), np.full(H * W // 2, 1.0), 0)
+    xyz = np.concatenate([far, near])
+    inst = np.r_[np.full(len(far), 1), np.full(len(near), 2)]
+    imap = InstanceMap.from_points(xyz, np.zeros((len(xyz), 3), np.uint8), inst, voxel_size=0.02)
+    lab, _ = projection_labels(imap, g, 0)
+    assert (lab[:, : W // 2] == 2).all()  # the occluded part of the far plane does not count
+    assert (lab[:, W // 2 :] == 1).all()
+    # a mask of object 1 over the whole image: precision 0.5 (half of it is occluded by object 2)
+    tr = Tracks([[H, W]], [1, 2])
+    tr.set_mask(0, 0, np.ones((H, W), bool))
+    tr.set_mask(1, 0, lab == 2)
+    rep = check_consistency(imap, g, tr, ConsistencyConfig(min_leak_px=10**9))
+    r1 = rep.objects[0]["frames"][0]
+    assert r1["precision"] == pytest.approx(0.5)
+    assert r1["recall"] == pytest.approx(1.0)
+    assert r1["iou"] == pytest.approx(0.5)
+
+
+def test_config_rejects_unknown_keys():
+    with pytest.raises(ValueError, match="unknown consistency option"):
+        ConsistencyConfig.from_dict({"leak": 1})
