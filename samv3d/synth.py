@@ -519,7 +519,13 @@ class _Renderer:
 
 
 def _place_touching(canon, anchor, rng, others, R_place):
-    """Try to place object (canonical verts) in contact with ``anchor``; returns xy or None."""
+    """xy position putting object ``canon`` (yawed, centred mesh data) in contact with the
+    placed ``anchor``, clear of ``others``, or None after 24 random directions.
+
+    Along a random direction, bisection finds the smallest centre distance at which no surface
+    sample of either object lies inside the other (Open3D occupancy); the object is then put
+    ``_CONTACT_MARGIN`` further out, so the two touch within about half a millimetre.
+    """
     a_xy, a_r, a_rs, a_samples = anchor["xy"], anchor["r"], anchor["rs"], anchor["samples"]
     b_r, b_rs, b_samples = canon["r"], canon["rs"], canon["samples"]
     import open3d as o3d
