@@ -220,6 +220,14 @@ def compute_overlaps(
     if resize is not None:
         gt_maps = [resize_labels(m, s, "legacy") for m, s in zip(gt_maps, sizes)]
     ignore = {int(i) for i in ignore_ids}
+    if not _is_tracks(pred):
+        pmaps = [_check_label_map(m, f"predicted label map {i}") for i, m in enumerate(pred)]
+        if len(pmaps) != N:
+            raise ValueError(f"predictions have {len(pmaps)} frames but the ground truth has {N}")
+        pmaps = [m if m.shape == s else resize_labels(m, s, mode) for m, s in zip(pmaps, sizes)]
+        fast = _overlaps_small_ids(gt_maps, pmaps, ignore, sizes)
+        if fast is not None:
+            return fast
     ids = np.unique(np.concatenate([_positive_ids(m) for m in gt_maps]))
     if ignore:
         ids = ids[~np.isin(ids, list(ignore))]
@@ -261,10 +269,6 @@ def compute_overlaps(
                     E_p.append(np.full(len(nz), k, np.int64))
                     E_v.append(bc[nz].astype(np.int64))
     else:
-        pmaps = [_check_label_map(m, f"predicted label map {i}") for i, m in enumerate(pred)]
-        if len(pmaps) != N:
-            raise ValueError(f"predictions have {len(pmaps)} frames but the ground truth has {N}")
-        pmaps = [m if m.shape == s else resize_labels(m, s, mode) for m, s in zip(pmaps, sizes)]
         pred_ids = np.unique(np.concatenate([_positive_ids(m) for m in pmaps])).astype(np.int64)
         P = len(pred_ids)
         pred_scores = np.ones(P, np.float64)
@@ -290,6 +294,65 @@ def compute_overlaps(
         gt_ids=gt_ids,
         pred_ids=pred_ids,
         pred_scores=pred_scores,
+        gt_area=gt_area,
+        pred_area=pred_area,
+        frame=cat(E_f),
+        gt=cat(E_g),
+        pred=cat(E_p),
+        inter=cat(E_v),
+        sizes=np.asarray(sizes, np.int64).reshape(N, 2),
+    )
+
+
+_MAX_JOINT_BINS = 1 << 20
+
+
+def _overlaps_small_ids(gt_maps, pmaps, ignore: set[int], sizes) -> Overlaps | None:
+    """Label-map predictions when ``(max GT id + 1) * (max predicted id + 1)`` is small: one joint
+    ``bincount`` of the raw (gt, pred) id pairs per frame, no id compaction passes. Returns None
+    when the ids are too large for this path."""
+    N = len(gt_maps)
+    lo = min(min(int(m.min()) for m in gt_maps), min(int(m.min()) for m in pmaps))
+    gmax = max(0, max(int(m.max()) for m in gt_maps))
+    pmax = max(0, max(int(m.max()) for m in pmaps))
+    nb = (gmax + 1) * (pmax + 1)
+    if nb > _MAX_JOINT_BINS:
+        return None
+    joints = []
+    for g, p in zip(gt_maps, pmaps):
+        if lo < 0:
+            g, p = np.maximum(g, 0), np.maximum(p, 0)
+        code = g.astype(np.int32)  # nb <= 2**20: no overflow
+        code *= pmax + 1
+        code += p.astype(np.int32, copy=False)
+        joints.append(np.bincount(code.ravel(), minlength=nb).reshape(gmax + 1, pmax + 1))
+    row_tot = sum(j.sum(1) for j in joints)
+    col_tot = sum(j.sum(0) for j in joints)
+    gt_ids = np.flatnonzero(row_tot)
+    gt_ids = gt_ids[gt_ids > 0]
+    if ignore:
+        gt_ids = gt_ids[~np.isin(gt_ids, list(ignore))]
+    pred_ids = np.flatnonzero(col_tot)
+    pred_ids = pred_ids[pred_ids > 0]
+    G, P = len(gt_ids), len(pred_ids)
+    gt_area = np.zeros((G, N), np.int64)
+    pred_area = np.zeros((P, N), np.int64)
+    E_f, E_g, E_p, E_v = [], [], [], []
+    for f, j in enumerate(joints):
+        gt_area[:, f] = j[gt_ids].sum(1)
+        pred_area[:, f] = j[:, pred_ids].sum(0)
+        sub = j[np.ix_(gt_ids, pred_ids)]
+        gi, pi = np.nonzero(sub)
+        if len(gi):
+            E_f.append(np.full(len(gi), f, np.int64))
+            E_g.append(gi.astype(np.int64))
+            E_p.append(pi.astype(np.int64))
+            E_v.append(sub[gi, pi].astype(np.int64))
+    cat = lambda xs: np.concatenate(xs) if xs else np.zeros(0, np.int64)  # noqa: E731
+    return Overlaps(
+        gt_ids=gt_ids.astype(np.int64),
+        pred_ids=pred_ids.astype(np.int64),
+        pred_scores=np.ones(P, np.float64),
         gt_area=gt_area,
         pred_area=pred_area,
         frame=cat(E_f),
@@ -421,7 +484,9 @@ def score_overlaps(ov: Overlaps, *, frame_names: Sequence[str] | None = None, de
             "visible_frame_indices": [int(f) for f in vis],
             "matched_prediction_index": pidx,
             "matched_prediction_id": None if pidx is None else int(ov.pred_ids[pidx]),
+            "source_view": None if pidx is None else -1,  # the benchmark's defaults for tracks
             "predicted_iou": 0.0 if pidx is None else float(ov.pred_scores[pidx]),
+            "stability_score": 0.0,
             "pooled_iou": piou,
             "t_miou": tm,
             "t_sr": sr,

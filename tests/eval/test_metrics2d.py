@@ -86,9 +86,12 @@ def test_label_map_predictions_equal_tracks():
     pred_maps = rows([5, 5, 0, 9, 9, 9], [0, 0, 0, 0, 0, 0], [5, 0, 0, 9, 9, 0])
     tr = tracks_1xw(6, [{0: [0, 1], 2: [0]}, {0: [3, 4, 5], 2: [3, 4]}])
     a, b = score_tracks(pred_maps, GT), score_tracks(tr, GT)
+    # huge ids take the compacting path instead of the raw-id joint bincount
+    big = [np.where(m > 0, m + 10**7, m).astype(np.int64) for m in pred_maps]
+    c = score_tracks(big, [np.where(g > 0, g + 5 * 10**6, 0) for g in GT])
     for key in ("t_miou", "o_iou", "t_sr", "precision_recall", "per_match_pooled_ious"):
-        assert a[key] == b[key], key
-    assert a["num_pred"] == 2
+        assert a[key] == b[key] == c[key], key
+    assert a["num_pred"] == 2 and c["object_ids"] == [5 * 10**6 + 1, 5 * 10**6 + 2, 5 * 10**6 + 3]
 
 
 def test_threshold_ties_are_true_positives():
@@ -142,6 +145,11 @@ def test_ignore_ids_are_background():
     assert r["object_ids"] == [1, 2]
     assert r["t_miou"] == pytest.approx(0.5)  # (1/3 + 2/3) / 2
     assert r["precision_recall"]["0.5"]["fn"] == 1  # obj3's FN is gone
+    # the same with label-map predictions (raw-id joint bincount path)
+    maps = rows([5, 5, 0, 9, 9, 9], [0] * 6, [5, 0, 0, 9, 9, 0])
+    r2 = score_tracks(maps, GT, ignore_ids=[3])
+    assert r2["object_ids"] == [1, 2] and r2["t_miou"] == r["t_miou"]
+    assert r2["precision_recall"] == r["precision_recall"]
 
 
 def test_two_scenes_pool_counts_not_ratios():
@@ -231,13 +239,17 @@ def test_matches_dense_reference(seed):
     pm[rng.random((P, N)) < 0.2] = False  # some empty frames
     tr = Tracks.from_masks(pm)
     ref = dense_reference(pm, gt)
-    got = score_tracks(tr, list(gt))
-    assert got["matches"] == ref["matches"]
-    assert got["t_miou"] == ref["t_miou"]  # bit-identical, as the benchmark's arithmetic
-    assert got["o_iou"] == ref["o_iou"]
-    for k, (tp, fp, fn) in ref["counts"].items():
-        c = got["precision_recall"][k]
-        assert (c["tp"], c["fp"], c["fn"]) == (tp, fp, fn)
+    # exclusive label-map predictions (with negative ids, = none) against the same reference
+    lm = rng.integers(-1, 6, (N, H, W)).astype(np.int32)
+    present = [i for i in range(1, 6) if (lm == i).any()]
+    ref_lm = dense_reference(np.stack([lm == i for i in present]), gt)
+    for got, want in ((score_tracks(tr, list(gt)), ref), (score_tracks(list(lm), list(gt)), ref_lm)):
+        assert got["matches"] == want["matches"]
+        assert got["t_miou"] == want["t_miou"]  # bit-identical, as the benchmark's arithmetic
+        assert got["o_iou"] == want["o_iou"]
+        for k, (tp, fp, fn) in want["counts"].items():
+            c = got["precision_recall"][k]
+            assert (c["tp"], c["fp"], c["fn"]) == (tp, fp, fn)
 
 
 def test_prediction_size_mismatch_and_frame_count():
