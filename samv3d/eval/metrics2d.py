@@ -228,16 +228,32 @@ def compute_overlaps(
         fast = _overlaps_small_ids(gt_maps, pmaps, ignore, sizes)
         if fast is not None:
             return fast
-    ids = np.unique(np.concatenate([_positive_ids(m) for m in gt_maps]))
-    if ignore:
-        ids = ids[~np.isin(ids, list(ignore))]
-    gt_ids = ids.astype(np.int64)
-    G = len(gt_ids)
-    comp = _Compactor(gt_ids)
-    gt_c = [comp(m) for m in gt_maps]
-    gt_area = np.zeros((G, N), np.int64)
-    for f, c in enumerate(gt_c):
-        gt_area[:, f] = np.bincount(c.ravel(), minlength=G + 1)[1:]
+    gmax = max(0, max(int(m.max()) for m in gt_maps))
+    if _is_tracks(pred) and gmax < _MAX_JOINT_BINS:
+        # small GT ids: bincount the raw ids under each mask, no compaction pass
+        neg = min(int(m.min()) for m in gt_maps) < 0
+        gt_c = [np.maximum(m, 0) if neg else m for m in gt_maps]
+        cnts = [np.bincount(m.ravel(), minlength=gmax + 1) for m in gt_c]
+        ids = np.flatnonzero(sum(cnts))
+        ids = ids[ids > 0]
+        if ignore:
+            ids = ids[~np.isin(ids, list(ignore))]
+        gt_ids = ids.astype(np.int64)
+        G = len(gt_ids)
+        gt_area = np.stack([c[gt_ids] for c in cnts], 1).astype(np.int64).reshape(G, N)
+        sel, nbins = gt_ids, gmax + 1
+    else:
+        ids = np.unique(np.concatenate([_positive_ids(m) for m in gt_maps]))
+        if ignore:
+            ids = ids[~np.isin(ids, list(ignore))]
+        gt_ids = ids.astype(np.int64)
+        G = len(gt_ids)
+        comp = _Compactor(gt_ids)
+        gt_c = [comp(m) for m in gt_maps]
+        gt_area = np.zeros((G, N), np.int64)
+        for f, c in enumerate(gt_c):
+            gt_area[:, f] = np.bincount(c.ravel(), minlength=G + 1)[1:]
+        sel, nbins = np.arange(1, G + 1), G + 1
 
     E_f, E_g, E_p, E_v = [], [], [], []
     if _is_tracks(pred):
@@ -261,7 +277,7 @@ def compute_overlaps(
             under = gt_c[f][y0 : y0 + h, x0 : x0 + w][crop]
             pred_area[k, f] = under.size
             if G:
-                bc = np.bincount(under, minlength=G + 1)[1:]
+                bc = np.bincount(under, minlength=nbins)[sel]
                 nz = np.flatnonzero(bc)
                 if len(nz):
                     E_f.append(np.full(len(nz), f, np.int64))

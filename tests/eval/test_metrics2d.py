@@ -88,9 +88,11 @@ def test_label_map_predictions_equal_tracks():
     a, b = score_tracks(pred_maps, GT), score_tracks(tr, GT)
     # huge ids take the compacting path instead of the raw-id joint bincount
     big = [np.where(m > 0, m + 10**7, m).astype(np.int64) for m in pred_maps]
-    c = score_tracks(big, [np.where(g > 0, g + 5 * 10**6, 0) for g in GT])
+    big_gt = [np.where(g > 0, g + 5 * 10**6, 0) for g in GT]
+    c = score_tracks(big, big_gt)
+    d = score_tracks(tr, big_gt)
     for key in ("t_miou", "o_iou", "t_sr", "precision_recall", "per_match_pooled_ious"):
-        assert a[key] == b[key] == c[key], key
+        assert a[key] == b[key] == c[key] == d[key], key
     assert a["num_pred"] == 2 and c["object_ids"] == [5 * 10**6 + 1, 5 * 10**6 + 2, 5 * 10**6 + 3]
 
 
