@@ -34,9 +34,12 @@ predictions of another size are brought to it with pixel-centre nearest resizing
 ``resize=1024`` reproduces the benchmark: GT resized with PyTorch's legacy nearest to
 1024 x 1024 (predictions of another size with the same rule).
 
-Speed: GT ids are compacted to 0..G; per frame a label-map prediction costs one joint
-``bincount`` of (gt, pred) pairs, a ``Tracks`` mask one ``bincount`` of the GT labels under
-its crop. Only non-zero overlaps are stored; per-frame IoUs are formed for matched pairs only.
+Speed: per frame a label-map prediction costs one joint ``bincount`` of (gt, pred) id pairs
+(raw ids when they are small, ids compacted to 0..G / 0..P otherwise), a ``Tracks`` mask one
+``bincount`` of the GT labels under its crop (work proportional to mask area; crops of another
+resolution are resized as crops). Only non-zero overlaps are stored; per-frame IoUs are formed
+for matched pairs only. 9 frames of 1024 x 1024 with 60 GT objects and 100 overlapping
+predicted tracks score in ~0.2-0.4 s on 2 cores (``benchmarks/bench_eval.py``).
 
 Conventions: label maps are (H, W) integer arrays, 0 = none; frames indexed 0..N-1.
 """
