@@ -41,14 +41,17 @@ def make_points(n: int, seed: int = 0):
     return xyz, ids, voxel, centers, radii
 
 
-def best_of(fn, repeat: int) -> tuple[float, object]:
+def best_of(fn, repeat: int) -> tuple[float, float, object]:
+    """(best wall seconds, CPU seconds of that run, result). The renderers are single-threaded
+    numpy, so CPU time is what the wall time would be on an otherwise idle machine."""
     fn()  # warm-up
-    ts, out = [], None
+    best, out = (np.inf, np.inf), None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts), out
+        run = (time.perf_counter() - t, time.process_time() - c)
+        best = min(best, run)
+    return best[0], best[1], out
 
 
 def main() -> int:
@@ -63,14 +66,15 @@ def main() -> int:
     K = intrinsics_from_fov((H, W), 60.0)
     T = look_at([3.2, -3.2, 2.6], [0, 0, 0.2], up=[0, 0, 1])
     cam = Cameras(K, T, (H, W))
-    print(f"{len(xyz):,} points, {W}x{H}, voxel {voxel:.4f} m, {os.cpu_count()} CPUs visible")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"{len(xyz):,} points, {W}x{H}, voxel {voxel:.4f} m, {os.cpu_count()} CPUs visible, load {load:.1f}")
     for label, kw in (
         ("points flat, voxel splats", dict(voxel_size=voxel)),
         ("points flat, 3 px splats", dict(point_size=3)),
         ("points shaded, voxel splats", dict(voxel_size=voxel, mode="shaded")),
     ):
-        t, r = best_of(lambda: render_points(xyz, cam, 0, ids=ids, **kw), a.repeat)
-        print(f"{label:34s} {t:6.3f} s   drawn {np.mean(r.depth > 0):.1%}")
+        t, c, r = best_of(lambda: render_points(xyz, cam, 0, ids=ids, **kw), a.repeat)
+        print(f"{label:34s} {t:6.3f} s wall {c:6.3f} s CPU   drawn {np.mean(r.depth > 0):.1%}")
     import open3d as o3d
 
     meshes = []
@@ -80,9 +84,10 @@ def main() -> int:
         meshes.append(m)
     meshes.append((np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], np.float32), np.array([[0, 1, 2], [0, 2, 3]], np.uint32)))
     mids = list(range(1, 21)) + [-1]
-    t, r = best_of(lambda: render_meshes(meshes, cam, 0, ids=mids), a.repeat)
+    t, c, r = best_of(lambda: render_meshes(meshes, cam, 0, ids=mids), a.repeat)
     nt = sum(len(np.asarray(m.triangles)) for m in meshes[:-1]) + 2
-    print(f"{'meshes ray-cast (' + format(nt, ',') + ' tris)':34s} {t:6.3f} s   drawn {np.mean(r.depth > 0):.1%}")
+    print(f"{'meshes ray-cast (' + format(nt, ',') + ' tris)':34s} {t:6.3f} s wall {c:6.3f} s CPU   drawn {np.mean(r.depth > 0):.1%}"
+          "  (Embree may use both cores)")
     t0 = time.perf_counter()
     try:
         r = render_points_open3d(xyz, cam, 0, ids=ids, point_size=3, timeout=a.open3d_timeout)

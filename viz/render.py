@@ -202,42 +202,52 @@ def splat(
     sel = np.flatnonzero(ok)
     if len(sel) == 0:
         return out
-    # nearest first; rank = position in that order (stable: ties keep point order)
-    order = sel[np.argsort(z[sel], kind="stable")]
-    n = len(order)
-    x0 = x0[order].astype(np.int64)
-    y0 = y0[order].astype(np.int64)
-    wx = wx[order].astype(np.int64)
-    wy = wy[order].astype(np.int64)
-    rank = np.arange(n, dtype=np.int64)
+    # z-buffer keys: quantised depth in the high bits, point index in the low bits, so one
+    # ``np.minimum.at`` per splat offset keeps the nearest point (ties: the lower index) and no
+    # sort is needed
+    n = len(sel)
+    ibits = max(1, int(M - 1).bit_length())
+    zbits = 62 - ibits
+    zs = z[sel]
+    zmin, zmax = float(zs.min()), float(zs.max())
+    zq = ((zs - zmin) * ((2.0**zbits - 1) / max(zmax - zmin, 1e-300))).astype(np.int64)
+    key = (zq << ibits) | sel.astype(np.int64)
+    empty = np.iinfo(np.int64).max
+    x0 = x0[sel].astype(np.int64)
+    y0 = y0[sel].astype(np.int64)
+    wx = wx[sel].astype(np.int64)
+    wy = wy[sel].astype(np.int64)
     # padded buffer: splats hanging over the border need no per-offset clipping
     r = int(max(wx.max(), wy.max()))
     Wp, Hp = W + 2 * r, H + 2 * r
     x0 = np.clip(x0, -r, W)  # splats wholly outside were dropped above
     y0 = np.clip(y0, -r, H)
     base = (y0 + r) * Wp + (x0 + r)
-    buf = np.full(Wp * Hp, n, dtype=np.int64)
-    if footprint is None:
+    buf = np.full(Wp * Hp, empty, dtype=np.int64)
+    if footprint is None and r > 1:
         # all splats share their centre pixel's extent: the nearest point per centre pixel
         # hides the others completely (for equal k, or k shrinking with depth), so drop them
-        centre = (cy[order].astype(np.int64) + r) * Wp + (cx[order].astype(np.int64) + r)
-        centre = np.clip(centre, 0, len(buf) - 1)
-        np.minimum.at(buf, centre, rank)
-        keep = buf[centre] == rank
-        base, wx, wy, rank = base[keep], wx[keep], wy[keep], rank[keep]
-        buf.fill(n)
+        centre = (cy[sel].astype(np.int64) + r) * Wp + (cx[sel].astype(np.int64) + r)
+        np.minimum.at(buf, centre, key)
+        keep = buf[centre] == key
+        base, wx, wy, key = base[keep], wx[keep], wy[keep], key[keep]
+        buf.fill(empty)
     # one pass per (splat width, height) group and offset
     group = wx * (r + 1) + wy
-    for g in np.unique(group):
-        m = group == g
-        gx, gy = int(wx[m][0]), int(wy[m][0])
-        p, rk = base[m], rank[m]
+    groups = np.unique(group)
+    for g in groups:
+        if len(groups) == 1:
+            p, kk = base, key
+        else:
+            m = group == g
+            p, kk = base[m], key[m]
+        gx, gy = int(g // (r + 1)), int(g % (r + 1))
         for dy in range(gy):
             for dx in range(gx):
-                np.minimum.at(buf, p + (dy * Wp + dx), rk)
+                np.minimum.at(buf, p + (dy * Wp + dx), kk)
     buf = buf.reshape(Hp, Wp)[r : r + H, r : r + W]
-    hit = buf < n
-    out[hit] = order[buf[hit]]
+    hit = buf != empty
+    out[hit] = buf[hit] & ((1 << ibits) - 1)
     return out
 
 
@@ -704,7 +714,8 @@ def render_instance_map(
 
     Returns
     -------
-    :class:`Render`; ``ids`` is always the instance id image, whatever ``color`` is.
+    :class:`Render`; ``ids`` is the instance id image whatever ``color`` is (except on the
+    "open3d" backend, which decodes ids from the palette and so has them only for "instance").
     """
     if camera is None:
         camera = getattr(imap, "cameras", None)
@@ -730,10 +741,20 @@ def render_instance_map(
             cols = np.array([np.median(pc[inst == i], axis=0) if np.any(inst == i) else UNASSIGNED for i in mids]).astype(np.uint8)
         return render_meshes([meshes[int(i)] for i in mids], camera, frame, ids=mids, colors=cols, size=size, mode=mode)
     if backend == "open3d":
+        if point_size is None:
+            # one point size per geometry in Open3D: the median projected voxel footprint
+            cam, hw = _camera_at(camera, frame, size)
+            uv, z = _project(cam, np.asarray(imap.xyz))
+            vis = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < hw[1] - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < hw[0] - 0.5)
+            vs = getattr(imap, "voxel_size", None)
+            if vs and vis.any():
+                f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
+                point_size = int(np.clip(np.round(np.median(f * vs / z[vis])), 1, 15))
+            else:
+                point_size = 3
         if color != "instance":
+            # colours other than the palette do not decode to ids: ``ids`` is then -1/0 only
             cols = point_colors(imap, color, consistency)
-            r = render_points_open3d(imap.xyz, camera, frame, colors=cols, size=size, point_size=point_size or 3, timeout=timeout)
-            # ids come from a second, flat instance pass only when asked for instance colours
-            return r
-        return render_points_open3d(imap.xyz, camera, frame, ids=inst, size=size, point_size=point_size or 3, timeout=timeout)
+            return render_points_open3d(imap.xyz, camera, frame, colors=cols, size=size, point_size=point_size, timeout=timeout)
+        return render_points_open3d(imap.xyz, camera, frame, ids=inst, size=size, point_size=point_size, timeout=timeout)
     raise ValueError(f"backend must be 'points', 'mesh' or 'open3d', got {backend!r}")
