@@ -52,7 +52,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from samv3d.eval.resize import as_size, nearest_indices, resize_crop, resize_labels
+from samv3d.eval.resize import as_size, resize_crop, resize_labels
 
 __all__ = [
     "THRESHOLDS",

@@ -41,7 +41,7 @@ Conventions: points are (N, 3) float in the same world frame and units (metres).
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
