@@ -13,7 +13,6 @@ attention, image->token attention), so every real output equals the unpadded run
 
 from __future__ import annotations
 
-import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
