@@ -133,7 +133,10 @@ def scene_summary(scene_id: str, res: dict, gt: Any = None, method: str = "", ig
     out = {
         "scene_id": scene_id,
         "method": method or meta.get("method", ""),
-        "frame_names": res.get("frame_names"),
+        # file names, as the benchmark writes them (frame_000000.jpg), when the frames have files
+        "frame_names": (
+            [Path(q).name for q in gt.paths] if gt is not None and all(gt.paths) else res.get("frame_names")
+        ),
         "image_paths": None if gt is None else gt.paths,
         "gt_paths": None if gt is None else gt.label_paths,
         "num_frames": res.get("num_frames"),

@@ -147,6 +147,7 @@ def test_eval_benchmark_command(tmp_path, capsys):
     assert s1["best_t_miou"] == 1.0 and s2["best_t_miou"] == 0.5 and not (out / "s3").exists()
     assert s1["total_infer_seconds"] == 3.0 and s1["method"] == "oracle"
     assert s1["gt_paths"][0].endswith("frame_000000_label.npy")
+    assert s1["frame_names"] == names and s1["target_size"] == [1024, 1024]
     ds = json.loads((out / "dataset_summary.json").read_text())
     assert ds["num_scenes"] == 2 and ds["missing_scenes"] == ["s3"]
     # micro over objects: (1 + 1 + 1 + 0) / 4; pooled: TP 6 (2 + 2 + 2), FN 2 (s2 object 2)
