@@ -60,6 +60,9 @@ class GeometricConfig:
         RANSAC inlier distance to a support plane. None: one voxel (raise it for noisy depth).
     max_planes : int
         At most this many support planes are removed.
+    plane_rescue : float
+        Points of a plane voxel that touches an object and stand farther than
+        ``plane_rescue * plane_distance`` off the plane are given back to the object.
     min_plane_share : float
         A RANSAC plane is removed only if it holds at least this share of all occupied voxels
         (so the flat top of an object is never taken for a support plane).
@@ -81,6 +84,7 @@ class GeometricConfig:
     voxel_size: float | None = None
     plane_distance: float | None = None
     max_planes: int = 3
+    plane_rescue: float = 0.5
     min_plane_share: float = 0.15
     ransac_iterations: int = 500
     min_cluster_voxels: int = 30
@@ -258,6 +262,26 @@ def segment_geometric(
     comp_to_obj[order] = np.arange(1, len(order) + 1)
     voxel_obj = np.zeros(len(uniq), np.int64)
     voxel_obj[rest] = comp_to_obj[lab]
+    # support-plane voxels touching an object: their points that stand clearly off the plane
+    # (by more than ``plane_rescue`` of the inlier distance) go back to that object, so objects
+    # keep their bottom rim instead of losing a whole inlier band to the table
+    pd = config.plane_distance or 1.0 * vs
+    rescue_obj = np.zeros(len(uniq), np.int64)
+    if planes:
+        plane_vox = np.nonzero(~keep)[0]
+        skeys_all = _voxel_keys(uniq)
+        ordk = np.argsort(skeys_all)
+        sk = skeys_all[ordk]
+        for off in np.concatenate([_HALF_OFFSETS, -_HALF_OFFSETS]):
+            nk = _voxel_keys(uniq[plane_vox] + off)
+            pos = np.minimum(np.searchsorted(sk, nk), len(sk) - 1)
+            hit = sk[pos] == nk
+            nb_obj = np.zeros(len(plane_vox), np.int64)
+            nb_obj[hit] = voxel_obj[ordk[pos[hit]]]
+            take = (rescue_obj[plane_vox] == 0) & (nb_obj > 0)
+            rescue_obj[plane_vox[take]] = nb_obj[take]
+    plane_n = np.array([p_["normal"] for p_ in planes], dtype=np.float64).reshape(-1, 3)
+    plane_d = np.array([p_["offset"] for p_ in planes], dtype=np.float64)
     # 5. back-project at full resolution: lift each frame's own pixels, look up their voxels
     keys_sorted_idx = np.argsort(_voxel_keys(uniq))
     keys_sorted = _voxel_keys(uniq)[keys_sorted_idx]
@@ -276,7 +300,14 @@ def segment_geometric(
         pos = np.minimum(np.searchsorted(keys_sorted, k), len(keys_sorted) - 1)
         hit = (keys_sorted[pos] == k) & inb
         obj = np.zeros(len(k), np.int64)
-        obj[hit] = voxel_obj[keys_sorted_idx[pos[hit]]]
+        vid = keys_sorted_idx[pos[hit]]
+        obj[hit] = voxel_obj[vid]
+        if planes:
+            cand = np.nonzero(hit)[0][(obj[hit] == 0) & (rescue_obj[vid] > 0)]
+            if len(cand):
+                dist = np.abs(pw[ok][cand] @ plane_n.T + plane_d).min(axis=1)
+                off = dist > config.plane_rescue * pd
+                obj[cand[off]] = rescue_obj[keys_sorted_idx[pos[cand[off]]]]
         labels = np.zeros(H * W, np.int64)
         labels[np.nonzero(ok)[0]] = obj
         labels = labels.reshape(H, W)
