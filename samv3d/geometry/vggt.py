@@ -196,7 +196,7 @@ class VGGTGeometry:
         (VGGT's point head, resampled) for ``Geometry.points``.
 
     Memory: VGGT-1B needs 5 GB of fp32 weights plus per frame ~43 MB of kept tokens
-    (518 x 392, fp32; half in bf16), ~0.15 GB per DPT chunk frame; frames are processed in one
+    (518 x 392, fp32; half in bf16), ~0.25 GB per frame of a DPT chunk; frames are processed in one
     pass (VGGT's global attention sees all of them).
     """
 

@@ -26,13 +26,20 @@ TINY = dict(
 )
 
 
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(123)  # inputs drawn with torch.rand are reproducible
+
+
 def tiny(enable_track=False, **kw):
+    state = torch.random.get_rng_state()
     torch.manual_seed(0)
     m = VGGT(enable_track=enable_track, track_kwargs=dict(features=16, hidden_size=32, corr_levels=2), **{**TINY, **kw})
     with torch.no_grad():  # non-degenerate random weights (zero-init tokens / LayerScale otherwise)
         for n, p in m.named_parameters():
             if p.ndim <= 1 or "token" in n or "pos_embed" in n:
                 p.add_(0.2 * torch.randn_like(p))
+    torch.random.set_rng_state(state)
     return m.eval()
 
 
@@ -106,7 +113,7 @@ def test_track_head_shapes_and_query_frame_fixed():
         out = m(torch.rand(1, 3, 3, 28, 42), query_points=q)
     assert out["track"].shape == (1, 3, 3, 2) and out["vis"].shape == (1, 3, 3) and out["conf"].shape == (1, 3, 3)
     torch.testing.assert_close(out["track"][0, 0], q)  # the query frame keeps the query points
-    assert torch.all((out["vis"] > 0) & (out["vis"] < 1))
+    assert torch.all((out["vis"] >= 0) & (out["vis"] <= 1)) and torch.all((out["conf"] >= 0) & (out["conf"] <= 1))
 
 
 def test_pose_encoding_round_trip_and_intrinsics():

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from samv3d.models.vggt.dino import DinoPatchEmbed, PatchEmbed
 from samv3d.models.vggt.layers import Block
-from samv3d.models.vggt.rope import RotaryEmbedding2D, patch_positions
+from samv3d.models.vggt.rope import RopeTables, RotaryEmbedding2D, patch_positions
 
 __all__ = ["Aggregator", "IMAGENET_MEAN", "IMAGENET_STD"]
 
@@ -144,10 +144,14 @@ class Aggregator(nn.Module):
         reg = _per_frame_tokens(self.register_token, B, S).to(patches.dtype)
         tokens = torch.cat([cam, reg, patches], dim=1)
         _, P, C = tokens.shape
-        pos = None
+        pos = pos_global = None
         if self.rope is not None:
-            pos = patch_positions(B * S, H // p, W // p, self.patch_start_idx, device=images.device)
-        pos_global = None if pos is None else pos.reshape(B, S * P, 2)
+            # positions are (row+1, col+1); tables gathered once and shared by all 2*depth blocks
+            grid_pos = patch_positions(1, H // p, W // p, self.patch_start_idx, device=images.device)
+            head_dim = C // self.frame_blocks[0].attn.num_heads
+            one = self.rope.tables(grid_pos, head_dim)
+            pos = RopeTables(*(t.expand(B * S, -1, -1, -1) for t in (one.cos_y, one.sin_y, one.cos_x, one.sin_x)))
+            pos_global = RopeTables(*(t.expand(B, S, -1, -1).reshape(B, 1, S * P, -1) for t in (one.cos_y, one.sin_y, one.cos_x, one.sin_x)))
 
         outputs: list[Tensor | None] = []
         fi = gi = 0

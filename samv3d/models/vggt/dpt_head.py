@@ -12,9 +12,10 @@ cast to float32; the UV grid is normalised by the image diagonal with aspect ``W
 image.
 
 Memory: the head runs ``frames_chunk_size`` frames at a time (default 8). For VGGT-1B at
-518 x 392 one frame's largest activations are the 256-channel maps at half resolution
-(256 x 196 x 259 x 4 B = 52 MB) plus the 128-channel full-resolution map (26 MB); peak is about
-0.15 GB per frame in a chunk (fp32), independent of the number of frames in the sequence.
+518 x 392 (28 x 37 patches) one frame's largest activations are the fused 256-channel map at 8x
+the patch grid (224 x 296: 68 MB fp32), ``output_conv1``'s 128 channels there (34 MB), their
+upsample to 392 x 518 (104 MB) and the 32-channel ``output_conv2`` map (26 MB): about 0.25 GB per
+frame in a chunk (fp32), independent of the number of frames in the sequence.
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ Memory and speed (VGGT-1B, 518 x 392 input, fp32 weights = 5.0 GB):
   on fp32 copies of the tokens, as upstream's demo;
 - only consumed aggregator layers are kept (``keep_layers``; default: the DPT heads' layers plus
   the last one, 5 of 24): ~43 MB per frame in fp32 (~22 MB bf16) instead of ~205 MB;
-- the DPT heads run ``frames_chunk_size`` frames at a time (~0.15 GB per frame in a chunk);
+- the DPT heads run ``frames_chunk_size`` frames at a time (~0.25 GB per frame in a chunk);
 - global attention is over all ``S * 1041`` tokens through SDPA (flash / memory-efficient
   kernels on GPU), so attention memory grows linearly, not quadratically, with frames.
 """

@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RotaryEmbedding2D", "patch_positions"]
+__all__ = ["RotaryEmbedding2D", "RopeTables", "patch_positions"]
 
 
 def patch_positions(batch: int, grid_h: int, grid_w: int, n_special: int, device=None) -> Tensor:
@@ -63,18 +63,43 @@ class RotaryEmbedding2D(nn.Module):
         a, b = x.chunk(2, dim=-1)
         return torch.cat([-b, a], dim=-1)
 
-    def forward(self, x: Tensor, pos: Tensor) -> Tensor:
-        """x: (B, heads, N, D) with D % 4 == 0; pos: (B, N, 2) integer (y, x)."""
-        if x.shape[-1] % 4 != 0:
-            raise ValueError(f"RoPE-2D needs head_dim divisible by 4, got {x.shape[-1]}")
+    def tables(self, pos: Tensor, head_dim: int, dtype: torch.dtype = torch.float32) -> "RopeTables":
+        """Gather the per-token cos/sin tables once for ``pos`` (B, N, 2) (reused by every block).
+
+        ``n_pos`` comes from the shape-independent maximum, computed on the host when possible so
+        that GPU runs do not synchronise per block.
+        """
+        if head_dim % 4 != 0:
+            raise ValueError(f"RoPE-2D needs head_dim divisible by 4, got {head_dim}")
+        half = head_dim // 2
+        cos, sin = self._tables(half, int(pos.max()) + 1, pos.device, dtype)
+        y, x = pos[..., 0], pos[..., 1]
+        return RopeTables(cos[y][:, None], sin[y][:, None], cos[x][:, None], sin[x][:, None])
+
+    def apply(self, x: Tensor, t: "RopeTables") -> Tensor:
+        """Rotate ``x`` (B, heads, N, D) with precomputed tables."""
+        a, b = x.chunk(2, dim=-1)
+        cy, sy, cx, sx = (v.to(x.dtype) for v in (t.cos_y, t.sin_y, t.cos_x, t.sin_x))
+        return torch.cat([a * cy + self._rotate_half(a) * sy, b * cx + self._rotate_half(b) * sx], dim=-1)
+
+    def forward(self, x: Tensor, pos: "Tensor | RopeTables") -> Tensor:
+        """x: (B, heads, N, D) with D % 4 == 0; pos: (B, N, 2) integer (y, x) or :class:`RopeTables`."""
+        if isinstance(pos, RopeTables):
+            return self.apply(x, pos)
         if pos.ndim != 3 or pos.shape[-1] != 2 or pos.shape[1] != x.shape[2]:
             raise ValueError(f"pos must be (B, {x.shape[2]}, 2), got {tuple(pos.shape)}")
-        half = x.shape[-1] // 2
-        cos, sin = self._tables(half, int(pos.max()) + 1, x.device, x.dtype)
-        out = []
-        for i, part in enumerate(x.chunk(2, dim=-1)):
-            p = pos[..., i]
-            c = cos[p][:, None]
-            s = sin[p][:, None]
-            out.append(part * c + self._rotate_half(part) * s)
-        return torch.cat(out, dim=-1)
+        return self.apply(x, self.tables(pos, x.shape[-1], x.dtype))
+
+
+class RopeTables:
+    """Per-token RoPE cos/sin for the y and x halves, each (B, 1, N, D/2)."""
+
+    __slots__ = ("cos_y", "sin_y", "cos_x", "sin_x")
+
+    def __init__(self, cos_y: Tensor, sin_y: Tensor, cos_x: Tensor, sin_x: Tensor) -> None:
+        self.cos_y, self.sin_y, self.cos_x, self.sin_x = cos_y, sin_y, cos_x, sin_x
+
+    def reshape_batch(self, B: int) -> "RopeTables":
+        """(B*S, 1, P, d) tables -> (B, 1, S*P, d), i.e. frame layout to global layout."""
+        f = lambda t: t.reshape(B, 1, -1, t.shape[-1])  # noqa: E731
+        return RopeTables(f(self.cos_y), f(self.sin_y), f(self.cos_x), f(self.sin_x))
