@@ -111,7 +111,8 @@ def test_samv3d_eval_command(tmp_path, capsys):
     assert set(r["precision"]) == {f"0.{i}" for i in range(1, 10)}
     assert r["target_size"] == [1024, 1024]
     assert "T-mIoU  50.00" in capsys.readouterr().out
-    # label maps at the image size (2x the native labels), scored at native label... image size
+    # label maps at the image size (2x the native label files): scored at the scene's label size,
+    # which the IGGT loader brings to the image size
     lab = tmp_path / "labels"
     lab.mkdir()
     for i, m in enumerate(maps):
