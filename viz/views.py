@@ -35,7 +35,7 @@ def _map_up(imap) -> np.ndarray:
     return estimate_up(getattr(imap, "cameras", None))
 
 
-def framing_bounds(imap, pad: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+def framing_bounds(imap, pad: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
     """Box the standard views frame: the objects' robust bounds grown by ``pad`` of their extent
     on each side (so their surroundings show), or all points' bounds when no object exists.
 
@@ -56,7 +56,7 @@ def orbit_for_map(imap, n_views: int = 8, size: tuple[int, int] = (480, 640), el
     """Turntable cameras framing :func:`framing_bounds`, up = :func:`viz.camera.estimate_up`."""
     lo, hi = framing_bounds(imap)
     center = 0.5 * (lo + hi)
-    radius = fit_radius(lo, hi, fov_deg, size)
+    radius = fit_radius(lo, hi, fov_deg, size, margin=1.0)
     return orbit_cameras(center, radius, n_views, size, elevation_deg, fov_deg, up=_map_up(imap))
 
 
