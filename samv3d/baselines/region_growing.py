@@ -15,8 +15,9 @@ Growing. Two neighbouring voxels (within the ``k`` nearest and at most ``dist_fa
 median nearest-neighbour spacing apart) belong to the same object when their colours are close
 and the surface between them bends little, with more bending allowed across *convex* edges: the
 crease where an object stands on a table or leans on a wall is concave, while an object's own
-edges are convex (LCCP's observation; convex when ``(n_i - n_j) . (p_i - p_j) > 0``). Per edge
-edge passes the bending gate when its normal angle is below 60 degrees across a convex pair or
+edges are convex (LCCP's observation; here a pair is convex when each voxel lies behind or on
+the other's tangent plane, ``(p_j - p_i) . n_i <= 0`` and ``(p_i - p_j) . n_j <= 0``). An
+edge passes the bending gate when its normal angle is below 95 degrees across a convex pair or
 20 degrees across a concave one, and then stores one cost ``max(d / d0, |c_i - c_j| / c0)``; it
 is accepted at tolerance level ``s`` when ``cost <= s``.
 
@@ -55,6 +56,11 @@ class RegionGrowingConfig:
     color_tol : max RGB distance (0..1 units, Euclidean) between neighbours
     concave_angle_deg : max normal angle across a concave (or flat) crease
     convex_angle_deg : max normal angle across a convex edge (an object's own edges)
+    seed_chroma_tol : max chromaticity distance (``rgb / (r + g + b)``, Euclidean) of a voxel
+        from the mean chromaticity of the seed voxels; shading changes brightness, not
+        chromaticity, so this keeps a grown object off a differently coloured support even where
+        shadows make neighbouring colours alike. Very dark voxels (``r + g + b < 0.15``) pass.
+        ``None`` disables the gate.
     level_scale : tolerance factor between the three output levels (tight, mask, loose)
     """
 
@@ -65,7 +71,8 @@ class RegionGrowingConfig:
     dist_factor: float = 3.0
     color_tol: float = 0.15
     concave_angle_deg: float = 20.0
-    convex_angle_deg: float = 60.0
+    convex_angle_deg: float = 95.0
+    seed_chroma_tol: float | None = 0.1
     level_scale: float = 1.25
 
     def __post_init__(self) -> None:
@@ -181,6 +188,7 @@ def encode_scene(
     rgb: np.ndarray,
     view_points: np.ndarray | None = None,
     config: RegionGrowingConfig = RegionGrowingConfig(),
+    normals: np.ndarray | None = None,
 ) -> SceneGraph:
     """Voxelise the cloud, estimate oriented normals, build the k-NN graph and its edge costs.
 
@@ -191,6 +199,9 @@ def encode_scene(
     view_points : (P, 3) float, optional; the camera centre each point was seen from (orients
         normals toward the camera; without it normals point away from the cloud centroid)
     config : RegionGrowingConfig
+    normals : (P, 3) float, optional; per-point normals (e.g. from the depth maps' pixel
+        neighbours, sharper at creases than PCA on the cloud); averaged per voxel. Non-finite
+        rows are ignored; voxels without a valid one fall back to PCA.
 
     Conventions: world coordinates; see the module docstring.
     """
@@ -217,10 +228,25 @@ def encode_scene(
     dist_all, nb_all = tree.query(pos, k=kq, workers=-1)
     dist_all = np.asarray(dist_all).reshape(V, kq)
     nb_all = np.asarray(nb_all).reshape(V, kq)
+    given = normals
     if V >= 3:
         normals = _pca_normals(pos, nb_all[:, : min(config.normal_k, kq)])
     else:
         normals = np.tile([0.0, 0.0, 1.0], (V, 1))
+    if given is not None:
+        gn = np.asarray(given, dtype=np.float64)
+        if gn.shape != p.shape:
+            raise ValueError(f"normals must have shape {p.shape}, got {gn.shape}")
+        good = np.all(np.isfinite(gn), axis=1) & (np.linalg.norm(np.nan_to_num(gn), axis=1) > 0)
+        if view_points is not None:  # orient per point first so that averaging does not cancel
+            vpp = np.asarray(view_points, dtype=np.float64)
+            sgn = np.sign(np.einsum("pi,pi->p", np.nan_to_num(gn), vpp - p))
+            gn = gn * np.where(sgn == 0, 1.0, sgn)[:, None]
+        acc = np.zeros((V, 3))
+        np.add.at(acc, inv[good], gn[good] / np.linalg.norm(gn[good], axis=1, keepdims=True))
+        ln = np.linalg.norm(acc, axis=1)
+        ok = ln > 1e-9
+        normals[ok] = acc[ok] / ln[ok, None]
     if view_points is not None:
         vp = np.asarray(view_points, dtype=np.float64)
         if vp.shape != p.shape:
@@ -248,7 +274,10 @@ def encode_scene(
     dc = np.linalg.norm(vcol[a] - vcol[b], axis=1)
     cosang = np.clip(np.einsum("ei,ei->e", normals[a], normals[b]), -1.0, 1.0)
     ang = np.degrees(np.arccos(cosang))
-    convex = np.einsum("ei,ei->e", normals[a] - normals[b], pos[a] - pos[b]) > 0
+    # convex: each voxel lies behind (or on) the other's tangent plane; a point in front of the
+    # other's plane (a crease where an object meets its support, seen from either side) is concave
+    dab = pos[b] - pos[a]
+    convex = (np.einsum("ei,ei->e", dab, normals[a]) <= 0) & (np.einsum("ei,ei->e", -dab, normals[b]) <= 0)
     ang_cost = ang / np.where(convex, config.convex_angle_deg, config.concave_angle_deg)
     # the bending test is a gate (same at every level); the levels scale distance and colour
     cost = np.where(ang_cost <= 1.0, np.maximum(d / d0, dc / config.color_tol), np.inf)
@@ -319,8 +348,20 @@ def grow(graph: SceneGraph, prompt_xyz: np.ndarray, labels: np.ndarray | None = 
     nearest = np.argmin(d2, axis=1)
     seeds_local = np.unique(nearest)
     snap = float(np.sqrt(d2[np.arange(len(pos_q)), nearest].max()))
-    # the crop's subgraph (edge data = cost + 1 so that no edge is an explicit zero)
-    sub = graph.adjacency[crop_idx][:, crop_idx]
+    # seed-colour gate (chromaticity), then the crop's subgraph
+    tol = graph.config.seed_chroma_tol
+    if tol is not None:
+        col = graph.colors[crop_idx].astype(np.float64)
+        bright = col.sum(axis=1)
+        chroma = col / np.maximum(bright, 1e-6)[:, None]
+        ref = chroma[seeds_local].mean(axis=0)
+        ok = (np.linalg.norm(chroma - ref, axis=1) <= tol) | (bright < 0.15)
+        ok[seeds_local] = True
+        keep_local = np.flatnonzero(ok)
+        remap = np.full(len(crop_idx), -1, np.int64)
+        remap[keep_local] = np.arange(len(keep_local))
+        crop_idx, seeds_local = crop_idx[keep_local], np.unique(remap[seeds_local])
+    sub = graph.adjacency[crop_idx][:, crop_idx]  # data = cost + 1
     g = graph.config.level_scale
     masks = np.zeros((3, V), bool)
     for lvl, s in enumerate((1.0 / g, 1.0, g)):

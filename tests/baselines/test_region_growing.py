@@ -146,3 +146,32 @@ def test_prompts_snap_and_labels_and_contract():
         encode_scene(xyz, rgb[:5])
     with pytest.raises(ValueError, match="non-finite"):
         encode_scene(np.array([[0, 0, np.nan]]), np.zeros((1, 3), np.uint8))
+
+
+def test_seed_chromaticity_gate_separates_similar_dark_colours():
+    # dark grey wall, dark reddish poster: neighbouring RGB distance 0.073 < color_tol 0.15, so
+    # pairwise growing alone floods the wall; their chromaticities differ by 0.12 > 0.1.
+    p, v = _face([0, 0, 0], [1, 0, 0], [0, 1, 0], 30, 30, [0, 0, 1])
+    poster = (p[:, 0] > 0.2) & (p[:, 0] < 0.4) & (p[:, 1] > 0.2) & (p[:, 1] < 0.4)
+    rgb = np.where(poster[:, None], [0.26, 0.17, 0.17], [0.2, 0.2, 0.2]).astype(np.float32)
+    far, fv = _box([4.0, 3.0, 0.0], (0.06, 0.06, 0.06))
+    xyz = np.concatenate([p, far])
+    rgb = np.concatenate([rgb, np.full((len(far), 3), 0.9, np.float32)])
+    vps = np.concatenate([v, fv])
+    seed = p[poster][:3]
+    gated = grow(encode_scene(xyz, rgb, vps), seed)
+    np.testing.assert_array_equal(gated.point_mask[: len(p)], poster)
+    flood = grow(encode_scene(xyz, rgb, vps, RegionGrowingConfig(seed_chroma_tol=None)), seed)
+    assert flood.point_mask[: len(p)].all()
+
+
+def test_given_normals_are_used_and_oriented():
+    xyz, rgb, vps, label = _two_boxes_and_far_marker()
+    # outward normals of the sampled faces, flipped on purpose: orientation comes from the views
+    out_n = vps - xyz
+    g = encode_scene(xyz, rgb, vps, normals=-out_n)
+    np.testing.assert_allclose(g.normals[g.point_voxel], out_n / np.linalg.norm(out_n, axis=1, keepdims=True), atol=1e-12)
+    seeds = xyz[np.flatnonzero(label == 1)[[0, 100]]]
+    np.testing.assert_array_equal(grow(g, seeds).point_mask, label == 1)
+    with pytest.raises(ValueError, match="normals"):
+        encode_scene(xyz, rgb, vps, normals=out_n[:3])
