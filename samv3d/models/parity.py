@@ -25,6 +25,7 @@ __all__ = ["RUNNERS", "MANIFESTS", "resolve", "run_case", "write_manifest", "mai
 RUNNERS: dict[str, str] = {
     "vggt_tiny": "samv3d.models.vggt.parity:run",
     "sam_tiny": "samv3d.models.sam.parity:run",
+    "samv_tiny": "samv3d.models.samv_parity:run",
 }
 
 # manifest name -> "module:function(name) -> {"keys": {name: shape}, ...}"
@@ -32,6 +33,8 @@ MANIFESTS: dict[str, str] = {
     "vggt_1b": "samv3d.models.vggt.parity:manifest",
     "vggt_1b_no_track": "samv3d.models.vggt.parity:manifest",
     **{f"sam_vit_{v}": "samv3d.models.sam.parity:manifest" for v in "blh"},
+    "samv_trainable": "samv3d.models.samv_parity:manifest",
+    "samv_full_model": "samv3d.models.samv_parity:manifest",
 }
 
 
@@ -50,13 +53,20 @@ def _case_name(case: dict) -> str:
     raise KeyError(f"no parity runner for case {name!r}; known: {', '.join(sorted(RUNNERS))}")
 
 
-def run_case(case: dict | str | Path) -> dict:
-    """Run one golden case (a dict or a path to a ``.pt``) and return its outputs."""
+def run_case(case: dict | str | Path, slim: str | Path | None = None) -> dict:
+    """Run one golden case (a dict or a path to a ``.pt``) and return its outputs.
+
+    ``slim``: a SAM-V slim checkpoint loaded through the real loader on top of the case's base
+    weights (runners that accept a ``slim`` keyword only, i.e. SAM-V cases).
+    """
     import torch
 
     if not isinstance(case, dict):
         case = torch.load(Path(case), map_location="cpu", weights_only=True)
-    return resolve(RUNNERS[_case_name(case)])(case)
+    runner = resolve(RUNNERS[_case_name(case)])
+    if slim is not None:
+        return runner(case, slim=slim)
+    return runner(case)
 
 
 def write_manifest(name: str, out: str | Path) -> dict:
@@ -75,6 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("case", nargs="?", help="golden case file (.pt)")
     p.add_argument("--manifest", help=f"write a full-size layout instead ({', '.join(sorted(MANIFESTS))})")
     p.add_argument("-o", "--output", required=True, help="output .pt (case) or .json (manifest)")
+    p.add_argument("--slim", metavar="FILE", help="SAM-V cases: load the case's base weights, then this slim checkpoint")
     a = p.parse_args(argv)
     if bool(a.case) == bool(a.manifest):
         p.error("give either a case file or --manifest NAME")
@@ -87,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
 
         from samv3d.io.atomic import atomic_path
 
-        outputs = run_case(a.case)
+        outputs = run_case(a.case, slim=a.slim)
         with atomic_path(Path(a.output)) as tmp:
             torch.save(outputs, tmp)
         print(f"{a.case}: {len(outputs)} output keys -> {a.output}")
