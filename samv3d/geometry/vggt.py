@@ -52,7 +52,8 @@ class VGGTTokens:
 
     Attributes
     ----------
-    layers : list of (1, S, P, 2C) tensors or None (layers not kept)
+    layers : list of (1, S, P, 2C) tensors or None (layers not kept); bf16/fp16 when the
+        aggregator ran under autocast
     patch_start_idx : int (5)
     images : (S, 3, h, w) float tensor, the network input in [0, 1]
     boxes : (S, 4) float64 content boxes ``(x0, y0, x1, y1)`` in network pixels (edges)
@@ -236,6 +237,15 @@ class VGGTGeometry:
         self.keep_layers = keep_layers
         self.interp = interp
         self.points = points
+
+    @classmethod
+    def from_checkpoint(cls, path=None, device: str | torch.device | None = None, **kwargs) -> "VGGTGeometry":
+        """Load VGGT-1B (explicit ``path``, else ``$SAMV3D_HOME`` / ``~/.cache/samv3d``; no track
+        head) and wrap it. Raises ``MissingWeightsError`` saying where to get ``model.pt``."""
+        from samv3d.models.vggt import load_vggt
+
+        dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return cls(load_vggt(path, device=dev, enable_track=False), device=dev, **kwargs)
 
     @torch.no_grad()
     def run(self, frames: Frames, sensor_depth: np.ndarray | None = None, scale: float | None = None) -> tuple[Geometry, VGGTTokens]:

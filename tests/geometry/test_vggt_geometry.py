@@ -123,7 +123,11 @@ def test_metric_rescale_from_sensor_and_user_scale(model):
         metric_scale_from_depth(g0.depth, g0.confidence, np.zeros_like(g0.depth))
 
 
-def test_bad_arguments(model):
+def test_bad_arguments(model, tmp_path):
+    from samv3d.errors import MissingWeightsError
+
+    with pytest.raises(MissingWeightsError, match="nope.pt not found.*VGGT-1B"):
+        VGGTGeometry.from_checkpoint(tmp_path / "nope.pt", device="cpu")
     with pytest.raises(ValueError, match="mode"):
         VGGTGeometry(model, mode="stretch")
     with pytest.raises(ValueError, match="multiple of 14"):

@@ -83,7 +83,7 @@ class CameraHead(nn.Module):
         last = aggregated_tokens_list[-1]
         if last is None:
             raise ValueError("the camera head needs the aggregator's last layer")
-        tokens = self.token_norm(last[:, :, 0])
+        tokens = self.token_norm(last[:, :, 0].float())
         B, S, _ = tokens.shape
         raw = None
         out = []

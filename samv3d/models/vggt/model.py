@@ -143,7 +143,8 @@ class VGGT(nn.Module):
         -------
         dict with ``pose_enc (B, S, 9)``, ``pose_enc_list``, ``depth (B, S, H, W, 1)``,
         ``depth_conf (B, S, H, W)``, ``world_points (B, S, H, W, 3)``, ``world_points_conf``,
-        ``aggregated_tokens_list``, ``patch_start_idx``, ``images`` (batched input) and, with
+        ``aggregated_tokens_list`` (in the autocast dtype when autocast is on), ``patch_start_idx``,
+        ``images`` (batched input) and, with
         query points, ``track (B, S, N, 2)``, ``vis``, ``conf``.
         """
         if images.ndim == 4:
@@ -161,8 +162,8 @@ class VGGT(nn.Module):
         use_amp = autocast_dtype is not None and images.device.type == "cuda" and autocast_dtype != torch.float32
         with torch.autocast("cuda", dtype=autocast_dtype or torch.bfloat16, enabled=use_amp):
             tokens, psi = self.aggregator(images, keep_layers=keep)
-        if use_amp:
-            tokens = [None if t is None else t.float() for t in tokens]
+        # under autocast the kept layers stay in bf16/fp16 (half the memory); each head reads them
+        # in fp32 (the DPT heads convert per frame chunk, the camera head only the camera tokens)
         out: dict = {"aggregated_tokens_list": tokens, "patch_start_idx": psi}
         with torch.autocast("cuda", enabled=False):
             if self.camera_head is not None:
