@@ -117,8 +117,12 @@ def test_metric_rescale_from_sensor_and_user_scale(model):
     np.testing.assert_allclose(z, g1.depth[1].reshape(-1), rtol=1e-4)
     u, v = np.meshgrid(np.arange(64), np.arange(48))
     np.testing.assert_allclose(uv[:, 0], u.reshape(-1), atol=1e-3)
-    g2, _ = VGGTGeometry(model, mode="crop", image_size=56).run(fr, scale=0.5)
+    g2, _ = VGGTGeometry(model, mode="crop", image_size=56, points="head").run(fr, scale=0.5)
     np.testing.assert_allclose(g2.depth, g0.depth * 0.5, rtol=1e-6)
+    assert g2.points.shape == (2, 48, 64, 3) and np.isfinite(g2.points).all()
+    with torch.no_grad():  # point head resampled to the frame, then scaled
+        wp = model(preprocess_frames(fr, "crop", 56)[0][None])["world_points"][0, 0].numpy()
+    assert np.abs(g2.points[0]).max() <= 0.5 * np.abs(wp).max() + 1e-5
     with pytest.raises(ValueError, match="at least"):
         metric_scale_from_depth(g0.depth, g0.confidence, np.zeros_like(g0.depth))
 

@@ -96,3 +96,17 @@ def test_build_follows_config_not_golden_sizes(case):
     assert out["world_points"].shape == (1, 2, 28, 42, 3)
     assert len(out["aggregated_tokens_list"]) == 4 and out["aggregated_tokens_list"][0].shape == (1, 2, 5 + 6, 96)
     assert torch.all(out["depth_conf"] > 1)
+
+
+def test_runner_handles_a_conv_patch_embed_case(case):
+    # a case built with Aggregator(patch_embed="conv") and no DINO: runs from its config alone
+    cfg = json.loads(json.dumps(case["config"]))
+    cfg.pop("patch_embed")
+    cfg["aggregator"]["kwargs"]["patch_embed"] = "conv"
+    model = build_from_config(cfg)
+    sd = model.state_dict()
+    assert "aggregator.patch_embed.proj.weight" in sd and not any(k.startswith("aggregator.patch_embed.blocks") for k in sd)
+    fake = {"case": "vggt_tiny", "config": cfg, "state_dict": sd, "inputs": case["inputs"], "outputs": None}
+    out = run(fake)
+    assert out["aggregator.patch_embed.out"].shape == (6, 20, 32)
+    assert out["depth"].shape == case["outputs"]["depth"].shape

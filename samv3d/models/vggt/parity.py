@@ -87,18 +87,24 @@ def run(case: Mapping[str, Any]) -> dict:
         imgs = preds["images"]
         B, S, _, H, W = imgs.shape
         x = (imgs - model.aggregator._resnet_mean) / model.aggregator._resnet_std
-        pe_out = model.aggregator.patch_embed(x.reshape(B * S, 3, H, W))
-        pos = model.aggregator.patch_embed.interpolate_pos_encoding(pe_out["x_norm_patchtokens"].shape[1], H, W, torch.float32)
+        pe = model.aggregator.patch_embed
+        pe_out = pe(x.reshape(B * S, 3, H, W))
     for h in hooks:
         h.remove()
-    out: dict[str, Any] = {
-        "aggregator.patch_embed.x_norm_patchtokens": pe_out["x_norm_patchtokens"],
-        "aggregator.patch_embed.x_norm_clstoken(unused_by_vggt)": pe_out["x_norm_clstoken"],
-        "aggregator.patch_embed.x_norm_regtokens(unused_by_vggt)": pe_out["x_norm_regtokens"],
-        "aggregator.patch_embed.interpolated_pos_embed": pos,
-        "patch_start_idx": int(preds["patch_start_idx"]),
-        "aggregated_tokens_list": list(preds["aggregated_tokens_list"]),
-    }
+    out: dict[str, Any] = {}
+    if isinstance(pe_out, dict):  # DINO patch embed (a "conv" one returns plain tokens)
+        with torch.no_grad():
+            pos = pe.interpolate_pos_encoding(pe_out["x_norm_patchtokens"].shape[1], H, W, torch.float32)
+        out.update({
+            "aggregator.patch_embed.x_norm_patchtokens": pe_out["x_norm_patchtokens"],
+            "aggregator.patch_embed.x_norm_clstoken(unused_by_vggt)": pe_out["x_norm_clstoken"],
+            "aggregator.patch_embed.x_norm_regtokens(unused_by_vggt)": pe_out["x_norm_regtokens"],
+            "aggregator.patch_embed.interpolated_pos_embed": pos,
+        })
+    else:
+        out["aggregator.patch_embed.out"] = pe_out
+    out["patch_start_idx"] = int(preds["patch_start_idx"])
+    out["aggregated_tokens_list"] = list(preds["aggregated_tokens_list"])
     for k in ("pose_enc", "pose_enc_list", "depth", "depth_conf", "world_points", "world_points_conf"):
         if k in preds:
             out[k] = preds[k]
