@@ -633,9 +633,16 @@ def render_points_open3d(
 
 
 def _object_scores(imap, consistency: dict | None) -> dict[int, float]:
-    """id -> consistency score: ``consistency`` if given, else each object's ``consistency``
+    """id -> consistency score: ``consistency`` if given (a ``ConsistencyReport``, its JSON
+    document or ``{id: score}``), else each object's ``consistency``
     attribute or ``meta["consistency"]`` (falling back to its ``score``)."""
     if consistency is not None:
+        # a mapping.consistency.ConsistencyReport, its JSON document, or {id: score}
+        objs = getattr(consistency, "objects", None)
+        if objs is None and isinstance(consistency, dict) and isinstance(consistency.get("objects"), list):
+            objs = consistency["objects"]
+        if objs is not None:
+            return {int(o["id"]): float(o["score"]) for o in objs if o.get("score") is not None}
         return {int(k): float(v) for k, v in dict(consistency).items()}
     out = {}
     for o in getattr(imap, "objects", []) or []:

@@ -72,6 +72,26 @@ def _load_meshes(map_path):
     return out
 
 
+def _load_consistency(map_path):
+    """``scene.map/consistency.json`` (``mapping.consistency`` report) or None (then each
+    object's own score is used)."""
+    import json
+    from pathlib import Path
+
+    from mapping.io import map_dir_for
+    from samv3d.errors import InputError
+
+    f = map_dir_for(Path(map_path)) / "consistency.json"
+    if not f.is_file():
+        log.warning("%s not found: --color consistency shows each object's fusion score instead", f)
+        return None
+    try:
+        doc = json.loads(f.read_text())
+        return {int(o["id"]): float(o["score"]) for o in doc["objects"]}
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise InputError(f"{f}: not a consistency report ({e})") from e
+
+
 def run(args) -> int:
     from mapping.io import load_map
     from samv3d.errors import InputError
@@ -92,6 +112,8 @@ def run(args) -> int:
         raise InputError("nothing to render: give --views N > 0, --frames or --topdown")
     check_writable(f"{args.out}/x.png")
     kw = {"backend": args.backend, "point_size": args.point_size}
+    if args.color == "consistency":
+        kw["consistency"] = _load_consistency(args.map)
     if args.backend == "mesh":
         kw["meshes"] = _load_meshes(args.map)
     t0 = time.perf_counter()

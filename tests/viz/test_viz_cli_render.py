@@ -70,3 +70,24 @@ def test_render_bad_input(tmp_path, saved_map, capsys):
     assert "nothing to render" in capsys.readouterr().err
     assert main(["render", str(mdir), "-o", str(tmp_path / "o"), "--backend", "mesh"]) == 2
     assert "meshes" in capsys.readouterr().err
+
+
+def test_render_consistency_colours_from_report(saved_map, tmp_path):
+    import json
+    import shutil
+
+    from viz.colors import scalar_colors
+
+    mdir, m = saved_map
+    local = tmp_path / "scene.map"
+    shutil.copytree(mdir, local)
+    ids = [int(i) for i in m.ids]
+    scores = {i: (0.0 if k % 2 == 0 else 1.0) for k, i in enumerate(ids)}
+    (local / "consistency.json").write_text(json.dumps({"objects": [{"id": i, "score": s} for i, s in scores.items()]}))
+    out = tmp_path / "rc"
+    assert main(["render", str(local), "-o", str(out), "--views", "0", "--frames", "--color", "consistency", "-q"]) == 0
+    img = np.asarray(Image.open(out / "frames" / f"{m.frame_names[0]}.png")).reshape(-1, 3)
+    lo, hi = scalar_colors(np.array([0.0, 1.0]), 0, 1)
+    assert np.all(img == lo, axis=1).sum() > 50 and np.all(img == hi, axis=1).sum() > 50
+    (local / "consistency.json").write_text("{not json")
+    assert main(["render", str(local), "-o", str(out), "--views", "0", "--frames", "--color", "consistency", "-q"]) == 2

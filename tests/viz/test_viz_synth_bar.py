@@ -51,3 +51,25 @@ def test_mesh_render_of_gt_meshes_is_exact(synth_small):
         # depth agrees with the scene's own ray-cast where an object was hit
         obj = gt > 0
         np.testing.assert_allclose(r.depth[obj], synth_small.depth_clean[f][obj], rtol=1e-4, atol=1e-5)
+
+
+def test_mesh_backend_on_the_maps_own_meshes_via_cli(synth_small, fused_map, tmp_path):
+    """The second render path end to end: ``mapping.mesh`` object meshes in ``scene.map/meshes``,
+    ray-cast by ``samv3d render --backend mesh --frames``, decoded from the PNGs."""
+    from PIL import Image
+
+    from mapping.io import save_map
+    from mapping.mesh import export_meshes
+    from samv3d.cli import main
+
+    sc = synth_small.scene
+    ply = tmp_path / "scene.ply"
+    save_map(fused_map, ply)
+    export_meshes(fused_map, sc.geometry, sc.frames, tmp_path / "scene.map")
+    out = tmp_path / "renders"
+    assert main(["render", str(tmp_path / "scene.map"), "-o", str(out), "--views", "0", "--frames", "--backend", "mesh", "-q"]) == 0
+    for f, name in enumerate(sc.frames.names):
+        ids = ids_from_colors(np.asarray(Image.open(out / "frames" / f"{name}.png")))
+        gt = synth_small.labels[f]
+        for i, v in _ious(ids, gt, synth_small.visible_ids(f)).items():
+            assert v >= (0.85 if (gt == i).sum() >= 200 else 0.65), (f, i, v)
