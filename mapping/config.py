@@ -68,6 +68,11 @@ class LiftConfig:
         What boundary pixels become: ``"abstain"`` keeps them as geometry that casts no
         instance vote (the default; the scene cloud has no holes at object edges), ``"drop"``
         removes the points entirely.
+    boundary_soft_px : float
+        Soft boundary down-weighting: a pixel's vote is scaled by ``clip((d + 0.5) /
+        boundary_soft_px, 0.05, 1)`` with ``d`` its distance in pixels to the nearest label
+        change. Boundary pixels still vote (a surface seen only near a mask edge keeps its label)
+        but count less than interior evidence from other views. 0 disables.
     pixel_stride : int
         Lift every ``pixel_stride``-th pixel in u and v (1 = all). A speed knob for previews.
     """
@@ -79,6 +84,7 @@ class LiftConfig:
     flying_pixel_jump: float = 0.05
     boundary_erosion_px: int = 0
     boundary_mode: str = "abstain"
+    boundary_soft_px: float = 0.0
     pixel_stride: int = 1
 
     def __post_init__(self) -> None:
@@ -94,6 +100,8 @@ class LiftConfig:
             raise ValueError(f"LiftConfig.boundary_erosion_px must be a non-negative integer, got {self.boundary_erosion_px}")
         if self.boundary_mode not in ("abstain", "drop"):
             raise ValueError(f"LiftConfig.boundary_mode must be 'abstain' or 'drop', got {self.boundary_mode!r}")
+        if not (self.boundary_soft_px >= 0 and math.isfinite(self.boundary_soft_px)):
+            raise ValueError(f"LiftConfig.boundary_soft_px must be >= 0, got {self.boundary_soft_px}")
         if int(self.pixel_stride) != self.pixel_stride or self.pixel_stride < 1:
             raise ValueError(f"LiftConfig.pixel_stride must be a positive integer, got {self.pixel_stride}")
 
@@ -125,7 +133,10 @@ class FuseConfig:
     background_weight : float
         Score of the "no mask here" evidence: a lifted pixel covered by no mask votes
         ``confidence x background_weight`` for background. 0 = masks only (absence of a mask
-        is not evidence).
+        is not evidence). The default 0.5 says a missing mask is weaker evidence than a mask
+        (segmenters miss objects in some views far more often than they paint background):
+        on synthetic scenes with 10 % of object-views dropped it raised the worst per-object
+        IoU by ~0.1 and it also helps with ground-truth masks (contact voxels).
     vote_threshold : float
         A voxel takes the winning instance only when that instance's share of the voxel's total
         vote weight (background included) is >= this; otherwise it is unassigned (-1). Exact
@@ -159,7 +170,7 @@ class FuseConfig:
 
     voxel_size: float | None = None
     use_confidence: bool = True
-    background_weight: float = 1.0
+    background_weight: float = 0.5
     vote_threshold: float = 0.5
     merge_overlap: float | None = 0.8
     support_share: float = 0.3

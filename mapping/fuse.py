@@ -195,6 +195,7 @@ class VoxelVotes:
                 uk, c = np.unique(pts.mask_track.astype(np.int64) * F + fr, return_counts=True)
                 self.track_frame_counts.append(np.stack([uk // F, uk % F, c], axis=1))
         conf = pts.conf if self.use_confidence else np.ones(M, np.float32)
+        conf = conf * pts.weight
         bg = np.where(pts.labelled, np.float32(self.background_weight), np.float32(0.0))
         # rows: one per (point, covering mask); one background/abstain row for uncovered points.
         # S rows (float32, one column per row): x y z r g b conf weight [first-row flag]

@@ -48,6 +48,9 @@ class LiftedPoints:
         z-depth of the source pixel.
     conf : (M,) float32
         Depth confidence of the source pixel (1 when the geometry has none).
+    weight : (M,) float32
+        Evidence weight of the point's vote in [0.05, 1]: 1, or lower near mask boundaries with
+        ``LiftConfig.boundary_soft_px`` (fusion multiplies the vote by it).
     labelled : (M,) bool
         True when the point carries mask evidence: its mask set below (possibly empty = "no
         object here") is meaningful. False for ``tracks=None`` and for pixels near mask
@@ -79,6 +82,7 @@ class LiftedPoints:
     pixel: np.ndarray
     depth: np.ndarray
     conf: np.ndarray
+    weight: np.ndarray
     labelled: np.ndarray
     mask_ptr: np.ndarray
     mask_track: np.ndarray
@@ -179,6 +183,7 @@ class LiftedPoints:
             pixel=np.concatenate([p.pixel for p in parts]),
             depth=np.concatenate([p.depth for p in parts]),
             conf=np.concatenate([p.conf for p in parts]),
+            weight=np.concatenate([p.weight for p in parts]),
             labelled=np.concatenate([p.labelled for p in parts]),
             mask_ptr=np.concatenate(ptr).astype(np.int64),
             mask_track=np.concatenate([p.mask_track for p in parts]),
@@ -195,7 +200,7 @@ def _empty(sizes: np.ndarray, track_ids: np.ndarray) -> LiftedPoints:
     return LiftedPoints(
         xyz=np.zeros((0, 3), np.float32), rgb=np.zeros((0, 3), np.uint8), frame=np.zeros(0, np.int32),
         pixel=np.zeros((0, 2), np.int32), depth=np.zeros(0, np.float32), conf=np.zeros(0, np.float32),
-        labelled=np.zeros(0, bool), mask_ptr=np.zeros(1, np.int64), mask_track=np.zeros(0, np.int32),
+        weight=np.zeros(0, np.float32), labelled=np.zeros(0, bool), mask_ptr=np.zeros(1, np.int64), mask_track=np.zeros(0, np.int32),
         mask_score=np.zeros(0, np.float32), primary_track=np.zeros(0, np.int32),
         primary_score=np.zeros(0, np.float32), track_ids=np.asarray(track_ids, np.int64),
         sizes=np.asarray(sizes, np.int64), report={k: 0 for k in FILTERS} | {"pixels": 0, "points": 0},
@@ -279,6 +284,16 @@ def _closer_neighbour(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarr
         return valid & (nmin < d * (1.0 - jump))
 
 
+def _boundary_weight(code_map: np.ndarray, soft_px: float) -> np.ndarray:
+    """(H, W) float32 evidence weight ``clip((dist + 0.5) / soft_px, 0.05, 1)`` where ``dist`` is
+    the Euclidean pixel distance to the nearest label change (both sides of an edge are at 0)."""
+    import cv2
+
+    edge = _boundary(code_map, 1)
+    dist = cv2.distanceTransform((~edge).astype(np.uint8), cv2.DIST_L2, 3)
+    return np.clip((dist + 0.5) / soft_px, 0.05, 1.0).astype(np.float32)
+
+
 def _boundary(code_map: np.ndarray, r: int) -> np.ndarray:
     """(H, W) bool: pixels within Chebyshev distance ``r`` of a change of label."""
     import cv2
@@ -341,10 +356,11 @@ def _lift_one(
 
     # masks of this frame -> (pixel, track) pairs
     labelled_full = None
+    weight_full = None
     if masks is not None:
         mpix, mk = _mask_pixels(masks, mask_size, H, W)
         labelled_full = np.ones((H, W), dtype=bool)
-        if cfg.boundary_erosion_px > 0:
+        if cfg.boundary_erosion_px > 0 or cfg.boundary_soft_px > 0:
             # exclusive code map, best score on top (as Tracks.label_map), local codes 1..n
             code = np.zeros(H * W, dtype=np.uint16 if len(masks) < 65535 else np.int32)
             if len(mpix):
@@ -354,12 +370,15 @@ def _lift_one(
             code = code.reshape(H, W)
             if code.dtype != np.uint16:
                 code = code.astype(np.float32)
-            bnd = _boundary(code, int(cfg.boundary_erosion_px))
-            n_b = int((keep & bnd).sum())
-            report["mask_boundary"] = n_b
-            if cfg.boundary_mode == "drop":
-                keep &= ~bnd
-            labelled_full = ~bnd
+            if cfg.boundary_erosion_px > 0:
+                bnd = _boundary(code, int(cfg.boundary_erosion_px))
+                n_b = int((keep & bnd).sum())
+                report["mask_boundary"] = n_b
+                if cfg.boundary_mode == "drop":
+                    keep &= ~bnd
+                labelled_full = ~bnd
+            if cfg.boundary_soft_px > 0:
+                weight_full = _boundary_weight(code, float(cfg.boundary_soft_px))
 
     flat = np.flatnonzero(keep)
     v = (flat // W).astype(np.int64)
@@ -423,6 +442,7 @@ def _lift_one(
         pixel=np.stack([u, v], axis=1).astype(np.int32),
         depth=z.astype(np.float32),
         conf=conf_full.reshape(-1)[flat].astype(np.float32),
+        weight=np.ones(M, np.float32) if weight_full is None else weight_full.reshape(-1)[flat],
         labelled=labelled,
         mask_ptr=ptr,
         mask_track=mtrack,
