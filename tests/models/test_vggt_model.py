@@ -178,6 +178,20 @@ def test_load_vggt_strict_prefix_and_errors(tmp_path, monkeypatch):
         load_vggt(None)
 
 
+def test_load_vggt_bf16_aggregator(tmp_path):
+    ref = tiny()
+    path = tmp_path / "model.pt"
+    torch.save(ref.state_dict(), path)
+    m = load_vggt(path, enable_track=False, aggregator_dtype=torch.bfloat16, **TINY)
+    assert m.aggregator.camera_token.dtype == torch.bfloat16 and m.aggregator._resnet_mean.dtype == torch.float32
+    assert m.depth_head.norm.weight.dtype == torch.float32
+    x = torch.rand(1, 2, 3, 28, 28)
+    with torch.no_grad():
+        a, b = ref(x), m(x)
+    assert b["depth"].dtype == torch.float32
+    assert ((a["depth"] - b["depth"]).abs() / a["depth"]).max() < 0.05
+
+
 def test_load_vggt_safetensors(tmp_path):
     st = pytest.importorskip("safetensors.torch")
     ref = tiny()

@@ -115,7 +115,8 @@ class Aggregator(nn.Module):
     def embed_patches(self, images: Tensor) -> Tensor:
         """(B, S, 3, H, W) in [0, 1] -> patch tokens (B*S, h*w, C) (ImageNet-normalised first)."""
         B, S, C, H, W = images.shape
-        x = (images - self._resnet_mean) / self._resnet_std
+        x = (images.float() - self._resnet_mean.float()) / self._resnet_std.float()
+        x = x.to(self.camera_token.dtype)  # bf16/fp16 weights (load_vggt(dtype=...)) take same-dtype input
         out = self.patch_embed(x.reshape(B * S, C, H, W))
         return out["x_norm_patchtokens"] if isinstance(out, dict) else out
 

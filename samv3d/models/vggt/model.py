@@ -187,6 +187,7 @@ def load_vggt(
     *,
     device: str | torch.device = "cpu",
     enable_track: bool = True,
+    aggregator_dtype: torch.dtype | None = None,
     **kwargs,
 ) -> VGGT:
     """Build VGGT-1B (or a configured VGGT) and load an official checkpoint strictly.
@@ -197,6 +198,9 @@ def load_vggt(
         :func:`samv3d.weights.find_weights` (``$SAMV3D_HOME``, ``~/.cache/samv3d``).
     device : where the model ends up (built on the meta device first, so no 5 GB random init).
     enable_track : set False to drop the track head (its keys in the file are then ignored).
+    aggregator_dtype : e.g. ``torch.bfloat16`` to store the aggregator's parameters (909 M of the
+        1.26 B) in half precision: 1.8 GB instead of 3.6 GB on the GPU. Its buffers (ImageNet
+        mean/std) and all heads stay fp32; inputs are normalised in fp32 and then cast.
     kwargs : :class:`VGGT` constructor overrides.
 
     Raises
@@ -218,4 +222,8 @@ def load_vggt(
 
     model.aggregator._resnet_mean = torch.tensor(IMAGENET_MEAN).view(1, 1, 3, 1, 1)
     model.aggregator._resnet_std = torch.tensor(IMAGENET_STD).view(1, 1, 3, 1, 1)
-    return model.to(device).eval()
+    model = model.to(device)
+    if aggregator_dtype is not None:
+        for prm in model.aggregator.parameters():
+            prm.data = prm.data.to(aggregator_dtype)
+    return model.eval()
