@@ -15,7 +15,6 @@ import numpy as np
 
 from samv3d.scene import Cameras
 from viz.camera import OrthoCamera, estimate_up, fit_radius, orbit_cameras, scene_bounds, topdown_camera
-from viz.colors import BACKGROUND
 from viz.render import Render, render_instance_map
 
 __all__ = [
@@ -161,6 +160,7 @@ def write_renders(
     size: tuple[int, int] = (480, 640),
     gif: bool = False,
     progress: bool = True,
+    photos: dict | None = None,
     **kw,
 ) -> list[Path]:
     """Write PNG renders of an instance map into ``out_dir``; returns the written paths.
@@ -169,7 +169,10 @@ def write_renders(
       with ``gif=True``;
     - ``topdown.png`` with ``topdown=True`` (object ids at centroids);
     - ``frames/<image stem>.png`` with ``frames=True``: one per input frame, at that frame's
-      resolution and viewpoint.
+      resolution and viewpoint, plus ``frames_sheet.png`` (a contact sheet of them);
+    - ``overlays/<image stem>.png`` and ``overlays_sheet.png`` with ``photos`` (``{frame name:
+      (H, W, 3) uint8 photo}``): the reprojection overlay, the fused instances rendered from each
+      photo's own camera and laid over it (frames without a photo are skipped).
 
     Every file is written atomically. ``kw`` goes to :func:`viz.render.render_instance_map`
     (``backend``, ``point_size``, ``meshes``, ``consistency``).
@@ -177,12 +180,14 @@ def write_renders(
     from tqdm import tqdm
 
     from viz.image_io import save_gif, save_png
+    from viz.overlay import contact_sheet, reprojection_overlay
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     mode = "shaded" if shaded else "flat"
     written: list[Path] = []
-    n_total = views + (1 if topdown else 0) + (len(imap.cameras) if frames and getattr(imap, "cameras", None) is not None else 0)
+    n_cams = len(imap.cameras) if getattr(imap, "cameras", None) is not None else 0
+    n_total = views + (1 if topdown else 0) + (n_cams if frames else 0) + (n_cams if photos else 0)
     bar = tqdm(total=n_total, desc="render", unit="view", disable=not progress)
     try:
         if views > 0:
@@ -201,10 +206,31 @@ def write_renders(
             bar.update(1)
         if frames:
             stems = _frame_stems(imap)
-            for i in range(len(imap.cameras)):
+            imgs = []
+            for i in range(n_cams):
                 r = render_instance_map(imap, imap.cameras, i, color=color, mode=mode, **kw)
                 written.append(save_png(out / "frames" / f"{stems[i]}.png", r.rgb))
+                imgs.append(r.rgb)
                 bar.update(1)
+            if imgs:
+                written.append(save_png(out / "frames_sheet.png", contact_sheet(imgs, stems)))
+        if photos:
+            stems = _frame_stems(imap)
+            names = list(getattr(imap, "frame_names", None) or stems)
+            imgs, used = [], []
+            for i in range(n_cams):
+                photo = photos.get(names[i] if i < len(names) else stems[i], photos.get(stems[i]))
+                bar.update(1)
+                if photo is None:
+                    continue
+                over, _ = reprojection_overlay(imap, i, photo, **kw)
+                written.append(save_png(out / "overlays" / f"{stems[i]}.png", over))
+                imgs.append(over)
+                used.append(stems[i])
+            if imgs:
+                written.append(save_png(out / "overlays_sheet.png", contact_sheet(imgs, used)))
+            else:
+                log.warning("no photo matched the map's frame names %s...: no overlays written", names[:3])
     finally:
         bar.close()
     return written

@@ -1,9 +1,10 @@
 """``samv3d render SCENE.map -o renders/``: offscreen PNG renders of an instance map.
 
 Writes ``orbit_000.png ...`` (turntable views), ``orbit.gif`` (``--gif``), ``topdown.png``
-(``--topdown``, object ids at centroids) and ``frames/<image stem>.png`` (``--frames``: one per
-input frame, at its resolution and viewpoint). No display or GPU needed (numpy splatter by
-default).
+(``--topdown``, object ids at centroids), ``frames/<image stem>.png`` (``--frames``: one per
+input frame, at its resolution and viewpoint) and ``overlays/<image stem>.png`` (``--overlay
+SCENE``: the fused instances reprojected onto the input photos). No display or GPU needed (numpy
+splatter by default).
 """
 
 from __future__ import annotations
@@ -43,6 +44,11 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("--shaded", action="store_true", help="Lambert shading and outlines (default: flat, id-decodable)")
     p.add_argument("--size", type=_size, default=(480, 640), metavar="WxH", help="orbit view size (default 640x480)")
     p.add_argument("--gif", action="store_true", help="also write orbit.gif")
+    p.add_argument(
+        "--overlay", metavar="SCENE", default=None,
+        help="scene folder with the input photos: write overlays/<stem>.png, the fused instances "
+        "reprojected onto each photo (and overlays_sheet.png)",
+    )
     p.add_argument("--point-size", type=int, default=None, metavar="PX", help="fixed splat size (default: from the voxel size)")
     p.add_argument(
         "--backend", choices=_BACKENDS, default="points",
@@ -108,8 +114,21 @@ def run(args) -> int:
         raise InputError(f"{args.map}: the instance map has no points")
     if args.frames and imap.cameras is None:
         raise InputError(f"{args.map}: the map has no cameras, so --frames has no viewpoints to render")
-    if args.views == 0 and not args.frames and not args.topdown:
-        raise InputError("nothing to render: give --views N > 0, --frames or --topdown")
+    if args.views == 0 and not args.frames and not args.topdown and not args.overlay:
+        raise InputError("nothing to render: give --views N > 0, --frames, --topdown or --overlay")
+    photos = None
+    if args.overlay:
+        from samv3d.io import load_scene
+
+        if imap.cameras is None:
+            raise InputError(f"{args.map}: the map has no cameras, so --overlay cannot reproject it")
+        scene = load_scene(args.overlay)
+        photos = {n: im for n, im in zip(scene.frames.names, scene.frames.images)}
+        if not set(photos) & set(imap.frame_names):
+            raise InputError(
+                f"{args.overlay}: none of its frames ({', '.join(list(photos)[:3])}...) is a frame of the map "
+                f"({', '.join(imap.frame_names[:3])}...)"
+            )
     check_writable(f"{args.out}/x.png")
     kw = {"backend": args.backend, "point_size": args.point_size}
     if args.color == "consistency":
@@ -120,7 +139,7 @@ def run(args) -> int:
     try:
         paths = write_renders(
             imap, args.out, views=args.views, frames=args.frames, topdown=args.topdown, color=args.color,
-            shaded=args.shaded, size=args.size, gif=args.gif, progress=not args.quiet, **kw,
+            shaded=args.shaded, size=args.size, gif=args.gif, progress=not args.quiet, photos=photos, **kw,
         )
     except RendererUnavailable as e:
         raise InputError(f"--backend open3d: {e}") from e

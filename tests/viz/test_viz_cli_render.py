@@ -91,3 +91,24 @@ def test_render_consistency_colours_from_report(saved_map, tmp_path):
     assert np.all(img == lo, axis=1).sum() > 50 and np.all(img == hi, axis=1).sum() > 50
     (local / "consistency.json").write_text("{not json")
     assert main(["render", str(local), "-o", str(out), "--views", "0", "--frames", "--color", "consistency", "-q"]) == 2
+
+
+def test_render_overlay_on_input_photos(saved_map, synth_small, synth_scene_dir, tmp_path):
+    from viz.colors import id_colors
+
+    mdir, m = saved_map
+    out = tmp_path / "ov"
+    assert main(["render", str(mdir), "-o", str(out), "--views", "0", "--frames", "--overlay", str(synth_scene_dir), "-q"]) == 0
+    assert (out / "overlays_sheet.png").is_file() and (out / "frames_sheet.png").is_file()
+    for f, name in enumerate(synth_small.scene.frames.names):
+        photo = synth_small.scene.frames.images[f]
+        ov = np.asarray(Image.open(out / "overlays" / f"{name}.png"))
+        assert ov.shape == photo.shape
+        changed = np.any(ov != photo, axis=-1)
+        gt_obj = synth_small.labels[f] > 0
+        # the overlay tints the objects and leaves the rest of the photo alone
+        assert changed[gt_obj].mean() > 0.8 and changed[~gt_obj].mean() < 0.1
+        for i in synth_small.visible_ids(f):
+            if (synth_small.labels[f] == i).sum() >= 200:  # each object's outline in its own colour
+                assert np.all(ov == id_colors(i), axis=-1).sum() >= 10, (f, i)
+    assert main(["render", str(mdir), "-o", str(out), "--views", "0", "--overlay", str(tmp_path)]) == 2

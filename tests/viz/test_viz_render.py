@@ -5,7 +5,7 @@ import pytest
 
 from samv3d.scene import Cameras
 from viz.camera import OrthoCamera, intrinsics_from_fov, look_at
-from viz.colors import BACKGROUND, id_colors, ids_from_colors
+from viz.colors import BACKGROUND, ids_from_colors
 from viz.render import fill_pinholes, render_meshes, render_points, splat
 
 H, W = 48, 64
