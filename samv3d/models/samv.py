@@ -49,6 +49,8 @@ __all__ = [
     "TRAINABLE_ONLY_FORMAT",
     "build_samv",
     "build_samv_from_config",
+    "build_tiny_samv",
+    "panorama_to_frames",
     "load_samv",
     "load_slim_checkpoint",
     "trainable_state_dict",
@@ -589,6 +591,44 @@ def build_samv_from_config(config: Mapping[str, Any]) -> SamV:
     bad = [f"{k}={a} (model: {b})" for k, (a, b) in checks.items() if int(a) != int(b)]
     if bad:
         raise ValueError("SAM-V config inconsistent with its SAM/VGGT: " + ", ".join(bad))
+    return model.eval()
+
+
+def build_tiny_samv(seed: int = 0, sam_size: int = 64, sam_dim: int = 16, vggt_dim: int = 16,
+                    fusion_hidden: int = 24) -> SamV:
+    """A tiny random SAM-V for tests and CPU benchmarks: SAM input ``sam_size`` (patch 16, so a
+    ``sam_size / 16`` token grid), VGGT of the matching ``grid * 14`` input with camera and depth
+    heads. Random but non-degenerate weights (zero/constant inits perturbed; finite camera FoV),
+    deterministic for a ``seed`` (the global RNG state is restored)."""
+    from samv3d.models.sam import build_sam_from_config, sam_config
+    from samv3d.models.vggt import VGGT
+
+    if sam_size % 16:
+        raise ValueError(f"sam_size must be a multiple of 16, got {sam_size}")
+    grid = sam_size // 16
+    state = torch.random.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        cfg = sam_config("vit_b", image_size=sam_size, prompt_embed_dim=sam_dim)
+        cfg["image_encoder"]["kwargs"].update(embed_dim=32, depth=2, num_heads=2, window_size=2, global_attn_indexes=[1])
+        cfg["mask_decoder"]["kwargs"]["transformer"]["kwargs"].update(mlp_dim=2 * sam_dim, num_heads=2)
+        cfg["mask_decoder"]["kwargs"]["iou_head_hidden_dim"] = sam_dim
+        sam = build_sam_from_config(cfg)
+        vggt = VGGT(img_size=grid * 14, embed_dim=vggt_dim, depth=2, num_heads=2,
+                    patch_embed_kwargs=dict(depth=1, num_heads=2), camera_kwargs=dict(trunk_depth=1, num_heads=2),
+                    dpt_features=16, dpt_out_channels=(8, 16, 16, 16), intermediate_layer_idx=(0, 1, 1, 1),
+                    enable_track=False)
+        model = SamV(sam, vggt, embed_fusion_hidden=fusion_hidden, fusion_heads=8)
+        with torch.no_grad():
+            for n, prm in model.named_parameters():
+                if prm.ndim <= 1 or "token" in n or "pos_embed" in n or "rel_pos" in n:
+                    prm.add_(0.2 * torch.randn_like(prm))
+            for mlp in model.sam.mask_decoder.output_hypernetworks_mlps:  # logits of O(1)
+                mlp.layers[-1].weight.mul_(4.0)
+            model.vggt.camera_head.pose_branch.fc2.weight.mul_(0.01)
+            model.vggt.camera_head.pose_branch.fc2.bias[7:] = 0.3
+    finally:
+        torch.random.set_rng_state(state)
     return model.eval()
 
 
