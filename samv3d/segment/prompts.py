@@ -149,27 +149,29 @@ def pole_plus_diverse(mask: np.ndarray, n: int = 5) -> np.ndarray:
     m = _as_mask(mask)
     crop, y0, x0 = _crop(m)
     off = np.array([x0, y0], np.float32)
-    fg = foreground_xy(crop)
-    if len(fg) <= n:
-        return pad_points(fg, n) + off
+    ys, xs = np.nonzero(crop)  # raster order
+    if len(xs) <= n:
+        return pad_points(np.stack([xs, ys], axis=1), n) + off
     dt = distance_transform(crop)
-    seed = _pole_in_crop(crop, dt, fg)
-    fx, fy = fg[:, 0].astype(np.int64), fg[:, 1].astype(np.int64)
-    fg_dt = dt[fy, fx]
     dmax = float(dt.max())
-    cand = fg
-    cand_dt = fg_dt
+    if dmax <= 0.0:  # cannot happen for a non-empty mask; kept for the spec's rule
+        sx, sy = float(xs[0]), float(ys[0])
+    else:
+        sy, sx = (float(v) for v in np.unravel_index(int(np.argmax(dt)), dt.shape))
+    fg_dt = dt[ys, xs]
     if dmax > 0.0:
         keep = fg_dt >= max(1.0, 0.35 * dmax)
         if keep.any():
-            cand, cand_dt = fg[keep], fg_dt[keep]
+            xs, ys, fg_dt = xs[keep], ys[keep], fg_dt[keep]
+    # float32 throughout, like upstream (squared distances are exact integers in float32)
+    cx, cy = xs.astype(np.float32), ys.astype(np.float32)
     with np.errstate(over="ignore"):  # FLT_MAX distances (no background) overflow to inf, as upstream
-        half_dt2 = np.float32(0.5) * (cand_dt * cand_dt)
+        half_dt2 = np.float32(0.5) * (fg_dt * fg_dt)
     # the pole is always a candidate (dt = dt_max >= the cut); track selection by candidate index
-    used = np.zeros(len(cand), dtype=bool)
-    used[(cand[:, 0] == seed[0]) & (cand[:, 1] == seed[1])] = True
-    selected = [seed]
-    min_d2 = ((cand - seed) ** 2).sum(axis=1, dtype=np.float32)
+    used = (cx == sx) & (cy == sy)
+    selected = [(sx, sy)]
+    dx, dy = cx - np.float32(sx), cy - np.float32(sy)
+    min_d2 = dx * dx + dy * dy
     while len(selected) < n:
         with np.errstate(over="ignore", invalid="ignore"):
             score = min_d2 + half_dt2
@@ -180,10 +182,11 @@ def pole_plus_diverse(mask: np.ndarray, n: int = 5) -> np.ndarray:
                 break
             i = int(free[0])
         used[i] = True
-        p = cand[i]
-        selected.append(p.copy())
-        np.minimum(min_d2, ((cand - p) ** 2).sum(axis=1, dtype=np.float32), out=min_d2)
-    return pad_points(np.stack(selected), n) + off
+        px, py = cx[i], cy[i]
+        selected.append((float(px), float(py)))
+        dx, dy = cx - px, cy - py
+        np.minimum(min_d2, dx * dx + dy * dy, out=min_d2)
+    return pad_points(np.asarray(selected, np.float32), n) + off
 
 
 # --------------------------------------------------------------------------------------------
