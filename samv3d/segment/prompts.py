@@ -274,8 +274,8 @@ def prompts_from_labels(
 
     Parameters
     ----------
-    labels : sequence of (H, W) integer label maps (0 = none, ids consistent across frames), or
-        :class:`samv3d.scene.Tracks` (consistent).
+    labels : sequence of (H, W) integer label maps (0 = none, ids consistent across frames),
+        :class:`samv3d.scene.Tracks` (consistent) or a :class:`samv3d.scene.Scene` with labels.
     n : int
         Points per group.
     frame : "largest" | "first" | int
@@ -290,9 +290,15 @@ def prompts_from_labels(
     list of PromptGroup, in ascending object-id order, ``prompt_id`` 0..M-1, ``object_id`` set,
     ``kind = method``, all labels positive, points in that frame's original pixels.
     """
-    from samv3d.scene import Tracks
+    from samv3d.scene import Scene, Tracks
 
     n = _check_n(n)
+    if isinstance(labels, Scene):
+        if labels.labels is None:
+            raise ValueError(f"scene {labels.path} has no labels to sample prompts from")
+        if not labels.labels_consistent:
+            raise ValueError("prompts_from_labels needs label ids that are consistent across frames")
+        labels = labels.labels
     if method not in METHODS:
         raise ValueError(f"unknown prompt sampling method {method!r}; choose one of {', '.join(METHODS)}")
     rng = np.random.default_rng(0) if rng is None else rng

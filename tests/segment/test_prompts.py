@@ -213,6 +213,13 @@ def test_prompts_from_labels_largest_first_and_fixed_frame():
     assert all(np.array_equal(g.points, h.points) for g, h in zip(groups, via_tracks))
     with pytest.raises(ValueError, match="frame"):
         P.prompts_from_labels([a, b], frame=2)
+    # a Scene with labels
+    from samv3d.scene import Frames, Scene
+
+    sc = Scene(Frames([np.zeros((20, 24, 3), np.uint8)] * 2), labels=[a, b])
+    assert [(g.object_id, g.frame) for g in P.prompts_from_labels(sc, n=2)] == [(3, 0), (7, 1)]
+    with pytest.raises(ValueError, match="consistent"):
+        P.prompts_from_labels(sc.replace(labels_consistent=False))
 
 
 def test_prompt_group_and_frame_arithmetic():
