@@ -150,7 +150,7 @@ class Aggregator(nn.Module):
             # positions are (row+1, col+1); tables gathered once and shared by all 2*depth blocks
             grid_pos = patch_positions(1, H // p, W // p, self.patch_start_idx, device=images.device)
             head_dim = C // self.frame_blocks[0].attn.num_heads
-            one = self.rope.tables(grid_pos, head_dim)
+            one = self.rope.tables(grid_pos, head_dim, n_pos=max(H // p, W // p) + 1)
             pos = RopeTables(*(t.expand(B * S, -1, -1, -1) for t in (one.cos_y, one.sin_y, one.cos_x, one.sin_x)))
             pos_global = RopeTables(*(t.expand(B, S, -1, -1).reshape(B, 1, S * P, -1) for t in (one.cos_y, one.sin_y, one.cos_x, one.sin_x)))
 

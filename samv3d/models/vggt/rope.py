@@ -63,16 +63,16 @@ class RotaryEmbedding2D(nn.Module):
         a, b = x.chunk(2, dim=-1)
         return torch.cat([-b, a], dim=-1)
 
-    def tables(self, pos: Tensor, head_dim: int, dtype: torch.dtype = torch.float32) -> "RopeTables":
+    def tables(self, pos: Tensor, head_dim: int, dtype: torch.dtype = torch.float32, n_pos: int | None = None) -> "RopeTables":
         """Gather the per-token cos/sin tables once for ``pos`` (B, N, 2) (reused by every block).
 
-        ``n_pos`` comes from the shape-independent maximum, computed on the host when possible so
-        that GPU runs do not synchronise per block.
+        ``n_pos`` (> every position) is best given by the caller from the grid size, so that GPU
+        runs never read ``pos.max()`` back to the host.
         """
         if head_dim % 4 != 0:
             raise ValueError(f"RoPE-2D needs head_dim divisible by 4, got {head_dim}")
         half = head_dim // 2
-        cos, sin = self._tables(half, int(pos.max()) + 1, pos.device, dtype)
+        cos, sin = self._tables(half, int(pos.max()) + 1 if n_pos is None else int(n_pos), pos.device, dtype)
         y, x = pos[..., 0], pos[..., 1]
         return RopeTables(cos[y][:, None], sin[y][:, None], cos[x][:, None], sin[x][:, None])
 
