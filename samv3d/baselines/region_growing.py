@@ -343,11 +343,19 @@ def grow(graph: SceneGraph, prompt_xyz: np.ndarray, labels: np.ndarray | None = 
     if len(crop_idx) == 0:
         return empty
     # snap prompts to the nearest in-crop voxel (upstream snaps, it does not force prompts in)
-    cp = graph.positions[crop_idx]
-    d2 = ((pos_q[:, None, :] - cp[None, :, :]) ** 2).sum(axis=2)
-    nearest = np.argmin(d2, axis=1)
-    seeds_local = np.unique(nearest)
-    snap = float(np.sqrt(d2[np.arange(len(pos_q)), nearest].max()))
+    local = np.full(V, -1, np.int64)
+    local[crop_idx] = np.arange(len(crop_idx))
+    dist, near = graph._tree.query(pos_q, k=1)
+    near_local = local[np.asarray(near, np.int64).reshape(-1)]
+    dist = np.asarray(dist, np.float64).reshape(-1)
+    outside = np.flatnonzero(near_local < 0)  # nearest voxel overall is outside the ball
+    if len(outside):
+        cp = graph.positions[crop_idx]
+        d2 = ((pos_q[outside, None, :] - cp[None, :, :]) ** 2).sum(axis=2)
+        near_local[outside] = np.argmin(d2, axis=1)
+        dist[outside] = np.sqrt(d2[np.arange(len(outside)), near_local[outside]])
+    seeds_local = np.unique(near_local)
+    snap = float(dist.max())
     # seed-colour gate (chromaticity), then the crop's subgraph
     tol = graph.config.seed_chroma_tol
     if tol is not None:

@@ -126,6 +126,14 @@ def test_crop_radius_bounds_the_growth():
     assert np.all(d[out.point_mask] <= g.crop_radius + 1e-9)
     # everything on the bar within the ball was reached
     np.testing.assert_array_equal(out.point_mask[: len(p)], d[: len(p)] <= g.crop_radius)
+    # a prompt outside the ball snaps to its nearest in-ball voxel (it is not forced in)
+    far_end = p[-1]
+    two = grow(g, np.stack([anchor, far_end]))
+    inball = d <= g.crop_radius
+    expect = np.min(np.linalg.norm(xyz[inball] - far_end, axis=1))
+    assert two.snap_distance == pytest.approx(expect)
+    assert expect > 1.0
+    np.testing.assert_array_equal(two.point_mask, out.point_mask)
 
 
 def test_prompts_snap_and_labels_and_contract():
