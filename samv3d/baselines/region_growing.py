@@ -213,6 +213,11 @@ def encode_scene(
     if not np.all(np.isfinite(p)):
         raise ValueError("xyz has non-finite points; drop invalid depth before encoding")
     col = _colors01(rgb, len(p))
+    vp = None
+    if view_points is not None:
+        vp = np.asarray(view_points, dtype=np.float64)
+        if vp.shape != p.shape:
+            raise ValueError(f"view_points must have shape {p.shape}, got {vp.shape}")
     diag = float(np.linalg.norm(p.max(axis=0) - p.min(axis=0)))
     if diag <= 0:
         raise ValueError("xyz spans no volume (all points coincide)")
@@ -238,19 +243,15 @@ def encode_scene(
         if gn.shape != p.shape:
             raise ValueError(f"normals must have shape {p.shape}, got {gn.shape}")
         good = np.all(np.isfinite(gn), axis=1) & (np.linalg.norm(np.nan_to_num(gn), axis=1) > 0)
-        if view_points is not None:  # orient per point first so that averaging does not cancel
-            vpp = np.asarray(view_points, dtype=np.float64)
-            sgn = np.sign(np.einsum("pi,pi->p", np.nan_to_num(gn), vpp - p))
+        if vp is not None:  # orient per point first so that averaging does not cancel
+            sgn = np.sign(np.einsum("pi,pi->p", np.nan_to_num(gn), vp - p))
             gn = gn * np.where(sgn == 0, 1.0, sgn)[:, None]
         acc = np.zeros((V, 3))
         np.add.at(acc, inv[good], gn[good] / np.linalg.norm(gn[good], axis=1, keepdims=True))
         ln = np.linalg.norm(acc, axis=1)
         ok = ln > 1e-9
         normals[ok] = acc[ok] / ln[ok, None]
-    if view_points is not None:
-        vp = np.asarray(view_points, dtype=np.float64)
-        if vp.shape != p.shape:
-            raise ValueError(f"view_points must have shape {p.shape}, got {vp.shape}")
+    if vp is not None:
         toward = _mean_by(inv, vp, counts) - pos
     else:
         toward = pos - pos.mean(axis=0)
