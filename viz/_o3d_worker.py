@@ -33,7 +33,10 @@ def main(inp: str, out: str) -> int:
     mat.point_size = point_size
     r.scene.add_geometry("points", pcd, mat)
     # after add_geometry: near/far come from the scene bounds
-    intr = o3d.camera.PinholeCameraIntrinsic(W, H, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    # Open3D/Filament pixels have integer *corners* (pixel i spans [i, i + 1)); samv3d's have
+    # integer centres, so the principal point moves by half a pixel (measured: without it a
+    # point at u = 40.0 lands in column 39)
+    intr = o3d.camera.PinholeCameraIntrinsic(W, H, K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5)
     r.setup_camera(intr, T)
     rgb = np.asarray(r.render_to_image())[..., :3].copy()
     depth = np.asarray(r.render_to_depth_image(z_in_view_space=True)).astype(np.float32)
