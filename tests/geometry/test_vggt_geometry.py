@@ -139,3 +139,17 @@ def test_bad_arguments(model, tmp_path):
     fr = Frames([frames(1, 48, 64).images[0], frames(1, 40, 64).images[0]])
     with pytest.raises(ValueError, match="differ in size"):
         VGGTGeometry(model, image_size=56).run(fr)
+
+
+def test_squash_input_equals_samv_front_end():
+    # one VGGT pass can serve SAM-V: "squash" builds exactly SAM-V's VGGT input
+    samv = pytest.importorskip("samv3d.models.samv")
+    import torch.nn.functional as F
+
+    fr = frames(2, 60, 80, seed=3)
+    ours, boxes = preprocess_frames(fr, "squash", 112, squash_size=128)
+    x = torch.from_numpy(np.stack(fr.images)).permute(0, 3, 1, 2).float()
+    x = F.interpolate(x, size=(128, 128), mode="bilinear", align_corners=False)  # SAM-V's 1024 squash
+    ref, coords = samv.preprocess_vggt_images(x, 112)
+    torch.testing.assert_close(ours, ref, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(boxes, [[0, 0, 112, 112]] * 2)
