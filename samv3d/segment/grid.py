@@ -86,6 +86,13 @@ def generate_crop_boxes(size_hw: tuple[int, int], n_layers: int, overlap_ratio: 
     return boxes, layers
 
 
+def _np(x) -> np.ndarray:
+    """numpy view of an array-like (torch tensors on any device are copied to the CPU)."""
+    if type(x).__module__.startswith("torch"):
+        return x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
 def uncrop_points(points: np.ndarray, crop_box) -> np.ndarray:
     """Crop-frame pixel (x, y) -> image frame."""
     p = np.asarray(points)
@@ -115,8 +122,9 @@ def is_box_near_crop_edge(boxes: np.ndarray, crop_box, image_box, atol: float = 
 
     A side counts as touching when it is within ``atol`` pixels (SAM drops such masks as
     cut by the crop). For the single full-image crop of the paper run it is always False.
+    ``boxes`` may be a numpy array or a torch tensor (any device); the result is numpy.
     """
-    b = uncrop_boxes(np.asarray(boxes, dtype=np.float64), crop_box)
+    b = uncrop_boxes(_np(boxes).astype(np.float64), crop_box)
     cb = np.asarray(crop_box, dtype=np.float64)[None]
     ib = np.asarray(image_box, dtype=np.float64)[None]
     near_crop = np.abs(b - cb) <= atol

@@ -120,3 +120,5 @@ def test_crop_boxes_and_uncrop():
     # one touching only the crop's right edge (= the image's right edge) is not
     near = is_box_near_crop_edge(np.array([[0, 10, 50, 40], [60, 30, 116, 40]]), boxes[4], [0, 0, 200, 100])
     assert near.tolist() == [True, False]
+    tb = torch.tensor([[0, 10, 50, 40], [60, 30, 116, 40]])
+    assert is_box_near_crop_edge(tb, boxes[4], [0, 0, 200, 100]).tolist() == [True, False]
