@@ -174,3 +174,26 @@ def test_mesh_raycast_matches_plane_depth_and_point_render():
     np.testing.assert_array_equal(r.ids, expect)
     sh = render_meshes([wall], cam, 0, mode="shaded")
     assert sh.rgb.mean() > 0 and not np.array_equal(sh.rgb, r.rgb)
+
+
+def test_mesh_raycast_orthographic_topdown():
+    from viz.camera import topdown_camera
+
+    # a 1 m x 0.5 m table top at z = 0.2 with a 0.2 m box (id 2) on it, seen from above
+    table = (np.array([[-0.5, -0.25, 0.2], [0.5, -0.25, 0.2], [0.5, 0.25, 0.2], [-0.5, 0.25, 0.2]], np.float32),
+             np.array([[0, 1, 2], [0, 2, 3]], np.uint32))
+    import trimesh
+
+    box = trimesh.creation.box(extents=(0.2, 0.2, 0.2))
+    box.apply_translation([0.1, 0.0, 0.3])
+    cam = topdown_camera([-0.5, -0.25, 0.2], [0.5, 0.25, 0.4], up=[0, 0, 1], size=101, margin=0.0)
+    r = render_meshes([table, box], cam, ids=[1, 2])
+    H, W = cam.size
+    assert (H, W) == (51, 101)
+    # box top 0.2 m nearer than the table: depth difference exactly 0.2 along the view axis
+    d_table = np.median(r.depth[r.ids == 1])
+    d_box = np.median(r.depth[r.ids == 2])
+    np.testing.assert_allclose(d_table - d_box, 0.2, atol=1e-5)
+    # the box covers 0.2 m x 0.2 m = 20 x 20 px at 100 px/m (101 px for 1 m: 100 px/m)
+    assert abs(int((r.ids == 2).sum()) - 20 * 20) <= 2 * 21
+    assert (r.ids[1:-1, 1:-1] > 0).all()  # the table fills the frame (its edges lie exactly on border pixel centres)
