@@ -170,3 +170,62 @@ def test_bad_prompts(tiny):
         p.predict([(5.0, 3.0, 1, 1)])
     with pytest.raises(ValueError, match="labels must be 1"):
         p.predict([(5.0, 3.0, 0, 2)])
+
+
+# --------------------------------------------------------------------------------------------
+# samv3d segment CLI
+# --------------------------------------------------------------------------------------------
+
+
+def _write_frames(folder, sizes):
+    from samv3d.io.images import write_rgb
+
+    folder.mkdir()
+    frames = _frames(sizes, seed=4)
+    for i, im in enumerate(frames.images):
+        write_rgb(folder / f"frame_{i:03d}.png", im)
+    return folder
+
+
+def test_cli_missing_weights_exit_2(tmp_path, monkeypatch, capsys):
+    from samv3d.cli import main
+
+    monkeypatch.setenv("SAMV3D_HOME", str(tmp_path / "none"))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    src = _write_frames(tmp_path / "frames", [(40, 50), (40, 50)])
+    rc = main(["segment", str(src), "--point", "10,12@frame_001", "-o", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "sam_vit_h_4b8939.pth" in err and "dl.fbaipublicfiles.com" in err
+    assert not (tmp_path / "out").exists()
+    # a click outside its frame is reported before any weights are looked for
+    rc = main(["segment", str(src), "--point", "55,12@1", "-o", str(tmp_path / "out")])
+    assert rc == 2 and "outside frame 1" in capsys.readouterr().err
+    rc = main(["segment", str(src), "--point", "5,5@nosuch", "-o", str(tmp_path / "out")])
+    assert rc == 2 and "no frame named 'nosuch'" in capsys.readouterr().err
+
+
+def test_cli_outputs(tiny, tmp_path):
+    import cv2
+
+    from samv3d.cli.segment import parse_point, resolve_points, write_outputs
+    from samv3d.scene import Tracks
+
+    frames = _frames([(40, 50), (30, 64)], seed=5)
+    prompts = resolve_points([parse_point("10.5, 12@0"), parse_point("20,3@000001")], frames.names, 1)
+    assert prompts == [(10.5, 12.0, 0, 1), (20.0, 3.0, 1, 1)]
+    p = SamVPredictor(tiny)
+    p.set_frames(frames)
+    tracks = p.predict(prompts)
+    write_outputs(tmp_path, frames, tracks, prompts, {"device": "cpu"})
+    for v, name in enumerate(frames.names):
+        m = cv2.imread(str(tmp_path / f"{name}.png"), cv2.IMREAD_UNCHANGED)
+        assert m.shape == frames.images[v].shape[:2] and set(np.unique(m)) <= {0, 255}
+        assert np.array_equal(m > 0, tracks.mask(0, v))
+        assert (tmp_path / "overlay" / f"{name}.jpg").is_file()
+    back = Tracks.load(tmp_path / "tracks.npz")
+    assert np.array_equal(back.areas(), tracks.areas())
+    import json
+
+    summary = json.loads((tmp_path / "segment.json").read_text())
+    assert summary["predicted_iou"] == pytest.approx(float(tracks.scores[0]))
+    assert [f["area"] for f in summary["frames"]] == tracks.areas()[0].tolist()
