@@ -40,7 +40,7 @@ class LiftConfig:
 
     Every filter removes points for one named reason and ``LiftedPoints.report`` counts them
     under that name (``invalid_depth``, ``depth_range``, ``confidence``,
-    ``confidence_percentile``, ``flying_pixel``, ``mask_boundary``). Filters run in that order;
+    ``confidence_percentile``, ``flying_pixel``, ``mask_depth_edge``, ``mask_boundary``). Filters run in that order;
     a point is counted by the first filter that removes it.
 
     Attributes
@@ -60,6 +60,13 @@ class LiftConfig:
         Drop "flying pixels" at depth discontinuities: a pixel whose depth differs from a valid
         4-neighbour by more than ``flying_pixel_jump * z`` (relative jump). 0.05 drops the one-
         pixel ring of interpolated depth between a foreground edge and the background; 0 disables.
+    mask_depth_edge_px : int
+        Mask bleeding past a silhouette: a mask pixel whose depth is more than
+        ``mask_depth_jump`` (relative) behind another pixel of the *same* mask within this
+        radius in pixels lies on the background behind the object; it keeps its point but casts
+        no vote (counted as ``mask_depth_edge``). 0 disables.
+    mask_depth_jump : float
+        Relative depth jump for ``mask_depth_edge_px``.
     boundary_erosion_px : int
         Mask-boundary erosion radius in pixels: pixels within this Chebyshev distance of a
         boundary between two different labels (object/object or object/background) carry no
@@ -82,6 +89,8 @@ class LiftConfig:
     conf_min: float = 0.0
     conf_drop_percentile: float = 0.0
     flying_pixel_jump: float = 0.05
+    mask_depth_edge_px: int = 3
+    mask_depth_jump: float = 0.05
     boundary_erosion_px: int = 0
     boundary_mode: str = "abstain"
     boundary_soft_px: float = 0.0
@@ -98,6 +107,10 @@ class LiftConfig:
             raise ValueError(f"LiftConfig.flying_pixel_jump must be >= 0, got {self.flying_pixel_jump}")
         if int(self.boundary_erosion_px) != self.boundary_erosion_px or self.boundary_erosion_px < 0:
             raise ValueError(f"LiftConfig.boundary_erosion_px must be a non-negative integer, got {self.boundary_erosion_px}")
+        if int(self.mask_depth_edge_px) != self.mask_depth_edge_px or self.mask_depth_edge_px < 0:
+            raise ValueError(f"LiftConfig.mask_depth_edge_px must be a non-negative integer, got {self.mask_depth_edge_px}")
+        if not 0.0 < self.mask_depth_jump < 1.0:
+            raise ValueError(f"LiftConfig.mask_depth_jump must be in (0, 1), got {self.mask_depth_jump}")
         if self.boundary_mode not in ("abstain", "drop"):
             raise ValueError(f"LiftConfig.boundary_mode must be 'abstain' or 'drop', got {self.boundary_mode!r}")
         if not (self.boundary_soft_px >= 0 and math.isfinite(self.boundary_soft_px)):
@@ -137,6 +150,11 @@ class FuseConfig:
         (segmenters miss objects in some views far more often than they paint background):
         on synthetic scenes with 10 % of object-views dropped it raised the worst per-object
         IoU by ~0.1 and it also helps with ground-truth masks (contact voxels).
+    presence_aware_background : bool
+        Count a background vote against an instance only when that instance has a mask in the
+        vote's frame. A view in which the segmenter missed an object (no mask at all) then
+        says nothing about it, while a view that did segment it and left this pixel out still
+        votes against it. False: every background vote counts against every instance.
     vote_threshold : float
         A voxel takes the winning instance only when that instance's share of the voxel's total
         vote weight (background included) is >= this; otherwise it is unassigned (-1). Exact
@@ -171,6 +189,7 @@ class FuseConfig:
     voxel_size: float | None = None
     use_confidence: bool = True
     background_weight: float = 0.5
+    presence_aware_background: bool = True
     vote_threshold: float = 0.5
     merge_overlap: float | None = 0.8
     support_share: float = 0.3

@@ -46,6 +46,7 @@ _OFF = 1 << 20  # voxel coordinate offset (21 bits per axis, signed range +-2^20
 _AX = (1 << 21) - 1
 _CODE_BITS = 24  # vote keys: voxel id << 24 | label code
 _CODE_MASK = (1 << _CODE_BITS) - 1
+BG_FLAG = 1 << 23  # background vote codes: BG_FLAG | signature id (the set of masks present in its frame)
 
 
 def pack_keys(g: np.ndarray) -> np.ndarray:
@@ -131,6 +132,8 @@ class VoxelVotes:
         self._tab_k = np.zeros(0, np.int64)
         self._tab_w = np.zeros(0, np.float64)
         self.track_frame_counts: list[np.ndarray] = []  # rows (track, frame, pixels)
+        self.signatures: list[np.ndarray] = []  # per signature id: track indices present in its frames
+        self._sig_index: dict[tuple, int] = {}
         self.n_points = 0
         self.n_frames = 0
 
@@ -168,10 +171,24 @@ class VoxelVotes:
         return ids
 
     # -- one frame ---------------------------------------------------------------------------
-    def add(self, pts: LiftedPoints, code_of_track: np.ndarray | None = None) -> None:
+    def _signature(self, tracks_present: np.ndarray) -> int:
+        key = tuple(int(x) for x in tracks_present)
+        sid = self._sig_index.get(key)
+        if sid is None:
+            sid = len(self.signatures)
+            if sid >= BG_FLAG:
+                raise ValueError("too many distinct per-frame mask sets")
+            self._sig_index[key] = sid
+            self.signatures.append(np.asarray(key, dtype=np.int64))
+        return sid
+
+    def add(self, pts: LiftedPoints) -> None:
         """Accumulate one batch of lifted points (usually one frame).
 
-        ``code_of_track`` maps track index -> label code (default ``k + 1``).
+        Instance votes get code ``k + 1`` (track index ``k``); background votes get
+        ``BG_FLAG | s`` where ``s`` identifies the set of tracks that have a mask in the point's
+        frame (:attr:`signatures`), so fusion counts a "no mask here" vote only against objects
+        that the segmenter did detect in that frame.
         """
         M = len(pts)
         self.n_frames += 1
@@ -180,8 +197,7 @@ class VoxelVotes:
         self.n_points += M
         nm = np.diff(pts.mask_ptr)
         K = len(pts.track_ids)
-        if code_of_track is None:
-            code_of_track = np.arange(1, K + 1, dtype=np.int64)
+        code_of_track = np.arange(1, K + 1, dtype=np.int64)
         # per-track pixel counts in this batch (labelled points only)
         if len(pts.mask_track):
             fr = pts.frame[np.repeat(np.arange(M), nm)]
@@ -226,6 +242,18 @@ class VoxelVotes:
             S[7] = conf[rp] * bg[rp]
             S[7, has_row] = conf[rp][has_row] * pts.mask_score
             S[8] = prim
+        # background rows -> local code K + 1 + (index of the frame's signature in this batch)
+        f_lo, f_hi = int(pts.frame.min()), int(pts.frame.max())
+        bgrow = code == 0
+        if f_lo == f_hi:
+            present_k = np.flatnonzero(np.bincount(pts.mask_track, minlength=K)) if len(pts.mask_track) else np.zeros(0, np.int64)
+            batch_sids = np.array([self._signature(present_k)], np.int64)
+            code[bgrow] = K + 1
+        else:
+            ufr, finv = np.unique(pts.frame, return_inverse=True)
+            mt_frame = finv[np.repeat(np.arange(M), nm)]
+            batch_sids = np.array([self._signature(np.unique(pts.mask_track[mt_frame == i])) for i in range(len(ufr))], np.int64)
+            code[bgrow] = K + 1 + (finv if rp is None else finv[rp])[bgrow]
         g = np.floor(S[0:3] / np.float32(self.voxel_size)).astype(np.int64) if rp is None else \
             np.floor(pts.xyz.T / np.float32(self.voxel_size)).astype(np.int64)  # (3, M) rows
         lo = np.array([g[0].min(), g[1].min(), g[2].min()], dtype=np.int64)
@@ -241,7 +269,6 @@ class VoxelVotes:
         cmax = int(code.max())
         present = np.zeros(cmax + 1, dtype=bool)
         present[code] = True
-        present[0] = True
         uc = np.flatnonzero(present)
         lut = np.cumsum(present) - 1
         cb = _bits(len(uc) - 1)
@@ -266,7 +293,9 @@ class VoxelVotes:
         vs_ = np.flatnonzero(np.r_[True, kv[1:] != kv[:-1]])
         Sv = np.add.reduceat(Sp, vs_, axis=1)  # per voxel
         pair_vox = np.repeat(np.arange(len(vs_)), np.diff(np.r_[vs_, len(kv)]))
-        masked_v = np.bincount(pair_vox, weights=np.where(pcode > 0, Sp[8], 0.0), minlength=len(vs_))
+        is_inst = pcode <= K
+        masked_v = np.bincount(pair_vox, weights=np.where(is_inst, Sp[8], 0.0), minlength=len(vs_))
+        pcode = np.where(is_inst, pcode, BG_FLAG | batch_sids[np.maximum(pcode - K - 1, 0)])
         # global keys of this frame's voxels (sorted: the local packing is x-major like pack_keys)
         vl = kv[vs_]
         gz = vl & ((1 << bz) - 1)
@@ -279,8 +308,8 @@ class VoxelVotes:
         self.sum_conf[ids] += Sv[6]
         self.masked[ids] += np.rint(masked_v).astype(np.int64)
         self.count[ids] += np.rint(Sv[8]).astype(np.int64)
-        if cmax > _CODE_MASK:
-            raise ValueError(f"more than {_CODE_MASK} labels are not supported")
+        if K >= BG_FLAG:
+            raise ValueError(f"more than {BG_FLAG - 1} tracks are not supported")
         self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
         self._vw.append(Sp[7])
         self._buffered += len(kp)
@@ -343,28 +372,71 @@ def _remap_votes(vid, code, w, new_code):
     return k >> _CODE_BITS, k & _CODE_MASK, ww
 
 
-def _winners(vid, code, w, n_vox, vote_threshold):
-    """Per voxel: label code (-1 = unassigned), share of the winner, total and winner weight."""
-    total = np.bincount(vid, weights=w, minlength=n_vox)
-    o = np.lexsort((code, -w, vid))
-    v, c, ww = vid[o], code[o], w[o]
-    first = np.flatnonzero(np.r_[True, v[1:] != v[:-1]])
-    best_v, best_c, best_w = v[first], c[first], ww[first]
-    second_w = np.zeros(len(first))
-    has2 = np.r_[first[1:], len(v)] - first >= 2
-    second_w[has2] = ww[first[has2] + 1]
+def _winners(iv, ic, iw, bv, bs, bw, member, n_vox, vote_threshold):
+    """Label each voxel from its instance rows ``(iv, ic, iw)`` and background rows ``(bv, bs, bw)``.
+
+    ``member[s, c]`` says whether a background vote of signature ``s`` counts against instance
+    code ``c`` (its frame had a mask of ``c``). Instance ``k`` wins a voxel when its weight beats
+    every single opposing label (each other instance, and the background counted against ``k``),
+    strictly, and its share ``P_k / (P_k + other instances + background against k)`` is
+    ``>= vote_threshold``. Returns per voxel: code (-1 = unassigned), score, winner weight and
+    the winner's denominator.
+    """
+    ni = len(iv)
     lab = np.full(n_vox, -1, np.int64)
-    share = np.zeros(n_vox)
+    score = np.zeros(n_vox)
     win_w = np.zeros(n_vox)
-    tot = total[best_v]
+    den_v = np.zeros(n_vox)
+    bg_tot = np.bincount(bv, weights=bw, minlength=n_vox)
+    inst_tot = np.bincount(iv, weights=iw, minlength=n_vox)
+    if ni:
+        bstart = np.searchsorted(bv, iv, "left")
+        cnt = np.searchsorted(bv, iv, "right") - bstart
+        npair = int(cnt.sum())
+        if npair:
+            rep_i = np.repeat(np.arange(ni), cnt)
+            off = np.cumsum(cnt) - cnt
+            pos = bstart[rep_i] + np.arange(npair) - off[rep_i]
+            against_bg = np.bincount(rep_i, weights=bw[pos] * member[bs[pos], ic[rep_i]], minlength=ni)
+        else:
+            against_bg = np.zeros(ni)
+        others = np.maximum(inst_tot[iv] - iw, 0.0)
+        # strongest single other instance in the voxel
+        o = np.lexsort((ic, -iw, iv))
+        first = np.flatnonzero(np.r_[True, iv[o][1:] != iv[o][:-1]])
+        top1 = np.zeros(n_vox)
+        top2 = np.zeros(n_vox)
+        top1_row = np.full(n_vox, -1, np.int64)
+        v1 = iv[o[first]]
+        top1[v1] = iw[o[first]]
+        top1_row[v1] = o[first]
+        has2 = np.r_[first[1:], ni] - first >= 2
+        top2[v1[has2]] = iw[o[first[has2] + 1]]
+        max_other = np.where(top1_row[iv] == np.arange(ni), top2[iv], top1[iv])
+        den = iw + others + against_bg
+        with np.errstate(invalid="ignore", divide="ignore"):
+            share = np.where(den > 0, iw / den, 0.0)
+        o2 = np.lexsort((ic, -iw, -share, iv))
+        f2 = np.flatnonzero(np.r_[True, iv[o2][1:] != iv[o2][:-1]])
+        r = o2[f2]
+        v = iv[r]
+        ok = (iw[r] > np.maximum(max_other[r], against_bg[r])) & (share[r] >= vote_threshold) & (den[r] > 0)
+        lab[v[ok]] = ic[r[ok]]
+        score[v[ok]] = share[r[ok]]
+        win_w[v[ok]] = iw[r[ok]]
+        den_v[v[ok]] = den[r[ok]]
+    un = lab < 0
+    tot = bg_tot + inst_tot
+    best = np.maximum(bg_tot, np.zeros(n_vox) if not ni else _vmax(iv, iw, n_vox))
     with np.errstate(invalid="ignore", divide="ignore"):
-        sh = np.where(tot > 0, best_w / tot, 0.0)
-    tie = has2 & (second_w == best_w)
-    ok = (best_c > 0) & (tot > 0) & ~tie & (sh >= vote_threshold)
-    lab[best_v[ok]] = best_c[ok]
-    share[best_v] = sh
-    win_w[best_v] = best_w
-    return lab, share, total, win_w
+        score[un] = np.where(tot[un] > 0, best[un] / tot[un], 0.0)
+    return lab, score, win_w, den_v
+
+
+def _vmax(v, w, n):
+    out = np.zeros(n)
+    np.maximum.at(out, v, w)
+    return out
 
 
 def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int) -> tuple[np.ndarray, dict]:
@@ -520,25 +592,27 @@ def fuse_points(
     vid, code, w = acc.votes()
     tf = acc.track_frames()  # (track, frame, pixels)
     frep: dict = {"voxel_size": float(voxel_size), "voxels": int(n_vox), "vote_rows": int(len(vid)),
-                  "points": int(acc.n_points), "frames": int(acc.n_frames), "tracks": K}
+                  "points": int(acc.n_points), "frames": int(acc.n_frames), "tracks": K,
+                  "frame_mask_sets": len(acc.signatures)}
+    isbg = code >= BG_FLAG
+    iv, ic, iw = vid[~isbg], code[~isbg], w[~isbg]  # instance rows, code k + 1
+    bv, bs, bw = vid[isbg], code[isbg] - BG_FLAG, w[isbg]  # background rows, signature id
 
-    # code c (0 = background, k+1 = track k) -> group code; member tracks per group
+    # per-view masks: track k -> group (associated object); consistent: group == track
     group_of_track = np.arange(K, dtype=np.int64)
     if not consistent and K:
         fac = int(cfg.associate_voxel_factor)
-        sup = (code > 0) & (w > 0)
-        cells = vid[sup] if fac == 1 else pack_keys(unpack_keys(acc.vkey[vid[sup]]) // fac)
+        sup = iw > 0
+        cells = iv[sup] if fac == 1 else pack_keys(unpack_keys(acc.vkey[iv[sup]]) // fac)
         _, cell_idx = np.unique(cells, return_inverse=True)
-        pair = np.unique((cell_idx.astype(np.int64) << _CODE_BITS) | (code[sup] - 1))
+        pair = np.unique((cell_idx.astype(np.int64) << _CODE_BITS) | (ic[sup] - 1))
         rows = np.stack([pair >> _CODE_BITS, pair & _CODE_MASK], axis=1)
         mframes = [set() for _ in range(K)]
         for k, f, _c in tf.tolist():
             mframes[k].add(f)
         group_of_track, arep = associate_masks(rows[:, 0], rows[:, 1], K, mframes, cfg.associate_overlap, cfg.max_pairs)
         frep["association"] = arep
-    new_code = np.r_[0, group_of_track + 1].astype(np.int64)
-    if not consistent and K:
-        vid, code, w = _remap_votes(vid, code, w, new_code)
+        iv, ic, iw = _remap_votes(iv, ic, iw, np.r_[0, group_of_track + 1].astype(np.int64))
     n_groups = int(group_of_track.max()) + 1 if K else 0
     members = [[] for _ in range(n_groups)]
     for k in range(K):
@@ -547,25 +621,33 @@ def fuse_points(
     # merge labels whose supports overlap strongly
     merged_into = np.arange(n_groups, dtype=np.int64)
     if cfg.merge_overlap is not None and n_groups > 1:
-        total = np.bincount(vid, weights=w, minlength=n_vox)
+        total = np.bincount(iv, weights=iw, minlength=n_vox) + np.bincount(bv, weights=bw, minlength=n_vox)
         with np.errstate(invalid="ignore", divide="ignore"):
-            share = np.where(total[vid] > 0, w / total[vid], 0.0)
-        sup = (code > 0) & (share >= cfg.support_share)
-        a, b_, inter, sizes, _s = cooccurrence(vid[sup], code[sup] - 1, cfg.max_pairs)
+            share = np.where(total[iv] > 0, iw / total[iv], 0.0)
+        sup = share >= cfg.support_share
+        a, b_, inter, sizes, _s = cooccurrence(iv[sup], ic[sup] - 1, cfg.max_pairs)
         if len(a):
             sc = overlap_scores(a, b_, inter, sizes)
             # the group with the most vote weight represents a merged set
-            gw = np.bincount(code[code > 0] - 1, weights=w[code > 0], minlength=n_groups)
+            gw = np.bincount(ic - 1, weights=iw, minlength=n_groups)
             rep = union_find_merge(n_groups, a, b_, sc, cfg.merge_overlap)
             for r in np.unique(rep):
                 mem = np.flatnonzero(rep == r)
                 merged_into[mem] = mem[np.argmax(gw[mem])]
             frep["merged"] = int((merged_into != np.arange(n_groups)).sum())
             if frep["merged"]:
-                vid, code, w = _remap_votes(vid, code, w, np.r_[0, merged_into + 1].astype(np.int64))
+                iv, ic, iw = _remap_votes(iv, ic, iw, np.r_[0, merged_into + 1].astype(np.int64))
     frep.setdefault("merged", 0)
 
-    lab_code, share, total, win_w = _winners(vid, code, w, n_vox, cfg.vote_threshold)
+    # which background votes count against which label: the masks present in their frame
+    n_sig = max(len(acc.signatures), 1)
+    member = np.ones((n_sig, n_groups + 1), dtype=bool)
+    if cfg.presence_aware_background:
+        member[:] = False
+        for sidx, tr_present in enumerate(acc.signatures):
+            if len(tr_present):
+                member[sidx, merged_into[group_of_track[tr_present]] + 1] = True
+    lab_code, share, win_w, total = _winners(iv, ic, iw, bv, bs, bw, member, n_vox, cfg.vote_threshold)
     lab_group = np.where(lab_code > 0, lab_code - 1, -1)
     lab_group, srep = _split_components(acc.vkey[:n_vox], np.where(lab_group >= 0, lab_group + 1, -1),
                                         int(cfg.split_gap_voxels))

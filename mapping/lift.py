@@ -27,7 +27,8 @@ from samv3d.scene import Frames, Geometry, Tracks
 __all__ = ["LiftedPoints", "lift", "lift_frames", "FILTERS", "frame_masks_index"]
 
 #: Filter names in the order they run; ``LiftedPoints.report`` has one count per name.
-FILTERS = ("invalid_depth", "depth_range", "confidence", "confidence_percentile", "flying_pixel", "mask_boundary")
+FILTERS = ("invalid_depth", "depth_range", "confidence", "confidence_percentile", "flying_pixel", "mask_depth_edge",
+           "mask_boundary")
 
 
 @dataclass
@@ -284,6 +285,35 @@ def _closer_neighbour(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarr
         return valid & (nmin < d * (1.0 - jump))
 
 
+def _mask_depth_edges(d, valid, mpix, mk, W, r, jump):
+    """(P,) bool over the (pixel, mask) pairs: the pixel lies behind a depth edge of its own
+    mask, i.e. some pixel of the same mask within Chebyshev radius ``r`` is closer than
+    ``(1 - jump) * z``. Such pixels are where a mask bleeds past an object's silhouette onto the
+    background behind it."""
+    import cv2
+
+    out = np.zeros(len(mpix), dtype=bool)
+    H = d.shape[0]
+    kernel = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    order = np.argsort(mk, kind="stable")
+    ks = mk[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    ends = np.r_[starts[1:], len(ks)]
+    for s0, e0 in zip(starts, ends):
+        sel = order[s0:e0]
+        fl = mpix[sel]
+        vv, uu = fl // W, fl % W
+        y0, y1 = max(int(vv.min()) - r, 0), min(int(vv.max()) + r + 1, H)
+        x0, x1 = max(int(uu.min()) - r, 0), min(int(uu.max()) + r + 1, W)
+        win = np.full((y1 - y0, x1 - x0), np.inf, np.float32)
+        ok = valid.reshape(-1)[fl]
+        win[vv[ok] - y0, uu[ok] - x0] = d.reshape(-1)[fl[ok]]
+        near = cv2.erode(win, kernel, borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+        z = win[vv - y0, uu - x0]
+        out[sel] = ok & (near[vv - y0, uu - x0] < z * (1.0 - jump))
+    return out
+
+
 def _boundary_weight(code_map: np.ndarray, soft_px: float) -> np.ndarray:
     """(H, W) float32 evidence weight ``clip((dist + 0.5) / soft_px, 0.05, 1)`` where ``dist`` is
     the Euclidean pixel distance to the nearest label change (both sides of an edge are at 0)."""
@@ -360,6 +390,14 @@ def _lift_one(
     if masks is not None:
         mpix, mk = _mask_pixels(masks, mask_size, H, W)
         labelled_full = np.ones((H, W), dtype=bool)
+        if cfg.mask_depth_edge_px > 0 and len(mpix):
+            bad = _mask_depth_edges(d, valid, mpix, mk, W, int(cfg.mask_depth_edge_px), float(cfg.mask_depth_jump))
+            if bad.any():
+                flag = np.zeros(H * W, dtype=bool)
+                flag[mpix[bad]] = True
+                flag = flag.reshape(H, W)
+                report["mask_depth_edge"] = int((keep & flag).sum())
+                labelled_full &= ~flag
         if cfg.boundary_erosion_px > 0 or cfg.boundary_soft_px > 0:
             # exclusive code map, best score on top (as Tracks.label_map), local codes 1..n
             code = np.zeros(H * W, dtype=np.uint16 if len(masks) < 65535 else np.int32)
@@ -376,7 +414,7 @@ def _lift_one(
                 report["mask_boundary"] = n_b
                 if cfg.boundary_mode == "drop":
                     keep &= ~bnd
-                labelled_full = ~bnd
+                labelled_full &= ~bnd
             if cfg.boundary_soft_px > 0:
                 weight_full = _boundary_weight(code, float(cfg.boundary_soft_px))
 

@@ -193,3 +193,16 @@ def test_per_view_tracks_are_associated():
     assert sorted(o.n_points for o in m.objects) == [10, 10]
     assert all(o.source_id is None and o.meta["n_masks"] == 3 for o in m.objects)
     assert all(sorted(o.frames) == [0, 1, 2] for o in m.objects)
+
+
+def test_background_counts_only_where_the_object_was_segmented():
+    x = centre(0, 0, 0)
+    f0 = batch([(x, [0])], frame=0)
+    f1 = batch([(x, [])] * 3 + [(centre(9, 9, 9), [1])], frame=1)  # object 0 not segmented in frame 1
+    m = fused([f0, f1])
+    assert label_at(m, x) == 1 and m.score[m.instance == 1][0] == 1.0
+    m = fused([f0, f1], CFG.replace(presence_aware_background=False))
+    assert label_at(m, x) == -1
+    f2 = batch([(x, [])] * 3 + [(centre(9, 9, 0), [0])], frame=2)  # segmented in frame 2, not here
+    m = fused([f0, f1, f2])
+    assert label_at(m, x) == -1 and m.meta["fuse"]["frame_mask_sets"] == 2  # {0}, {1}

@@ -185,3 +185,20 @@ def test_bad_inputs():
         LiftConfig(conf_drop_percentile=100)
     with pytest.raises(ValueError, match="unknown key"):
         LiftConfig.from_dict({"depth_maxx": 3})
+
+
+def test_mask_bleeding_past_a_silhouette_abstains():
+    depth = np.full((1, H, W), 3.0, np.float32)
+    depth[0, :, :10] = 1.0  # near object in columns 0..9, background behind
+    m = np.zeros((H, W), bool)
+    m[4:12, 5:15] = True  # the mask bleeds 5 columns onto the background
+    tr = Tracks.from_masks(m[None, None])
+    g = _geometry(depth)
+    pts = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=3))
+    assert pts.report["mask_depth_edge"] == 8 * 3  # columns 10..12 are within 3 px of the object
+    idx = pts.pixel_index(0)
+    assert not pts.labelled[idx[4:12, 10:13]].any()
+    assert pts.labelled[idx[4:12, 13:15]].all() and pts.labelled[idx[4:12, 5:10]].all()
+    assert len(pts) == H * W  # geometry kept
+    off = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=0))
+    assert off.report["mask_depth_edge"] == 0 and off.labelled.all()
