@@ -597,7 +597,7 @@ def repair_tracks(
                         pts = pw[vv, uu]
                         okp = np.isfinite(pts[:, 0])
                         ag, dis = _other_view_votes(np.where(okp[:, None], pts, 0.0), geometry, tracks, k, f, 2 * vs)
-                        bad = ~okp | (dis > ag)
+                        bad = ~okp | (dis >= ag)  # an addition needs a supporting view
                         m[vv[bad], uu[bad]] = False
                     # never take pixels that other objects' masks claim in this frame
                     for kk in tracks.masks_in_frame(f):
