@@ -532,14 +532,14 @@ def panorama_to_frames(low_res_logits: Tensor, n_frames: int, frame_sizes: Seque
     P, C, h, wN = low_res_logits.shape
     if wN % n_frames:
         raise ValueError(f"panorama width {wN} is not a multiple of {n_frames} views")
+    if len(frame_sizes) != n_frames:
+        raise ValueError(f"need {n_frames} frame sizes, got {len(frame_sizes)}")
     w = wN // n_frames
-    views = low_res_logits.reshape(P, C, h, n_frames, w).permute(3, 0, 1, 2, 4)  # (N, P, C, h, w)
-    up = F.interpolate(views.reshape(n_frames * P, C, h, w), (model_size, model_size), mode="bilinear",
-                       align_corners=False).reshape(n_frames, P, C, model_size, model_size)
     out = []
-    for v in range(n_frames):
+    for v in range(n_frames):  # one view at a time: memory P * C * model_size^2, not N times that
         H, W = int(frame_sizes[v][0]), int(frame_sizes[v][1])
-        x = up[v]
+        x = F.interpolate(low_res_logits[..., v * w:(v + 1) * w], (model_size, model_size), mode="bilinear",
+                          align_corners=False)
         if (H, W) != (model_size, model_size):
             x = F.interpolate(x, (H, W), mode="bilinear", align_corners=False)
         out.append(x)

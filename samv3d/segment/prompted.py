@@ -217,9 +217,10 @@ class SamVPredictor:
             best = iou.argmax(dim=1)
             ar = torch.arange(len(chunk), device=low.device)
             chosen = low[ar, best][:, None]  # (p, 1, 4G, 4G*N)
-            views = panorama_to_frames(chosen, n, sizes, model_size=m.sam_input_size)
-            for v in range(n):
-                masks = (views[v][:, 0] >= m.mask_threshold).cpu().numpy()
+            for v in range(n):  # view by view: bounded memory for long sequences
+                view = panorama_to_frames(chosen[..., v * (chosen.shape[-1] // n):(v + 1) * (chosen.shape[-1] // n)],
+                                          1, sizes[v:v + 1], model_size=m.sam_input_size)[0]
+                masks = (view[:, 0] >= m.mask_threshold).cpu().numpy()
                 for j in range(len(chunk)):
                     tracks.set_mask(start + j, v, masks[j])
             tracks.scores[start:start + len(chunk)] = iou[ar, best].cpu().numpy()
