@@ -10,9 +10,10 @@ Per object:
 - ``<id>.ply`` / ``<id>.obj``: the object's surface, cut from the labelled scene mesh (faces whose
   three vertices carry the object's id);
 - ``<id>_closed.ply`` / ``<id>_closed.obj``: a closed (watertight) variant for collision checks and
-  grasping: the cut surface with holes filled when that makes it watertight, else screened Poisson
-  on the object's points (normals oriented towards the cameras that saw them) cropped to the
-  object's box, else the convex hull of the points. The method used is recorded per object.
+  grasping: the cut surface with holes filled when that makes it watertight, else the convex
+  hull of the object's points (screened Poisson on request). The method used is recorded per
+  object (``closed_method`` in ``map.json``): views rarely see an object's underside, so on
+  tabletop scans the convex hull is what most objects get.
 
 Files are written atomically; ``export_meshes`` returns the paths (relative to the map folder) and
 metadata that ``map.json`` records.
@@ -65,7 +66,9 @@ class MeshConfig:
     label_radius_voxels : float
         A vertex takes the label of the nearest instance-map point within this many map voxels.
     closed_method : str
-        "auto" (hole filling, then Poisson, then convex hull), "poisson" or "convex_hull".
+        "auto" (hole filling when that closes the cut surface, else the convex hull),
+        "poisson" (screened Poisson, kept only when watertight and inside the object's box;
+        slow, about 1 s an object) or "convex_hull".
     poisson_depth : int
         Octree depth of the Poisson reconstruction of closed meshes.
     min_object_faces : int
@@ -296,7 +299,7 @@ def closed_object_mesh(
         m.fill_holes()
         if m.is_watertight and m.volume > 0:
             return m, "fill_holes"
-    if method in ("auto", "poisson") and len(P) >= 50:
+    if method == "poisson" and len(P) >= 50:
         m = _poisson(P, view_dirs, poisson_depth)
         if m is not None and m.is_watertight:
             return m, "poisson"
