@@ -197,7 +197,9 @@ class SamVPredictor:
         """Several objects: one prompt group each (PromptGroup or point lists as in
         :meth:`predict`), decoded ``decode_batch`` groups per batched decoder call. Each result
         equals :meth:`predict` on that group alone (groups of different lengths are masked, not
-        padded). Track ``k`` (id ``k + 1``) is group ``k``; ``tracks.meta["prompt_ids"]``."""
+        padded; padding points, label -1, are dropped). Track ``k`` is group ``k``; its id is
+        the groups' ``object_id`` when every group has a distinct one, else ``k + 1``;
+        ``tracks.meta["prompt_ids"]`` lists the groups' ``prompt_id``."""
         if not self.is_set:
             raise RuntimeError("call set_frames(frames) before predict")
         groups = [as_prompt_group(g, i) for i, g in enumerate(groups)]
@@ -206,7 +208,12 @@ class SamVPredictor:
         m, enc = self.model, self.encoding
         n = enc.n_frames
         sizes = self.frame_sizes
-        tracks = Tracks(sizes, ids=np.arange(1, len(groups) + 1), scores=np.zeros(len(groups), np.float32), consistent=True)
+        obj = [g.object_id for g in groups]
+        if all(o is not None and int(o) > 0 for o in obj) and len(set(obj)) == len(obj):
+            ids = np.array(obj, np.int64)  # e.g. prompts_from_labels: track id = label id
+        else:
+            ids = np.arange(1, len(groups) + 1)
+        tracks = Tracks(sizes, ids=ids, scores=np.zeros(len(groups), np.float32), consistent=True)
         all_iou, all_low = [], []
         from samv3d.models.samv import panorama_to_frames
 

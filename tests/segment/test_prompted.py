@@ -28,9 +28,10 @@ def samv_case(golden_dir):
 def golden_predictor(samv_case):
     model = build_case_model(samv_case)
     sam_pre = samv_case["inputs"]["sam_pre"][0]
-    N = sam_pre.shape[0]
-    # the (already squashed) model input stands for frames of different, non-square sizes
-    sizes = [(96, 160), (200, 100), (128, 128)][:N] + [(64, 80)] * max(0, N - 3)
+    N, S = sam_pre.shape[0], sam_pre.shape[-1]
+    # the (already squashed) model input stands for frames of different, non-square sizes;
+    # power-of-two ratios keep the test's inverse coordinate mapping exact in float
+    sizes = ([(S // 2, 2 * S), (2 * S, S // 4), (S, S)] * N)[:N]
     p = SamVPredictor(model)
     p.set_model_input(sam_pre, sizes)
     return p, np.array(sizes)
@@ -129,6 +130,9 @@ def test_batched_equals_one_by_one(tiny):
     ]
     batch = p.predict_batch(groups, return_logits=True)
     assert batch.n_objects == 3 and list(batch.ids) == [1, 2, 3]
+    labelled = [PromptGroup(np.array([[10.0, 20.0]]), frames=0, object_id=7),
+                PromptGroup(np.array([[5.0, 44.0]]), frames=1, object_id=3)]
+    assert list(p.predict_batch(labelled).ids) == [7, 3]
     for k, g in enumerate(groups):
         one = p.predict(g, return_logits=True)
         np.testing.assert_allclose(batch.meta["low_res_logits"][k], one.meta["low_res_logits"][0], rtol=0, atol=2e-6)
