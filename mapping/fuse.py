@@ -47,6 +47,7 @@ _AX = (1 << 21) - 1
 _CODE_BITS = 24  # vote keys: voxel id << 24 | label code
 _CODE_MASK = (1 << _CODE_BITS) - 1
 BG_FLAG = 1 << 23  # background vote codes: BG_FLAG | signature id (the set of masks present in its frame)
+ANY_SIG = BG_FLAG - 1  # signature of collapsed background votes: they count against every instance
 
 
 def pack_keys(g: np.ndarray) -> np.ndarray:
@@ -122,15 +123,15 @@ class VoxelVotes:
         self._cap = 0
         self.vkey = np.zeros(0, np.int64)  # packed key per voxel id
         self.sum_xyz = np.zeros((0, 3), np.float64)
-        self.sum_rgb = np.zeros((0, 3), np.float64)
-        self.count = np.zeros(0, np.int64)
-        self.sum_conf = np.zeros(0, np.float64)
-        self.masked = np.zeros(0, np.int64)
+        self.sum_rgb = np.zeros((0, 3), np.float32)  # exact integers up to 2^24 / 255 observations
+        self.count = np.zeros(0, np.int32)
+        self.sum_conf = np.zeros(0, np.float32)
+        self.masked = np.zeros(0, np.int32)
         self._vk: list[np.ndarray] = []
         self._vw: list[np.ndarray] = []
         self._buffered = 0
         self._tab_k = np.zeros(0, np.int64)
-        self._tab_w = np.zeros(0, np.float64)
+        self._tab_w = np.zeros(0, np.float32)
         self.track_frame_counts: list[np.ndarray] = []  # rows (track, frame, pixels)
         self.signatures: list[np.ndarray] = []  # per signature id: track indices present in its frames
         self._sig_index: dict[tuple, int] = {}
@@ -306,12 +307,12 @@ class VoxelVotes:
         self.sum_xyz[ids] += Sv[0:3].T
         self.sum_rgb[ids] += Sv[3:6].T
         self.sum_conf[ids] += Sv[6]
-        self.masked[ids] += np.rint(masked_v).astype(np.int64)
-        self.count[ids] += np.rint(Sv[8]).astype(np.int64)
+        self.masked[ids] += np.rint(masked_v).astype(np.int32)
+        self.count[ids] += np.rint(Sv[8]).astype(np.int32)
         if K >= BG_FLAG:
             raise ValueError(f"more than {BG_FLAG - 1} tracks are not supported")
         self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
-        self._vw.append(Sp[7])
+        self._vw.append(Sp[7].astype(np.float32))
         self._buffered += len(kp)
         if self._buffered > max(4_000_000, 2 * len(self._tab_k)):
             self._consolidate()
@@ -322,7 +323,19 @@ class VoxelVotes:
         k = np.concatenate([self._tab_k] + self._vk)
         w = np.concatenate([self._tab_w] + self._vw)
         self._vk, self._vw, self._buffered = [], [], 0
-        self._tab_k, self._tab_w = _reduce(k, w)
+        k, w = _reduce(k, w)
+        # voxels with no instance vote so far: their per-signature background rows carry no
+        # information yet; collapse them into one "against any" row to bound the table
+        code = k & _CODE_MASK
+        vid = k >> _CODE_BITS
+        inst_vox = np.zeros(self.n, dtype=bool)
+        inst_vox[vid[code < BG_FLAG]] = True
+        col = (code >= BG_FLAG) & ~inst_vox[vid]
+        if col.any():
+            k = k.copy()
+            k[col] = (vid[col] << _CODE_BITS) | (BG_FLAG | ANY_SIG)
+            k, w = _reduce(k, w)
+        self._tab_k, self._tab_w = k, w
 
     # -- results -----------------------------------------------------------------------------
     def votes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -358,7 +371,7 @@ def _reduce(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     o = np.argsort(k, kind="stable")
     ks = k[o]
     st = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    return ks[st], np.add.reduceat(w[o].astype(np.float64), st)
+    return ks[st], np.add.reduceat(w[o].astype(np.float64), st).astype(w.dtype if w.dtype == np.float32 else np.float64)
 
 
 # --------------------------------------------------------------------------------------------
@@ -640,13 +653,14 @@ def fuse_points(
     frep.setdefault("merged", 0)
 
     # which background votes count against which label: the masks present in their frame
-    n_sig = max(len(acc.signatures), 1)
-    member = np.ones((n_sig, n_groups + 1), dtype=bool)
+    n_sig = len(acc.signatures)
+    member = np.ones((n_sig + 1, n_groups + 1), dtype=bool)  # last row: collapsed "any" votes
     if cfg.presence_aware_background:
-        member[:] = False
+        member[:n_sig] = False
         for sidx, tr_present in enumerate(acc.signatures):
             if len(tr_present):
                 member[sidx, merged_into[group_of_track[tr_present]] + 1] = True
+    bs = np.where(bs == ANY_SIG, n_sig, bs)
     lab_code, share, win_w, total = _winners(iv, ic, iw, bv, bs, bw, member, n_vox, cfg.vote_threshold)
     lab_group = np.where(lab_code > 0, lab_code - 1, -1)
     lab_group, srep = _split_components(acc.vkey[:n_vox], np.where(lab_group >= 0, lab_group + 1, -1),
