@@ -113,3 +113,30 @@ def test_parity_cli_with_slim_checkpoint(samv_case, golden_dir, slim_path, tmp_p
     _check_all(samv_case, torch.load(out, weights_only=True))
     assert main(["--manifest", "samv_trainable", "-o", str(tmp_path / "m.json")]) == 0
     assert json.loads((tmp_path / "m.json").read_text())["num_tensors"] == 142
+
+
+def test_upstream_forward_batch_of_groups(samv_case):
+    """``SamV.forward`` with upstream's list-of-samples signature: both golden groups as a B=2
+    batch (each sample its own copy of the scene) equal their B=1 golden outputs."""
+    groups = samv_case["inputs"]["prompt_groups"]
+    if len({len(g["point_labels"]) for g in groups}) != 1:
+        pytest.skip("groups of different lengths cannot be stacked upstream")
+    model = build_case_model(samv_case)
+    sam_pre = samv_case["inputs"]["sam_pre"].expand(len(groups), -1, -1, -1, -1)
+    out = model(sam_pre, [g["point_coords"] for g in groups], [g["point_labels"] for g in groups],
+                [g["point_frame_indices"] for g in groups], multimask_output=True, visualize=True)
+    for i in range(len(groups)):
+        gold = samv_case["outputs"]["groups"][f"group{i}"]
+        torch.testing.assert_close(out["low_res_logits"][i:i + 1], gold["low_res_logits_multimask"], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(out["iou_predictions"][i:i + 1], gold["iou_predictions_multimask"], rtol=1e-4, atol=1e-5)
+        assert out["masks"].shape[1:] == gold["masks_multimask"].shape[1:]
+
+
+def test_full_size_constants():
+    with torch.device("meta"):
+        from samv3d.models.samv import build_samv
+
+        m = build_samv("vit_h", enable_track=False)
+    assert (m.grid, m.sam_input_size, m.vggt_input_size, m.sam_dim, m.vggt_dim) == (64, 1024, 896, 256, 2048)
+    assert m.embedding_fusion_mlp.net[0].weight.shape == (768, 2304, 1, 1)
+    assert m.cross_attention_fusion.cross_attention.num_heads == 8

@@ -233,3 +233,37 @@ def test_cli_outputs(tiny, tmp_path):
     summary = json.loads((tmp_path / "segment.json").read_text())
     assert summary["predicted_iou"] == pytest.approx(float(tracks.scores[0]))
     assert [f["area"] for f in summary["frames"]] == tracks.areas()[0].tolist()
+
+
+def test_cli_end_to_end_with_stand_in_model(tiny, tmp_path, monkeypatch, capsys):
+    """The whole ``samv3d segment`` run (frames folder -> atomic output folder) with the loader
+    replaced by the tiny model (released weights are not available to tests)."""
+    import json
+
+    import samv3d.models.samv as samv_mod
+    from samv3d.cli import main
+
+    home = tmp_path / "home"
+    home.mkdir()
+    for name in ("sam_vit_h_4b8939.pth", "model.pt", "sam_v_stage2.pth"):
+        (home / name).write_bytes(b"stand-in")
+    monkeypatch.setenv("SAMV3D_HOME", str(home))
+    seen = {}
+
+    def fake_load(sam, vggt, slim, device="cpu"):
+        seen.update(sam=sam, vggt=vggt, slim=slim)
+        return tiny
+
+    monkeypatch.setattr(samv_mod, "load_samv", fake_load)
+    src = _write_frames(tmp_path / "frames", [(40, 50), (40, 50), (40, 50)])
+    out = tmp_path / "out"
+    rc = main(["segment", str(src), "--point", "10,12@frame_001", "--negative", "40,30@2", "-o", str(out), "--device", "cpu"])
+    assert rc == 0, capsys.readouterr().err
+    assert seen["slim"] == home / "sam_v_stage2.pth"
+    summary = json.loads((out / "segment.json").read_text())
+    assert [p["label"] for p in summary["prompts"]] == [1, 0]
+    assert [p["frame_index"] for p in summary["prompts"]] == [1, 2]
+    assert sorted(x.name for x in out.iterdir()) == ["frame_000.png", "frame_001.png", "frame_002.png", "overlay",
+                                                     "segment.json", "tracks.npz"]
+    assert main(["segment", str(src), "--point", "10,12@0", "-o", str(out)]) == 2  # exists, no --overwrite
+    assert "exists" in capsys.readouterr().err
