@@ -87,6 +87,7 @@ def geometric_backend(scene: Scene, geometry: Geometry | None, options: SegmentO
 BACKENDS: dict[str, str | Callable] = {
     "labels": labels_backend,
     "geometric": geometric_backend,
+    "pointsam": "samv3d.baselines.pointsam:pointsam_backend",
 }
 
 

@@ -1,0 +1,267 @@
+"""``samv3d compare SCENE --methods samv,pointsam[,geometric,labels] -o OUT/``: several segmenters,
+one geometry, one scorer, one table.
+
+Every method runs on the **same geometry** (the scene's depth + cameras): its masks come from
+the backend table (:data:`samv3d.segment.backends.BACKENDS`), are fused by the same
+``mapping.fuse`` (the same lifting code, one voxel size for all methods) and scored by the same
+metrics against the scene's labels:
+
+- 2D multi-view protocol (:func:`samv3d.eval.score_tracks`: T-mIoU, O-IoU, P/R at 0.1..0.9) at
+  the labels' native resolution, or the benchmark's 1024x1024 with ``--resize 1024``;
+- 3D: class-agnostic AP / AP50 / AP25 and Hungarian per-object IoU of each method's fused map
+  against the map fused from the labels (same voxels, so ids transfer one-to-one);
+- per-stage seconds (the backend's own stages when it reports them, else ``segment``; plus
+  ``fuse``).
+
+Outputs in ``OUT/``: ``comparison.md`` / ``.csv`` / ``.json`` (:func:`samv3d.eval.write_comparison`),
+``views/<frame>.png`` (the labels and every method's masks side by side per view,
+:mod:`viz.overlay`; a prediction matched to a GT object is drawn in that object's colour) and ``tracks/<method>.npz`` (each method's masks, ``Tracks.save``). A method
+whose weights are missing is reported as skipped with the reason, unless it is the only one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from pathlib import Path
+
+log = logging.getLogger("samv3d")
+
+#: methods ``--methods`` understands (a backend that is not installed yet is reported as skipped)
+KNOWN_METHODS = ("samv", "pointsam", "geometric", "labels")
+
+
+def _methods(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",") if t.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError("expected a comma-separated list of methods, e.g. samv,pointsam")
+    if len(set(names)) != len(names):
+        raise argparse.ArgumentTypeError(f"methods listed twice in {text!r}")
+    return names
+
+
+def _resize(text: str):
+    t = text.lower()
+    if t in ("none", "native", "0"):
+        return None
+    try:
+        v = int(t)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--resize takes an integer size (1024 = the benchmark protocol) or 'native', got {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"--resize must be > 0, got {text!r}")
+    return v
+
+
+def add_parser(subparsers, common) -> None:
+    p = subparsers.add_parser(
+        "compare",
+        parents=[common],
+        help="run several segmenters on one scene and score them with the same metrics",
+        description=(
+            "Run each method on the same geometry (shared lifting and fusion), score each against "
+            "the scene's labels with the paper's 2D protocol and 3D instance metrics, and write "
+            "OUT/comparison.md, .csv, .json with per-stage timings plus side-by-side masks per view "
+            "(OUT/views/)."
+        ),
+    )
+    p.add_argument("scene", metavar="SCENE", help="scene folder with depth, cameras and labels/ (the ground truth)")
+    p.add_argument("--methods", type=_methods, default=["samv", "pointsam"], metavar="M1,M2,...",
+                   help=f"comma-separated methods ({', '.join(KNOWN_METHODS)}; default samv,pointsam)")
+    p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT/", help="output folder")
+    p.add_argument("--resize", type=_resize, default=None, metavar="S",
+                   help="score at SxS like the benchmark (1024: labels legacy-nearest); default: the labels' native size")
+    p.add_argument("--prompts-from", choices=("labels",), default=None,
+                   help="prompt the promptable methods with one group per labelled object (the paper's "
+                        "prompt-conditioned protocol); default: each method's own default")
+    p.add_argument("--geometry", choices=("auto", "rgbd"), default="auto",
+                   help="where depth and cameras come from (auto/rgbd: the scene folder's)")
+    p.add_argument("--voxel-size", type=float, default=None, metavar="M",
+                   help="fusion voxel edge for every method (default derived from the scene)")
+    p.add_argument("--min-region-size", type=int, default=100, metavar="N",
+                   help="3D AP: instances with fewer fused points are not evaluated (ScanNet: 100)")
+    p.add_argument("--device", default="cpu", help="device for model backends (cpu, cuda)")
+    p.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
+    p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")
+    p.add_argument("--no-views", action="store_true", help="do not write the per-view side-by-side images")
+    p.set_defaults(func=run)
+
+
+def _stage_timings(tracks, segment_seconds: float) -> dict[str, float]:
+    """The backend's own stages (``meta["timing"]``, ``*_s`` keys) or one ``segment`` stage."""
+    t = tracks.meta.get("timing") if isinstance(tracks.meta, dict) else None
+    out: dict[str, float] = {}
+    if isinstance(t, dict):
+        for k, v in t.items():
+            if isinstance(v, (int, float)) and not isinstance(v, bool):
+                out[k[:-2] if k.endswith("_s") else k] = float(v)
+    return out or {"segment": float(segment_seconds)}
+
+
+def _id_lut(tracks, metrics_2d: dict | None, gt_max: int):
+    """Lookup table prediction id -> display id: a prediction matched to a GT object takes the
+    GT's id (so its colour equals the GT panel's), unmatched ones ids above every GT id."""
+    import numpy as np
+
+    top = int(tracks.ids.max()) if tracks.n_objects else 0
+    lut = np.arange(top + 1, dtype=np.int64) + gt_max
+    lut[0] = 0
+    for po in (metrics_2d or {}).get("per_object_metrics", []):
+        pid = po.get("matched_prediction_id")
+        if pid is not None and 0 < int(pid) <= top:
+            lut[int(pid)] = int(po["object_id"])
+    return lut
+
+
+def _label_image(tracks, frame: int, size_hw: tuple[int, int], lut=None):
+    import numpy as np
+
+    from samv3d.eval.resize import nearest_indices
+
+    lab = tracks.label_map(frame)
+    if lut is not None:
+        lab = lut[lab].astype(np.int32)
+    H, W = size_hw
+    if lab.shape != (H, W):
+        lab = lab[nearest_indices(lab.shape[0], H)][:, nearest_indices(lab.shape[1], W)]
+    return np.ascontiguousarray(lab)
+
+
+def _write_views(out: Path, scene, gt_tracks, results: dict, scores: dict, progress: bool) -> Path:
+    from samv3d.io.atomic import atomic_dir
+    from viz.image_io import save_png
+    from viz.overlay import contact_sheet, overlay_labels
+
+    frames = scene.frames
+    names = ["labels (GT)"] + list(results)
+    gt_max = int(gt_tracks.ids.max()) if gt_tracks.n_objects else 0
+    luts = {k: _id_lut(r["tracks"], scores["methods"][k]["metrics_2d"], gt_max) for k, r in results.items()}
+    it = range(len(frames))
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(it, desc="compare views", unit="view")
+    views = out / "views"
+    with atomic_dir(views) as tmp:
+        for f in it:
+            img = frames.images[f]
+            size = img.shape[:2]
+            panels = [overlay_labels(img, _label_image(gt_tracks, f, size))]
+            panels += [overlay_labels(img, _label_image(r["tracks"], f, size, luts[k])) for k, r in results.items()]
+            sheet = contact_sheet(panels, names, cols=len(panels), thumb_width=min(img.shape[1], 480))
+            save_png(tmp / f"{frames.names[f]}.png", sheet)
+    return views
+
+
+def run(args) -> int:
+    from mapping.config import FuseConfig, LiftConfig
+    from mapping.fuse import auto_voxel_size, fuse
+    from samv3d.errors import InputError, MissingWeightsError
+    from samv3d.eval import evaluate_point_sets, score_methods, write_comparison
+    from samv3d.io import load_scene
+    from samv3d.io.atomic import atomic_path, check_writable
+    from samv3d.scene import Tracks
+    from samv3d.segment.backends import BACKENDS, SegmentOptions, run_backend
+
+    methods = list(args.methods)
+    unknown = [m for m in methods if m not in KNOWN_METHODS and m not in BACKENDS]
+    if unknown:
+        raise InputError(f"--methods: unknown method(s) {', '.join(unknown)}; known: {', '.join(sorted(set(KNOWN_METHODS) | set(BACKENDS)))}")
+    if args.stride < 1:
+        raise InputError(f"--stride must be >= 1, got {args.stride}")
+    if args.min_region_size < 1:
+        raise InputError(f"--min-region-size must be >= 1, got {args.min_region_size}")
+    if args.voxel_size is not None and not args.voxel_size > 0:
+        raise InputError(f"--voxel-size must be > 0, got {args.voxel_size}")
+    out = Path(args.output)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: -o must be a folder (it is a file)")
+    check_writable(out / "comparison.md")
+    progress = not args.quiet
+
+    scene = load_scene(args.scene, stride=args.stride, max_frames=args.max_frames, progress=progress or None)
+    if scene.labels is None:
+        raise InputError(f"{scene.path}: samv3d compare scores against the scene's labels; the folder has no labels/")
+    if scene.geometry is None:
+        raise InputError(
+            f"{scene.path}: the scene has no depth + cameras; --geometry {args.geometry} needs them "
+            "(a depth/ folder and cameras.json, or an RGB-D layout)"
+        )
+    geometry = scene.geometry
+    gt_tracks = Tracks.from_label_maps(scene.labels, consistent=scene.labels_consistent)
+    lift_cfg = LiftConfig()
+    vs = float(args.voxel_size) if args.voxel_size is not None else auto_voxel_size(geometry)
+    fuse_cfg = FuseConfig(voxel_size=vs)
+    t0 = time.perf_counter()
+    gt_map = fuse(geometry, gt_tracks, scene.frames, lift_cfg, fuse_cfg)
+    log.info("compare: ground-truth map fused from the labels: %d objects (%.2f s, voxel %.4g)", gt_map.n_objects,
+             time.perf_counter() - t0, vs)
+
+    results: dict[str, dict] = {}
+    skipped: dict[str, str] = {}
+    for name in methods:
+        if name not in BACKENDS:
+            reason = f"backend {name!r} is not installed in this samv3d (no entry in samv3d.segment.backends.BACKENDS)"
+            if len(methods) == 1:
+                raise InputError(f"--methods {name}: {reason}")
+            skipped[name] = reason
+            log.warning("compare: skipping %s: %s", name, reason)
+            continue
+        opts = SegmentOptions(device=args.device, prompts_from=args.prompts_from, progress=progress)
+        t0 = time.perf_counter()
+        try:
+            tracks = run_backend(name, scene, geometry, opts)
+        except MissingWeightsError as e:
+            if len(methods) == 1:
+                raise
+            skipped[name] = str(e).splitlines()[0] if str(e) else "missing weights"
+            log.warning("compare: skipping %s: %s", name, skipped[name])
+            continue
+        t_seg = time.perf_counter() - t0
+        if tracks.n_frames != len(scene.frames):
+            raise InputError(f"{name}: masks cover {tracks.n_frames} frames but the scene has {len(scene.frames)}")
+        timings = _stage_timings(tracks, t_seg)
+        t0 = time.perf_counter()
+        m = fuse(geometry, tracks, scene.frames, lift_cfg, fuse_cfg)
+        timings["fuse"] = time.perf_counter() - t0
+        m3 = evaluate_point_sets(
+            m.xyz, m.instance, gt_map.xyz, gt_map.instance, {o.id: o.score for o in m.objects},
+            max_distance=vs, min_region_size=args.min_region_size,
+        )
+        results[name] = {"tracks": tracks, "map": m, "timings": timings, "metrics_3d": m3}
+        log.info("compare: %s: %d tracks, %d fused objects, %.2f s", name, tracks.n_objects, m.n_objects, sum(timings.values()))
+    if not results:
+        raise InputError("every method was skipped: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
+
+    scores = score_methods(
+        {k: r["tracks"] for k, r in results.items()},
+        scene.labels,
+        resize=args.resize,
+        frame_names=list(scene.frames.names),
+        timings={k: r["timings"] for k, r in results.items()},
+        metrics_3d={k: r["metrics_3d"] for k, r in results.items()},
+    )
+    scores["scene"] = None if scene.path is None else str(scene.path)
+    scores["geometry"] = {"source": geometry.source, "metric": bool(geometry.metric), "voxel_size": vs,
+                          "voxel_size_auto": args.voxel_size is None}
+    scores["gt_objects_3d"] = int(gt_map.n_objects)
+    scores["min_region_size"] = int(args.min_region_size)
+    scores["skipped"] = skipped
+    title = f"samv3d compare: {Path(args.scene).name}"
+    paths = write_comparison(scores, out, title=title)
+    md = paths["md"].read_text(encoding="utf-8")
+    if skipped:
+        md += "\nSkipped:\n\n" + "".join(f"- {k}: {v}\n" for k, v in skipped.items())
+    md += (f"\nGeometry: {geometry.source} ({'metric' if geometry.metric else 'non-metric'}), fusion voxel {vs:.4g}; "
+           f"2D at {'native resolution' if args.resize is None else f'{args.resize}x{args.resize}'}; "
+           f"3D against the map fused from the labels ({gt_map.n_objects} objects).\n")
+    with atomic_path(paths["md"]) as tmp:
+        tmp.write_text(md, encoding="utf-8")
+    (out / "tracks").mkdir(parents=True, exist_ok=True)
+    for k, r in results.items():
+        r["tracks"].save(out / "tracks" / f"{k}.npz")
+    if not args.no_views:
+        _write_views(out, scene, gt_tracks, results, scores, progress)
+    print(md, end="")
+    return 0
