@@ -28,7 +28,6 @@ returned as float32.
 
 from __future__ import annotations
 
-import math
 import os
 from contextlib import nullcontext
 from dataclasses import dataclass, field
