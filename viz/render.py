@@ -45,6 +45,7 @@ __all__ = [
     "shade",
     "point_colors",
     "render_instance_map",
+    "render_views",
     "COLOR_MODES",
 ]
 
@@ -566,21 +567,29 @@ def render_meshes(
 def render_points_open3d(
     xyz: np.ndarray,
     camera: Cameras,
-    frame: int = 0,
+    frame: int | Sequence[int] = 0,
     colors: np.ndarray | None = None,
     ids: np.ndarray | None = None,
     size: tuple[int, int] | None = None,
-    point_size: int = 3,
+    point_size: int | Sequence[int] = 3,
     timeout: float = 120.0,
-) -> Render:
+    voxel_size: float | None = None,
+    splat_scale: float = 1.0,
+) -> Render | list[Render]:
     """Render points with Open3D's ``OffscreenRenderer`` (unlit, no post-processing, no shadows).
 
     Runs in a child process (``python -m viz._o3d_worker``) killed after ``timeout`` seconds, since
     on CPU machines Open3D 0.20 renders through Vulkan/lavapipe, needs Debian's ``libvulkan1
-    mesa-vulkan-drivers``, takes 5-17 s to start and has been seen to hang.
+    mesa-vulkan-drivers``, takes 5-17 s to start and has been seen to hang. Pass a list of frames
+    to render them all in one process with one renderer (a list of renders comes back); the
+    limit is then ``timeout + 5 s`` per extra view.
 
-    Returns a :class:`Render` whose ``ids`` are decoded from the flat palette colours (so pass
-    ``ids`` and no ``colors`` to get an id image) and whose ``depth`` is Open3D's z-depth.
+    With ``voxel_size``, each point is drawn ``ceil(splat_scale * f * voxel / z)`` pixels wide (points
+    grouped by that size, one Open3D geometry per group) instead of ``point_size``.
+
+    Returns :class:`Render` (or a list) whose ``ids`` are decoded from the flat palette colours (so
+    pass ``ids`` and no ``colors`` to get an id image) and whose ``depth`` is Open3D's z-depth.
+    Same camera model as :func:`render_points` (integer pixel centres).
 
     Raises
     ------
@@ -593,7 +602,10 @@ def render_points_open3d(
     check_shape("xyz", xyz, (None, 3))
     if isinstance(camera, OrthoCamera):
         raise ValueError("render_points_open3d supports pinhole Cameras only")
-    cam, (H, W) = _camera_at(camera, frame, size)
+    single = np.ndim(frame) == 0
+    frames = [int(frame)] if single else [int(f) for f in frame]
+    cams = [_camera_at(camera, f, size)[0] for f in frames]
+    ps = np.broadcast_to(np.asarray(point_size, dtype=np.float64), (len(frames),))
     if colors is None:
         colors = id_colors(ids) if ids is not None else np.broadcast_to(np.array(UNASSIGNED, np.uint8), (len(xyz), 3))
     colors = np.asarray(colors, dtype=np.uint8)
@@ -601,17 +613,22 @@ def render_points_open3d(
     with tempfile.TemporaryDirectory(prefix="samv3d_o3d_") as td:
         inp = Path(td) / "in.npz"
         out = Path(td) / "out.npz"
-        np.savez(inp, xyz=xyz, colors=colors, K=cam.K[0], T=cam.cam_from_world[0], size=np.array([H, W]), point_size=point_size)
+        np.savez(
+            inp, xyz=xyz, colors=colors, K=np.stack([c.K[0] for c in cams]), T=np.stack([c.cam_from_world[0] for c in cams]),
+            sizes=np.stack([c.sizes[0] for c in cams]), point_size=ps,
+            footprint=np.float64(splat_scale * voxel_size if voxel_size else 0.0),
+        )
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
+            limit = timeout + 5.0 * (len(frames) - 1)  # start-up, plus a generous 5 s per extra view
             proc = subprocess.run(
                 [sys.executable, "-m", "viz._o3d_worker", str(inp), str(out)],
-                capture_output=True, text=True, timeout=timeout, env=env,
+                capture_output=True, text=True, timeout=limit, env=env,
             )
         except subprocess.TimeoutExpired as e:
-            raise RendererUnavailable(f"Open3D OffscreenRenderer ran past {timeout:.0f} s and was killed") from e
+            raise RendererUnavailable(f"Open3D OffscreenRenderer ran past {limit:.0f} s and was killed") from e
         if proc.returncode != 0 or not out.exists():
             tail = (proc.stderr or proc.stdout or "").strip().splitlines()[-1:] or ["no output"]
             raise RendererUnavailable(
@@ -619,12 +636,14 @@ def render_points_open3d(
                 "`apt-get install libvulkan1 mesa-vulkan-drivers` (Open3D 0.20)"
             )
         with np.load(out) as z:
-            rgb = z["rgb"].copy()
-            depth = z["depth"].astype(np.float32)
-    bg = np.all(rgb == np.asarray(BACKGROUND, np.uint8), axis=-1)
-    depth = np.where(np.isfinite(depth) & ~bg, depth, 0).astype(np.float32)
-    id_img = ids_from_colors(rgb) if ids is not None else np.where(bg, 0, -1).astype(np.int32)
-    return Render(rgb, id_img, depth)
+            raw = [(z[f"rgb_{i}"].copy(), z[f"depth_{i}"].astype(np.float32)) for i in range(len(frames))]
+    renders = []
+    for rgb, depth in raw:
+        bg = np.all(rgb == np.asarray(BACKGROUND, np.uint8), axis=-1)
+        depth = np.where(np.isfinite(depth) & ~bg, depth, 0).astype(np.float32)
+        id_img = ids_from_colors(rgb) if ids is not None else np.where(bg, 0, -1).astype(np.int32)
+        renders.append(Render(rgb, id_img, depth))
+    return renders[0] if single else renders
 
 
 # ------------------------------------------------------------------------------------------------
@@ -691,6 +710,17 @@ def point_colors(imap, color: str = "instance", consistency: dict | None = None)
     raise ValueError(f"color must be one of {COLOR_MODES}, got {color!r}")
 
 
+def render_views(imap, camera: Cameras | OrthoCamera, frames: Sequence[int] | None = None, **kw) -> list[Render]:
+    """:func:`render_instance_map` for several camera entries (default all); the "open3d"
+    backend renders them in one child process with one renderer."""
+    if frames is None:
+        frames = range(len(camera)) if isinstance(camera, Cameras) else [0]
+    frames = [int(f) for f in frames]
+    if kw.get("backend") == "open3d" and frames:
+        return render_instance_map(imap, camera, frames, **kw)
+    return [render_instance_map(imap, camera, f, **kw) for f in frames]
+
+
 def render_instance_map(
     imap,
     camera: Cameras | OrthoCamera | None = None,
@@ -711,7 +741,8 @@ def render_instance_map(
     Parameters
     ----------
     camera : Cameras / OrthoCamera; default the map's own input cameras (``imap.cameras``)
-    frame : camera entry
+    frame : camera entry (a list of entries only with backend "open3d", which then returns a list;
+        see :func:`render_views`)
     color : "instance" | "rgb" | "consistency" | "confidence" (see :func:`point_colors`)
     mode : "flat" (default; instance renders decode back to ids) or "shaded"
     point_size : fixed splat size in pixels (default: each point covers its voxel's projected
@@ -748,20 +779,10 @@ def render_instance_map(
             cols = np.array([np.median(pc[inst == i], axis=0) if np.any(inst == i) else UNASSIGNED for i in mids]).astype(np.uint8)
         return render_meshes([meshes[int(i)] for i in mids], camera, frame, ids=mids, colors=cols, size=size, mode=mode)
     if backend == "open3d":
-        if point_size is None:
-            # one point size per geometry in Open3D: the median projected voxel footprint
-            cam, hw = _camera_at(camera, frame, size)
-            uv, z = _project(cam, np.asarray(imap.xyz))
-            vis = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < hw[1] - 0.5) & (uv[:, 1] > -0.5) & (uv[:, 1] < hw[0] - 0.5)
-            vs = getattr(imap, "voxel_size", None)
-            if vs and vis.any():
-                f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
-                point_size = int(np.clip(np.round(np.median(f * vs / z[vis])), 1, 15))
-            else:
-                point_size = 3
+        vs = None if point_size else getattr(imap, "voxel_size", None)
+        o3d_kw = dict(size=size, point_size=point_size or 3, timeout=timeout, voxel_size=vs, splat_scale=splat_scale)
         if color != "instance":
             # colours other than the palette do not decode to ids: ``ids`` is then -1/0 only
-            cols = point_colors(imap, color, consistency)
-            return render_points_open3d(imap.xyz, camera, frame, colors=cols, size=size, point_size=point_size, timeout=timeout)
-        return render_points_open3d(imap.xyz, camera, frame, ids=inst, size=size, point_size=point_size, timeout=timeout)
+            return render_points_open3d(imap.xyz, camera, frame, colors=point_colors(imap, color, consistency), **o3d_kw)
+        return render_points_open3d(imap.xyz, camera, frame, ids=inst, **o3d_kw)
     raise ValueError(f"backend must be 'points', 'mesh' or 'open3d', got {backend!r}")

@@ -15,7 +15,7 @@ import numpy as np
 
 from samv3d.scene import Cameras
 from viz.camera import OrthoCamera, estimate_up, fit_radius, orbit_cameras, scene_bounds, topdown_camera
-from viz.render import Render, render_instance_map
+from viz.render import Render, render_instance_map, render_views
 
 __all__ = [
     "framing_bounds",
@@ -25,9 +25,16 @@ __all__ = [
     "render_frames",
     "draw_labels",
     "write_renders",
+    "VIEW_SPLAT_SCALE",
 ]
 
 log = logging.getLogger("samv3d.viz")
+
+#: Splat enlargement for views away from the input cameras (orbit, top-down). Seen from where
+#: it was captured a fused map is gap-free at 1 voxel per splat; from elsewhere its voxel shell has
+#: holes (surfaces sampled sparser than the voxel grid), which 1.5 x closes without visibly
+#: fattening objects. Input-frame renders keep 1.0 (they are the IoU-faithful QA views).
+VIEW_SPLAT_SCALE = 1.5
 
 
 def _map_up(imap) -> np.ndarray:
@@ -63,9 +70,11 @@ def render_orbit(
     imap, n_views: int = 8, size: tuple[int, int] = (480, 640), color: str = "instance", mode: str = "flat",
     elevation_deg: float = 30.0, **kw,
 ) -> list[Render]:
-    """``n_views`` turntable renders around the map (see :func:`orbit_for_map`)."""
+    """``n_views`` turntable renders around the map (see :func:`orbit_for_map`); splats are
+    :data:`VIEW_SPLAT_SCALE` x the voxel footprint unless ``splat_scale`` is given."""
     cams = orbit_for_map(imap, n_views, size, elevation_deg)
-    return [render_instance_map(imap, cams, i, color=color, mode=mode, **kw) for i in range(len(cams))]
+    kw.setdefault("splat_scale", VIEW_SPLAT_SCALE)
+    return list(_views(imap, cams, range(len(cams)), color=color, mode=mode, **kw))
 
 
 def draw_labels(image: np.ndarray, points_uv: np.ndarray, texts: Sequence[str], scale: float | None = None) -> np.ndarray:
@@ -123,6 +132,7 @@ def render_topdown(
     """
     lo, hi = framing_bounds(imap)
     cam = topdown_camera(lo, hi, _map_up(imap), size=size)
+    kw.setdefault("splat_scale", VIEW_SPLAT_SCALE)
     r = render_instance_map(imap, cam, color=color, mode=mode, **kw)
     if labels:
         ids, cents = _centroids(imap)
@@ -147,6 +157,15 @@ def _frame_stems(imap) -> list[str]:
     if len(names) != n:
         names = [f"{i:06d}" for i in range(n)]
     return [Path(str(nm)).stem for nm in names]
+
+
+def _views(imap, cams, frames, **kw):
+    """Renders of ``frames`` one by one (so progress shows), or in one batch for "open3d"."""
+    if kw.get("backend") == "open3d":
+        yield from render_views(imap, cams, list(frames), **kw)
+        return
+    for f in frames:
+        yield render_instance_map(imap, cams, f, **kw)
 
 
 def write_renders(
@@ -193,8 +212,8 @@ def write_renders(
         if views > 0:
             cams = orbit_for_map(imap, views, size)
             imgs = []
-            for i in range(views):
-                r = render_instance_map(imap, cams, i, color=color, mode=mode, **kw)
+            vkw = {"splat_scale": VIEW_SPLAT_SCALE, **kw}
+            for i, r in enumerate(_views(imap, cams, range(views), color=color, mode=mode, **vkw)):
                 imgs.append(r.rgb)
                 written.append(save_png(out / f"orbit_{i:03d}.png", r.rgb))
                 bar.update(1)
@@ -207,8 +226,7 @@ def write_renders(
         if frames:
             stems = _frame_stems(imap)
             imgs = []
-            for i in range(n_cams):
-                r = render_instance_map(imap, imap.cameras, i, color=color, mode=mode, **kw)
+            for i, r in enumerate(_views(imap, imap.cameras, range(n_cams), color=color, mode=mode, **kw)):
                 written.append(save_png(out / "frames" / f"{stems[i]}.png", r.rgb))
                 imgs.append(r.rgb)
                 bar.update(1)
