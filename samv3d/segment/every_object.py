@@ -64,23 +64,12 @@ TIMING_KEYS = ("encode_s", "proposals_s", "sampling_s", "decode_s", "filter_s", 
 
 
 def squash_frames(frames: Frames | Sequence[np.ndarray], size: int) -> torch.Tensor:
-    """Frames -> (N, 3, size, size) float32 RGB 0..255: each frame resized on its own,
-    bilinear, ``align_corners=False``, no antialias, only when it is not already that size
-    (SAM-V's non-aspect-preserving squash, spec §1.1).
+    """Frames (or a list of (H, W, 3) uint8 RGB images) -> (N, 3, size, size) float32 RGB
+    0..255, SAM-V's per-frame bilinear squash (spec §1.1;
+    :func:`samv3d.segment.prompted.frames_to_model_input`)."""
+    from samv3d.segment.prompted import frames_to_model_input
 
-    Conventions: images (H, W, 3) uint8 RGB.
-    """
-    images = frames.images if isinstance(frames, Frames) else list(frames)
-    out = []
-    for i, im in enumerate(images):
-        a = np.asarray(im)
-        if a.ndim != 3 or a.shape[2] != 3:
-            raise ValueError(f"frame {i} must be (H, W, 3) RGB, got shape {a.shape}")
-        t = torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1).float()[None]
-        if tuple(t.shape[-2:]) != (size, size):
-            t = F.interpolate(t, size=(size, size), mode="bilinear", align_corners=False)
-        out.append(t[0])
-    return torch.stack(out)
+    return frames_to_model_input(frames if isinstance(frames, Frames) else Frames(list(frames)), size)
 
 
 @torch.no_grad()
@@ -519,3 +508,113 @@ class EveryObjectSegmenter:
             "nms_score": self.nms_score, "skip_covered": self.skip_covered,
             "share_embeddings": self.share_embeddings, "mask_size": self.mask_size,
         }
+
+
+# --------------------------------------------------------------------------------------------
+# ``--masks samv``: the segmentation backend (samv3d.segment.backends contract)
+# --------------------------------------------------------------------------------------------
+
+#: ``options.extra`` keys the backend passes to :class:`EveryObjectSegmenter`
+SEGMENTER_OPTIONS = (
+    "points_per_side", "points_per_batch", "proposal_iou_thresh", "proposal_stability_thresh",
+    "proposal_nms_thresh", "max_proposals", "crop_n_layers", "prompt_method", "points_per_mask", "seed",
+    "groups_per_batch", "pred_iou_thresh", "stability_thresh", "stability_offset", "nms", "nms_thresh",
+    "nms_score", "skip_covered", "share_embeddings",
+)
+
+
+def load_models(options) -> tuple:
+    """SAM-V (SAM ViT-H + VGGT-1B + ``sam_v_stage2.pth``) and the proposal SAM (the original
+    SAM ViT-H decoder) from ``options.weights`` (``sam``, ``vggt``, ``samv``; files or folders)
+    or the weights cache. The proposal SAM shares SAM-V's frozen image encoder (same weights),
+    so one ViT-H stays in memory. Raises ``MissingWeightsError`` naming any missing file."""
+    from samv3d.models.sam import load_sam
+    from samv3d.models.sam.model import SAM_CHECKPOINTS
+    from samv3d.models.samv import load_samv
+    from samv3d.weights import find_weights
+
+    w = dict(getattr(options, "weights", None) or {})
+    device = getattr(options, "device", "cpu") or "cpu"
+    sam_file = find_weights(SAM_CHECKPOINTS["vit_h"], w.get("sam"))  # fail fast, before loading anything
+    samv = load_samv(w.get("sam"), w.get("vggt"), w.get("samv"), device=device)
+    sam = load_sam(sam_file, "vit_h")
+    sam.image_encoder = samv.sam.image_encoder
+    return samv, sam.to(device).eval()
+
+
+def _fit_tracks(tracks: Tracks, size: tuple[int, int]) -> Tracks:
+    """Tracks resampled (nearest) to one (H, W) size, e.g. the geometry's depth size."""
+    H, W = (int(v) for v in size)
+    if np.all(tracks.frame_sizes == (H, W)):
+        return tracks
+    out = Tracks(np.tile([H, W], (tracks.n_frames, 1)), tracks.ids, tracks.scores, tracks.consistent)
+    out.meta = dict(tracks.meta)
+    for k, f, _, _, _ in list(tracks.items()):
+        m = torch.from_numpy(tracks.mask(k, f)).float()[None, None]
+        out.set_mask(k, f, (F.interpolate(m, (H, W), mode="nearest-exact")[0, 0] > 0.5).numpy())
+    return out
+
+
+def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
+    """What ``--masks samv`` runs once the models are loaded.
+
+    ``options.prompts`` (``--prompt X,Y@FRAME``: (u, v, frame[, label]) rows) -> prompted mode,
+    one object (:class:`samv3d.segment.prompted.SamVPredictor`); ``options.prompts_from ==
+    "labels"`` -> one prompt group per labelled object (the paper's prompt-conditioned
+    protocol); otherwise every-object mode with ``options.extra`` as :class:`EveryObjectSegmenter`
+    options. Masks come at the geometry's depth size when a geometry is given.
+    """
+    from samv3d.errors import InputError
+    from samv3d.segment.prompted import SamVPredictor
+    from samv3d.segment.prompts import prompts_from_labels
+
+    where = scene.path or "scene"
+    extra = dict(getattr(options, "extra", None) or {})
+    progress = bool(getattr(options, "progress", False))
+    prompts = getattr(options, "prompts", None)
+    src = getattr(options, "prompts_from", None)
+    t0 = time.perf_counter()
+    if prompts or src == "labels":
+        if src == "labels":
+            if scene.labels is None:
+                raise InputError(f"{where}: --prompts-from labels needs a labels/ folder (one label map per frame)")
+            if not scene.labels_consistent:
+                raise InputError(f"{where}: --prompts-from labels needs label ids that are consistent across frames")
+            groups = prompts_from_labels(scene)
+            if not groups:
+                raise InputError(f"{where}: --prompts-from labels: the label maps hold no object")
+        else:
+            from samv3d.segment.prompted import as_prompt_group
+
+            try:
+                groups = [as_prompt_group([tuple(p) for p in prompts])]
+                groups[0].check_in_frames(scene.frames.sizes)
+            except ValueError as e:
+                raise InputError(f"{where}: --prompt: {e}") from None
+        pred = SamVPredictor(samv, geometry=False)
+        pred.set_frames(scene.frames)
+        tracks = pred.predict_batch(groups)
+        tracks.meta["mode"] = "prompted"
+        tracks.meta["timing"] = {"total_s": time.perf_counter() - t0}
+    else:
+        if src not in (None, "proposals", "sam"):
+            raise InputError(f"{where}: --masks samv: unknown prompt source {src!r} (use labels, or none for every-object mode)")
+        bad = sorted(set(extra) - set(SEGMENTER_OPTIONS))
+        if bad:
+            raise InputError(f"samv options: unknown key(s) {', '.join(bad)}; known: {', '.join(SEGMENTER_OPTIONS)}")
+        try:
+            seg = EveryObjectSegmenter(samv, proposal_sam, progress=progress, **extra)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"samv options: {e}") from None
+        tracks = seg.segment(scene.frames)
+        tracks.meta["mode"] = "every-object"
+    if geometry is not None:
+        tracks = _fit_tracks(tracks, geometry.size)
+    return tracks
+
+
+def samv_backend(scene, geometry, options) -> Tracks:
+    """``samv3d map --masks samv`` (a ``samv3d.segment.backends`` backend): loads the released
+    weights (:func:`load_models`) and runs :func:`segment_scene`."""
+    samv, sam = load_models(options)
+    return segment_scene(scene, geometry, samv, sam, options)

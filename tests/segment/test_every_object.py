@@ -230,12 +230,18 @@ def test_golden_everything_mode_through_our_decode_path(tiny_models):
             assert full.any() and np.all(np.abs(gl[i].numpy()[flips]) < 1e-4)
 
 
-def test_end_to_end_tiny_models_on_synthetic_scene_through_fuse(tiny_models):
-    from mapping.fuse import fuse
+@pytest.fixture(scope="module")
+def synth_tiny():
     from samv3d.synth import make_scene
 
+    return make_scene(views=3, objects=3, seed=0, size=(64, 48))
+
+
+def test_end_to_end_tiny_models_on_synthetic_scene_through_fuse(tiny_models, synth_tiny):
+    from mapping.fuse import fuse
+
     _, samv, sam = tiny_models
-    synth = make_scene(views=3, objects=3, seed=0, size=(64, 48))
+    synth = synth_tiny
     frames, geo = synth.scene.frames, synth.scene.geometry
     seg = EveryObjectSegmenter(samv, sam, points_per_side=4, proposal_iou_thresh=0.0, proposal_stability_thresh=0.0,
                                max_proposals=4, pred_iou_thresh=0.0, stability_thresh=0.0, nms="mask", nms_thresh=0.9)
@@ -264,3 +270,39 @@ def test_end_to_end_tiny_models_on_synthetic_scene_through_fuse(tiny_models):
     m = fuse(geo, tr, frames)
     assert m.n_points > 0 and 1 <= m.n_objects <= len(tr)
     assert {o.id for o in m.objects} <= set(tr.ids.tolist())
+
+
+def test_samv_backend_modes(tiny_models, synth_tiny, tmp_path, monkeypatch):
+    from samv3d.errors import InputError, MissingWeightsError
+    from samv3d.segment import every_object
+    from samv3d.segment.backends import SegmentOptions
+
+    _, samv, sam = tiny_models
+    scene, geo = synth_tiny.scene, synth_tiny.scene.geometry
+    small = {"points_per_side": 2, "proposal_iou_thresh": 0.0, "proposal_stability_thresh": 0.0, "max_proposals": 2,
+             "pred_iou_thresh": 0.0, "stability_thresh": 0.0}
+    tr = every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(extra=small))
+    assert tr.meta["mode"] == "every-object" and tr.meta["counts"]["prompt_groups"] <= 6 and len(tr) >= 1
+    assert np.all(tr.frame_sizes == geo.size)
+    # --prompt X,Y@FRAME: one object, prompted mode
+    tr = every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(prompts=[(30.0, 20.0, 1, 1)]))
+    assert tr.meta["mode"] == "prompted" and len(tr) == 1
+    with pytest.raises(InputError, match="outside frame"):
+        every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(prompts=[(64.0, 20.0, 0, 1)]))
+    # --prompts-from labels: one group per labelled object, track id = label id
+    tr = every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(prompts_from="labels"))
+    ids = sorted(set(np.unique(np.concatenate([m.ravel() for m in scene.labels])).tolist()) - {0})
+    assert tr.ids.tolist() == ids
+    with pytest.raises(InputError, match="unknown key"):
+        every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(extra={"nms_treshold": 0.5}))
+    with pytest.raises(InputError, match="nms must be"):
+        every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(extra={"nms": "boxes"}))
+    # masks follow the geometry's size
+    half = every_object._fit_tracks(tr, (24, 32))
+    assert np.all(half.frame_sizes == (24, 32)) and half.ids.tolist() == tr.ids.tolist()
+    np.testing.assert_array_equal(half.mask(0, 0), tr.mask(0, 0)[1::2, 1::2])  # pixel-centre nearest
+    # the real backend looks for the released weights and names the missing file
+    monkeypatch.setenv("SAMV3D_HOME", str(tmp_path))
+    monkeypatch.setenv("HOME", str(tmp_path))
+    with pytest.raises(MissingWeightsError, match="sam_vit_h_4b8939.pth"):
+        every_object.samv_backend(scene, geo, SegmentOptions())
