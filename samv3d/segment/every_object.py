@@ -60,7 +60,15 @@ __all__ = ["EveryObjectSegmenter", "ModelFrameGroups", "squash_frames", "encode_
 
 log = logging.getLogger("samv3d")
 
-TIMING_KEYS = ("encode_s", "proposals_s", "sampling_s", "decode_s", "filter_s", "nms_s", "assemble_s", "total_s")
+#: per-stage seconds in ``tracks.meta["timing"]`` (they add up to ``tracks.meta["total_s"]`` minus overheads)
+TIMING_KEYS = ("encode_s", "proposals_s", "sampling_s", "decode_s", "filter_s", "nms_s", "assemble_s")
+
+
+def _now(device) -> float:
+    """perf_counter after the device's queued work (CUDA timings without synchronize lie)."""
+    if getattr(device, "type", "cpu") == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
 
 
 def squash_frames(frames: Frames | Sequence[np.ndarray], size: int) -> torch.Tensor:
@@ -244,13 +252,19 @@ class EveryObjectSegmenter:
         """Stage 2: proposals of every frame at the model frame (S x S), in frame order."""
         out = []
         S = self.size
-        for f in range(images.shape[0]):
+        dev = getattr(self.proposals.sam, "device", self.samv.device)
+        it = range(images.shape[0])
+        if self.progress:
+            from tqdm import tqdm
+
+            it = tqdm(it, desc="SAM proposals", unit="frame", leave=False)
+        for f in it:
             u8 = None
             if not self.share_embeddings or self.proposals.crop_n_layers > 0:
                 # upstream feeds its AMG clip(image, 0, 255).astype(uint8): truncation, not rounding
                 u8 = images[f].clamp(0, 255).to(torch.uint8).permute(1, 2, 0).cpu().numpy()
             if self.share_embeddings:
-                emb = sam_embeddings[f:f + 1].to(self.samv.device)
+                emb = sam_embeddings[f:f + 1].to(dev)
                 out.append(self.proposals.from_embedding(emb, (S, S), (S, S), image=u8))
             else:
                 out.append(self.proposals.generate(u8))
@@ -333,10 +347,11 @@ class EveryObjectSegmenter:
                 bar.update(len(batch))
             if not batch:
                 continue
-            t0 = time.perf_counter()
+            dev = self.samv.device
+            t0 = _now(dev)
             low, iou = self.decode_batch(enc, groups, batch)
             n_dec += len(batch)
-            t1 = time.perf_counter()
+            t1 = _now(dev)
             fr = filter_chain(low, iou, self.pred_iou_thresh, self.stability_thresh, self.stability_offset, 0.0)
             masks = fr.masks.cpu().numpy()
             boxes = fr.boxes.cpu().numpy()
@@ -439,18 +454,19 @@ class EveryObjectSegmenter:
         -------
         Tracks with ids 1..K in NMS rank order, ``scores`` = predicted IoU, ``consistent=True``;
         ``meta["timing"]`` (seconds per stage: encode_s, proposals_s, sampling_s, decode_s,
-        filter_s, nms_s, assemble_s, total_s), ``meta["counts"]``, ``meta["tracks"]`` (one record per
+        filter_s, nms_s, assemble_s), ``meta["total_s"]``, ``meta["counts"]``, ``meta["tracks"]`` (one record per
         track: prompt id, source view, prompt points, scores, proposal), ``meta["prompt_groups"]``
         (all PromptGroups) and ``meta["config"]``.
         """
-        t_all = time.perf_counter()
+        dev = self.samv.device
+        t_all = _now(dev)
         images_list = frames.images if isinstance(frames, Frames) else list(frames)
         if not images_list:
             raise ValueError("every-object mode needs at least one frame")
         frame_sizes = np.array([np.asarray(im).shape[:2] for im in images_list], np.int64)
         N = len(images_list)
         timing = {k: 0.0 for k in TIMING_KEYS}
-        t0 = time.perf_counter()
+        t0 = _now(dev)
         if (encoding is None) != (sam_embeddings is None) and self.share_embeddings:
             raise ValueError("pass both encoding and sam_embeddings, or neither")
         images = squash_frames(images_list, self.size)
@@ -460,11 +476,11 @@ class EveryObjectSegmenter:
                 vggt_patch_start_idx=vggt_patch_start_idx)
         if encoding.n_frames != N:
             raise ValueError(f"encoding has {encoding.n_frames} frames but {N} frames were given")
-        timing["encode_s"] = time.perf_counter() - t0
+        timing["encode_s"] = _now(dev) - t0
 
-        t0 = time.perf_counter()
+        t0 = _now(dev)
         props = self.frame_proposals(sam_embeddings, images)
-        timing["proposals_s"] = time.perf_counter() - t0
+        timing["proposals_s"] = _now(dev) - t0
 
         t0 = time.perf_counter()
         groups = self.prompt_groups(props, frame_sizes)
@@ -481,8 +497,8 @@ class EveryObjectSegmenter:
         low_hw = (4 * G, 4 * G * N)
         tracks = self.assemble(cand, keep, groups, N, low_hw, frame_sizes)
         timing["assemble_s"] = time.perf_counter() - t0
-        timing["total_s"] = time.perf_counter() - t_all
         tracks.meta["timing"] = timing
+        tracks.meta["total_s"] = _now(dev) - t_all
         tracks.meta["counts"] = {
             "proposals_per_frame": [len(p) for p in props], "prompt_groups": len(groups),
             "decoded": counts["decoded"], "skipped": counts["skipped"], "after_filters": counts["kept"],
@@ -492,7 +508,7 @@ class EveryObjectSegmenter:
         tracks.meta["config"] = self.config()
         log.info("every-object mode: %d frames, %d proposals, %d groups (%d skipped), %d after filters, %d tracks, %.2f s",
                  N, sum(len(p) for p in props), len(groups), counts["skipped"], counts["kept"], len(keep),
-                 timing["total_s"])
+                 tracks.meta["total_s"])
         return tracks
 
     def config(self) -> dict:
@@ -595,7 +611,7 @@ def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
         pred.set_frames(scene.frames)
         tracks = pred.predict_batch(groups)
         tracks.meta["mode"] = "prompted"
-        tracks.meta["timing"] = {"total_s": time.perf_counter() - t0}
+        tracks.meta["timing"] = {"prompted_s": time.perf_counter() - t0}
     else:
         if src not in (None, "proposals", "sam"):
             raise InputError(f"{where}: --masks samv: unknown prompt source {src!r} (use labels, or none for every-object mode)")

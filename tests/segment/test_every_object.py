@@ -127,7 +127,7 @@ def test_chain_nms_ids_and_views_on_hand_made_decoder():
     # timings of every stage, consistent with the total
     t = tr.meta["timing"]
     assert set(t) == set(TIMING_KEYS) and all(v >= 0 for v in t.values())
-    assert sum(v for k, v in t.items() if k != "total_s") <= t["total_s"] + 1e-6
+    assert 0 < sum(t.values()) <= tr.meta["total_s"] + 1e-6
     assert tr.meta["config"]["nms"] == "box" and tr.meta["config"]["nms_thresh"] == 0.95
 
 
