@@ -64,7 +64,9 @@ class LiftConfig:
         Mask bleeding past a silhouette: a mask pixel whose depth is more than
         ``mask_depth_jump`` (relative) behind another pixel of the *same* mask within this
         radius in pixels lies on the background behind the object; it keeps its point but casts
-        no vote (counted as ``mask_depth_edge``). 0 disables.
+        no vote (counted as ``mask_depth_edge``). 0 disables (the default: on synthetic scenes
+        radius 3 gained ~0.02 IoU with +-3 px jittered masks but cost up to 0.2 on exact masks of
+        boxes seen at grazing angles, whose faces recede steeply).
     mask_depth_jump : float
         Relative depth jump for ``mask_depth_edge_px``.
     boundary_erosion_px : int
@@ -89,7 +91,7 @@ class LiftConfig:
     conf_min: float = 0.0
     conf_drop_percentile: float = 0.0
     flying_pixel_jump: float = 0.05
-    mask_depth_edge_px: int = 3
+    mask_depth_edge_px: int = 0
     mask_depth_jump: float = 0.05
     boundary_erosion_px: int = 0
     boundary_mode: str = "abstain"
@@ -159,6 +161,16 @@ class FuseConfig:
         A voxel takes the winning instance only when that instance's share of the voxel's total
         vote weight (background included) is >= this; otherwise it is unassigned (-1). Exact
         ties between the top two labels are always unassigned.
+    part_share : float or None
+        Voxels may hold more than one surface (an object resting on the table, two touching
+        objects). Besides the voxel's winner, every other instance whose share in the voxel is
+        >= ``part_share`` keeps its own points there as a separate map point at the centroid of
+        its points; the voxel's remaining points become one unassigned point when they are at
+        least ``part_share`` of the voxel's points. ``None``: one point per voxel (the winner's
+        points, or all points when unassigned).
+    part_min_views : int
+        A minority part also needs votes from at least this many frames (a mask leaking into
+        the background in one view must not create object points there).
     merge_overlap : float or None
         Merge two instances when their 3D support overlap ``|A & B| / min(|A|, |B|)`` is >= this
         (support = voxels where the instance has >= ``support_share`` of the votes). ``None``
@@ -191,6 +203,8 @@ class FuseConfig:
     background_weight: float = 0.5
     presence_aware_background: bool = True
     vote_threshold: float = 0.5
+    part_share: float | None = 0.3
+    part_min_views: int = 2
     merge_overlap: float | None = 0.8
     support_share: float = 0.3
     split_gap_voxels: int = 2
@@ -206,11 +220,13 @@ class FuseConfig:
             raise ValueError(f"FuseConfig.background_weight must be >= 0, got {self.background_weight}")
         if not 0.0 <= self.vote_threshold <= 1.0:
             raise ValueError(f"FuseConfig.vote_threshold must be in [0, 1], got {self.vote_threshold}")
+        if self.part_share is not None and not 0.0 < self.part_share <= 1.0:
+            raise ValueError(f"FuseConfig.part_share must be in (0, 1] or None, got {self.part_share}")
         if self.merge_overlap is not None and not 0.0 < self.merge_overlap <= 1.0:
             raise ValueError(f"FuseConfig.merge_overlap must be in (0, 1] or None, got {self.merge_overlap}")
         if not 0.0 <= self.support_share <= 1.0:
             raise ValueError(f"FuseConfig.support_share must be in [0, 1], got {self.support_share}")
-        for name in ("split_gap_voxels", "min_object_voxels"):
+        for name in ("split_gap_voxels", "min_object_voxels", "part_min_views"):
             v = getattr(self, name)
             if int(v) != v or v < 0:
                 raise ValueError(f"FuseConfig.{name} must be a non-negative integer, got {v}")

@@ -131,7 +131,7 @@ class VoxelVotes:
         self._vw: list[np.ndarray] = []
         self._buffered = 0
         self._tab_k = np.zeros(0, np.int64)
-        self._tab_w = np.zeros(0, np.float32)
+        self._tab_w = np.zeros((9, 0), np.float64)  # rows: weight, sum x y z, sum r g b, points, views
         self.track_frame_counts: list[np.ndarray] = []  # rows (track, frame, pixels)
         self.signatures: list[np.ndarray] = []  # per signature id: track indices present in its frames
         self._sig_index: dict[tuple, int] = {}
@@ -312,7 +312,7 @@ class VoxelVotes:
         if K >= BG_FLAG:
             raise ValueError(f"more than {BG_FLAG - 1} tracks are not supported")
         self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
-        self._vw.append(Sp[7].astype(np.float32))
+        self._vw.append(np.stack([Sp[7], Sp[0], Sp[1], Sp[2], Sp[3], Sp[4], Sp[5], Sp[8], np.ones(len(kp))]))
         self._buffered += len(kp)
         if self._buffered > max(4_000_000, 2 * len(self._tab_k)):
             self._consolidate()
@@ -321,7 +321,7 @@ class VoxelVotes:
         if not self._vk:
             return
         k = np.concatenate([self._tab_k] + self._vk)
-        w = np.concatenate([self._tab_w] + self._vw)
+        w = np.concatenate([self._tab_w] + self._vw, axis=1)
         self._vk, self._vw, self._buffered = [], [], 0
         k, w = _reduce(k, w)
         # voxels with no instance vote so far: their per-signature background rows carry no
@@ -339,7 +339,9 @@ class VoxelVotes:
 
     # -- results -----------------------------------------------------------------------------
     def votes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Consolidated ``(voxel_id, code, weight)`` rows, sorted by voxel then code."""
+        """Consolidated ``(voxel_id, code, payload)`` rows sorted by voxel then code; ``payload``
+        is (9, R) float64: vote weight, sum of x, y, z, sum of r, g, b, point count, number of
+        batches (frames) that voted it."""
         self._consolidate()
         return self._tab_k >> _CODE_BITS, self._tab_k & _CODE_MASK, self._tab_w
 
@@ -365,13 +367,15 @@ class VoxelVotes:
 
 
 def _reduce(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Sum ``w`` per unique ``k``; returns sorted unique keys and sums."""
+    """Sum ``w`` ((R,) or (C, R)) per unique ``k``; returns sorted unique keys and sums."""
     if len(k) == 0:
         return k.astype(np.int64), w.astype(np.float64)
     o = np.argsort(k, kind="stable")
     ks = k[o]
     st = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-    return ks[st], np.add.reduceat(w[o].astype(np.float64), st).astype(w.dtype if w.dtype == np.float32 else np.float64)
+    if w.ndim == 2:
+        return ks[st], np.add.reduceat(w[:, o], st, axis=1)
+    return ks[st], np.add.reduceat(w[o].astype(np.float64), st)
 
 
 # --------------------------------------------------------------------------------------------
@@ -397,6 +401,8 @@ def _winners(iv, ic, iw, bv, bs, bw, member, n_vox, vote_threshold):
     """
     ni = len(iv)
     lab = np.full(n_vox, -1, np.int64)
+    win_row = np.full(n_vox, -1, np.int64)
+    row_share = np.zeros(ni)
     score = np.zeros(n_vox)
     win_w = np.zeros(n_vox)
     den_v = np.zeros(n_vox)
@@ -435,6 +441,8 @@ def _winners(iv, ic, iw, bv, bs, bw, member, n_vox, vote_threshold):
         v = iv[r]
         ok = (iw[r] > np.maximum(max_other[r], against_bg[r])) & (share[r] >= vote_threshold) & (den[r] > 0)
         lab[v[ok]] = ic[r[ok]]
+        win_row[v[ok]] = r[ok]
+        row_share = share
         score[v[ok]] = share[r[ok]]
         win_w[v[ok]] = iw[r[ok]]
         den_v[v[ok]] = den[r[ok]]
@@ -443,7 +451,7 @@ def _winners(iv, ic, iw, bv, bs, bw, member, n_vox, vote_threshold):
     best = np.maximum(bg_tot, np.zeros(n_vox) if not ni else _vmax(iv, iw, n_vox))
     with np.errstate(invalid="ignore", divide="ignore"):
         score[un] = np.where(tot[un] > 0, best[un] / tot[un], 0.0)
-    return lab, score, win_w, den_v
+    return lab, score, win_w, den_v, win_row, row_share
 
 
 def _vmax(v, w, n):
@@ -602,13 +610,15 @@ def fuse_points(
     track_ids = np.asarray(track_ids, dtype=np.int64)
     K = len(track_ids)
     n_vox = acc.n
-    vid, code, w = acc.votes()
+    vid, code, W = acc.votes()
+    w = W[0]
     tf = acc.track_frames()  # (track, frame, pixels)
     frep: dict = {"voxel_size": float(voxel_size), "voxels": int(n_vox), "vote_rows": int(len(vid)),
                   "points": int(acc.n_points), "frames": int(acc.n_frames), "tracks": K,
                   "frame_mask_sets": len(acc.signatures)}
     isbg = code >= BG_FLAG
-    iv, ic, iw = vid[~isbg], code[~isbg], w[~isbg]  # instance rows, code k + 1
+    iv, ic, iP = vid[~isbg], code[~isbg], W[:, ~isbg]  # instance rows, code k + 1, payload
+    iw = iP[0]
     bv, bs, bw = vid[isbg], code[isbg] - BG_FLAG, w[isbg]  # background rows, signature id
 
     # per-view masks: track k -> group (associated object); consistent: group == track
@@ -625,7 +635,8 @@ def fuse_points(
             mframes[k].add(f)
         group_of_track, arep = associate_masks(rows[:, 0], rows[:, 1], K, mframes, cfg.associate_overlap, cfg.max_pairs)
         frep["association"] = arep
-        iv, ic, iw = _remap_votes(iv, ic, iw, np.r_[0, group_of_track + 1].astype(np.int64))
+        iv, ic, iP = _remap_votes(iv, ic, iP, np.r_[0, group_of_track + 1].astype(np.int64))
+        iw = iP[0]
     n_groups = int(group_of_track.max()) + 1 if K else 0
     members = [[] for _ in range(n_groups)]
     for k in range(K):
@@ -649,7 +660,8 @@ def fuse_points(
                 merged_into[mem] = mem[np.argmax(gw[mem])]
             frep["merged"] = int((merged_into != np.arange(n_groups)).sum())
             if frep["merged"]:
-                iv, ic, iw = _remap_votes(iv, ic, iw, np.r_[0, merged_into + 1].astype(np.int64))
+                iv, ic, iP = _remap_votes(iv, ic, iP, np.r_[0, merged_into + 1].astype(np.int64))
+                iw = iP[0]
     frep.setdefault("merged", 0)
 
     # which background votes count against which label: the masks present in their frame
@@ -661,22 +673,53 @@ def fuse_points(
             if len(tr_present):
                 member[sidx, merged_into[group_of_track[tr_present]] + 1] = True
     bs = np.where(bs == ANY_SIG, n_sig, bs)
-    lab_code, share, win_w, total = _winners(iv, ic, iw, bv, bs, bw, member, n_vox, cfg.vote_threshold)
-    lab_group = np.where(lab_code > 0, lab_code - 1, -1)
-    lab_group, srep = _split_components(acc.vkey[:n_vox], np.where(lab_group >= 0, lab_group + 1, -1),
-                                        int(cfg.split_gap_voxels))
-    lab_group = np.where(lab_group > 0, lab_group - 1, -1)
+    lab_code, vscore, win_w, den_v, win_row, row_share = _winners(iv, ic, iw, bv, bs, bw, member, n_vox, cfg.vote_threshold)
+
+    # output points ("parts"): the winner of each voxel, minority instances whose share passes
+    # cfg.part_share (an object touching another surface inside one voxel keeps its points), and
+    # the rest of the voxel's points as an unassigned point when it is substantial
+    n_vox_ = n_vox
+    is_win = np.zeros(len(iv), dtype=bool)
+    is_win[win_row[win_row >= 0]] = True
+    part = is_win.copy()
+    if cfg.part_share is not None and len(iv):
+        part |= (row_share >= cfg.part_share) & (iP[7] > 0) & (iP[8] >= cfg.part_min_views) & ~is_win
+    pr = np.flatnonzero(part)
+    p_vox, p_grp = iv[pr], ic[pr] - 1
+    p_sum = iP[1:8, pr]  # x y z r g b n
+    vsum = np.concatenate([acc.sum_xyz[:n_vox_].T, acc.sum_rgb[:n_vox_].T.astype(np.float64),
+                           acc.count[:n_vox_][None].astype(np.float64)])
+    used = np.zeros((7, n_vox_))
+    for j in range(7):
+        np.add.at(used[j], p_vox, p_sum[j])
+    rest = vsum - used
+    has_part = used[6] > 0
+    # the rest of a voxel is its own (unassigned) point when it is a real surface there: at least
+    # part_share of the voxel's points (a few stray background votes inside an object are not)
+    frac = 0.0 if cfg.part_share is None else cfg.part_share
+    rest_ok = (rest[6] > 0.5) & (~has_part | ((cfg.part_share is not None) & (rest[6] >= frac * vsum[6])))
+    rv = np.flatnonzero(rest_ok)
+    e_vox = np.concatenate([p_vox, rv])
+    e_grp = np.concatenate([p_grp, np.full(len(rv), -1, np.int64)])
+    e_sum = np.concatenate([p_sum, rest[:, rv]], axis=1)
+    e_score = np.concatenate([row_share[pr], vscore[rv]])
+    e_winw = np.concatenate([iw[pr], np.zeros(len(rv))])
+    e_den = np.concatenate([np.where(is_win[pr], den_v[p_vox], iw[pr] / np.maximum(row_share[pr], 1e-12)), np.zeros(len(rv))])
+    frep["minority_parts"] = int(len(pr) - is_win.sum())
+
+    lab_e, srep = _split_components(acc.vkey[e_vox], np.where(e_grp >= 0, e_grp + 1, -1), int(cfg.split_gap_voxels))
+    e_grp = np.where(lab_e > 0, lab_e - 1, -1)
     frep["split"] = srep
 
     # dissolve tiny instances
-    gsz = np.bincount(lab_group[lab_group >= 0], minlength=n_groups)
+    gsz = np.bincount(e_grp[e_grp >= 0], minlength=n_groups)
     tiny = (gsz > 0) & (gsz < cfg.min_object_voxels)
     if tiny.any():
-        lab_group[(lab_group >= 0) & tiny[np.maximum(lab_group, 0)]] = -1
+        e_grp[(e_grp >= 0) & tiny[np.maximum(e_grp, 0)]] = -1
     frep["dissolved_small"] = int(tiny.sum())
 
     # object ids: consistent masks keep their track id; per-view groups are numbered by size
-    final = np.unique(lab_group[lab_group >= 0])
+    final = np.unique(e_grp[e_grp >= 0])
     reps_all = [[] for _ in range(n_groups)]
     for g in range(n_groups):
         reps_all[int(merged_into[g])].extend(members[g])
@@ -684,10 +727,10 @@ def fuse_points(
     if consistent and (len(track_ids) == 0 or track_ids.max() <= np.iinfo(np.int32).max):
         oid_of_group[final] = track_ids[final]  # group g == track g when consistent
     else:
-        sz = np.bincount(lab_group[lab_group >= 0], minlength=n_groups)[final]
+        sz = np.bincount(e_grp[e_grp >= 0], minlength=n_groups)[final]
         order = final[np.lexsort((final, -sz))]
         oid_of_group[order] = np.arange(1, len(order) + 1)
-    instance = np.where(lab_group >= 0, oid_of_group[np.maximum(lab_group, 0)], -1)
+    instance = np.where(e_grp >= 0, oid_of_group[np.maximum(e_grp, 0)], -1)
 
     # per-object frames, scores, provenance
     track_to_final = np.full(K, -1, np.int64)
@@ -701,12 +744,11 @@ def fuse_points(
             d = object_frames.setdefault(o, {})
             d[int(f)] = d.get(int(f), 0) + int(c)
     object_scores, source_ids, object_meta = {}, {}, {}
-    inst_v = instance
     for g in final.tolist():
         o = int(oid_of_group[g])
-        sel = inst_v == o
-        tw = total[sel].sum()
-        object_scores[o] = float(win_w[sel].sum() / tw) if tw > 0 else 0.0
+        sel = instance == o
+        tw = e_den[sel].sum()
+        object_scores[o] = float(e_winw[sel].sum() / tw) if tw > 0 else 0.0
         mem = sorted(reps_all[g])
         source_ids[o] = int(track_ids[g]) if consistent else None
         meta = {}
@@ -722,25 +764,33 @@ def fuse_points(
     srep["per_label"] = {str(int(oid_of_group[g - 1])) if g - 1 < n_groups and oid_of_group[g - 1] > 0 else f"dissolved:{g - 1}": v
                          for g, v in srep["per_label"].items()}
 
-    masked = acc.masked[:n_vox]
-    n_masked = int(masked.sum())
-    frep["masked_points"] = n_masked
-    frep["unassigned_masked_fraction"] = float(masked[instance < 0].sum() / n_masked) if n_masked else 0.0
+    # masked points that ended up in no object part
+    masked = acc.masked[:n_vox_].astype(np.float64)
+    n_masked = float(masked.sum())
+    assigned = np.zeros(n_vox_)
+    asg = instance > 0
+    np.add.at(assigned, e_vox[asg], e_sum[6, asg])
+    frep["masked_points"] = int(n_masked)
+    frep["unassigned_masked_fraction"] = float(np.maximum(masked - assigned, 0).sum() / n_masked) if n_masked else 0.0
     frep["objects"] = int(len(final))
-    frep["unassigned_voxels"] = int((instance < 0).sum())
+    frep["unassigned_points"] = int((instance < 0).sum())
     frep["time_stream_s"] = t_stream
     frep["time_total_s"] = time.perf_counter() - t0
-    score = share.astype(np.float32)
+    n_e = np.maximum(e_sum[6], 1.0)
+    xyz = (e_sum[0:3] / n_e).T.astype(np.float32)
+    rgb = np.clip(np.rint(e_sum[3:6] / n_e), 0, 255).T.astype(np.uint8)
+    vconf = acc.sum_conf[:n_vox_] / np.maximum(acc.count[:n_vox_], 1)
     m = InstanceMap.from_points(
-        acc.centroids.astype(np.float32), acc.colors, instance, score, voxel_size,
+        xyz, rgb, instance, e_score.astype(np.float32), voxel_size,
         cameras=cameras, frame_names=frame_names, object_frames=object_frames,
         object_scores=object_scores, source_ids=source_ids, object_meta=object_meta,
-        point_attrs={"n_obs": acc.count[:n_vox].astype(np.int32),
-                     "conf": (acc.sum_conf[:n_vox] / np.maximum(acc.count[:n_vox], 1)).astype(np.float32)},
+        point_attrs={"n_obs": np.rint(e_sum[6]).astype(np.int32), "conf": vconf[e_vox].astype(np.float32),
+                     "voxel": e_vox.astype(np.int64)},
         meta={"metric": bool(metric), "units": "m" if metric else "arbitrary", "lift": lrep, "fuse": frep,
               "fuse_config": cfg.to_dict(), "consistent_ids": bool(consistent)},
     )
-    log.info("fused %d points from %d frames into %d voxels, %d objects", acc.n_points, acc.n_frames, n_vox, len(final))
+    log.info("fused %d points from %d frames into %d voxels (%d map points), %d objects", acc.n_points, acc.n_frames,
+             n_vox_, len(e_vox), len(final))
     return m
 
 

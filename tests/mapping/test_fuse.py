@@ -174,9 +174,9 @@ def test_accumulator_consolidates_and_bounds_memory():
     b = batch([(centre(i % 7, 0, 0), [i % 3]) for i in range(50)])
     for _ in range(20):
         acc.add(b)
-    vid, code, w = acc.votes()
-    assert acc.n == 7 and len(vid) == len(np.unique(vid * 100 + code))
-    assert w.sum() == pytest.approx(20 * 50)
+    vid, code, W = acc.votes()
+    assert acc.n == 7 and len(vid) == len(np.unique(vid * (1 << 24) + code))
+    assert W[0].sum() == pytest.approx(20 * 50) and W[7].sum() == 1000 and W[8].sum() == 20 * 7 * 3 - 20 * 0
     assert acc.count[: acc.n].sum() == 1000
 
 
