@@ -17,6 +17,22 @@ from typing import Iterator
 __all__ = ["atomic_path", "atomic_dir", "check_writable"]
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _public(path: Path, is_dir: bool) -> None:
+    """Give a temporary file/folder the permissions a plain open()/mkdir() would (mkstemp and
+    mkdtemp create them private to the owner)."""
+    mode = (0o777 if is_dir else 0o666) & ~_umask()
+    try:
+        os.chmod(path, mode)
+    except OSError:
+        pass
+
+
 def check_writable(path: str | Path) -> Path:
     """Raise ``samv3d.errors.InputError`` unless ``path``'s parent can be created and written."""
     from samv3d.errors import InputError
@@ -46,6 +62,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        if tmp_path.exists():
+            _public(tmp_path, is_dir=tmp_path.is_dir())
         os.replace(tmp_path, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -64,6 +82,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:
         yield tmp
+        _public(tmp, is_dir=True)
         old = None
         if path.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
