@@ -52,7 +52,7 @@ import torch.nn.functional as F
 from samv3d.scene import Frames, Tracks
 from samv3d.segment.filters import filter_chain
 from samv3d.segment.nms import box_nms, mask_nms
-from samv3d.segment.prompt_groups import PromptGroup, from_model_frame
+from samv3d.segment.prompt_groups import PromptGroup, from_model_frame, to_model_frame
 from samv3d.segment.prompts import METHODS, sample_points
 from samv3d.segment.proposals import ProposalGenerator, Proposals
 
@@ -166,6 +166,10 @@ class EveryObjectSegmenter:
         with ``proposal_sam`` from the uint8-truncated square frame, exactly as upstream's AMG
         does (bit parity with published proposals, twice the encoder time).
     mask_size : "frames" (each frame's own size, default) or "model" (the S x S square)
+    proposal_size : "model" (proposals at the S x S square and integer model-frame prompt points,
+        as upstream; default) or "frames" (proposals at each frame's own size through SAM's
+        post-processing, points sampled there and mapped into the square: cheaper for frames
+        smaller than S x S, not bit-equal to upstream)
     autocast_dtype : None (fp32, the benchmark) or torch.float16 / bfloat16 (CUDA only)
     progress : tqdm bars
     """
@@ -195,6 +199,7 @@ class EveryObjectSegmenter:
         skip_covered: bool = False,
         share_embeddings: bool = True,
         mask_size: str = "frames",
+        proposal_size: str = "model",
         autocast_dtype: torch.dtype | None = None,
         progress: bool = False,
     ) -> None:
@@ -206,6 +211,8 @@ class EveryObjectSegmenter:
             raise ValueError(f"nms_score must be 'iou_preds' or 'stability', got {nms_score!r}")
         if mask_size not in ("frames", "model"):
             raise ValueError(f"mask_size must be 'frames' or 'model', got {mask_size!r}")
+        if proposal_size not in ("frames", "model"):
+            raise ValueError(f"proposal_size must be 'frames' or 'model', got {proposal_size!r}")
         if groups_per_batch < 1 or points_per_mask < 1:
             raise ValueError("groups_per_batch and points_per_mask must be >= 1")
         if int(proposal_sam.img_size) != int(samv.sam_input_size):
@@ -231,6 +238,7 @@ class EveryObjectSegmenter:
         self.skip_covered = bool(skip_covered)
         self.share_embeddings = bool(share_embeddings)
         self.mask_size = mask_size
+        self.proposal_size = proposal_size
         self.autocast_dtype = autocast_dtype
         self.progress = bool(progress)
 
@@ -248,8 +256,13 @@ class EveryObjectSegmenter:
         enc, feats = encode_scene(self.samv, images, autocast_dtype=self.autocast_dtype, **kw)
         return enc, feats, images
 
-    def frame_proposals(self, sam_embeddings: torch.Tensor | None, images: torch.Tensor) -> list[Proposals]:
-        """Stage 2: proposals of every frame at the model frame (S x S), in frame order."""
+    def frame_proposals(self, sam_embeddings: torch.Tensor | None, images: torch.Tensor,
+                        originals: Sequence[np.ndarray] | None = None) -> list[Proposals]:
+        """Stage 2: proposals of every frame, in frame order, at the square model frame
+        (``proposal_size="model"``) or at each frame's own size (``"frames"``, needs
+        ``originals``, the frames' own (H, W, 3) uint8 images)."""
+        if self.proposal_size == "frames" and originals is None:
+            raise ValueError('proposal_size="frames" needs the original images')
         out = []
         S = self.size
         dev = getattr(self.proposals.sam, "device", self.samv.device)
@@ -265,9 +278,13 @@ class EveryObjectSegmenter:
                 u8 = images[f].clamp(0, 255).to(torch.uint8).permute(1, 2, 0).cpu().numpy()
             if self.share_embeddings:
                 emb = sam_embeddings[f:f + 1].to(dev)
+            else:
+                emb, _ = self.proposals.embed(u8)
+            if self.proposal_size == "model":
                 out.append(self.proposals.from_embedding(emb, (S, S), (S, S), image=u8))
             else:
-                out.append(self.proposals.generate(u8))
+                im = np.asarray(originals[f])
+                out.append(self.proposals.from_embedding(emb, im.shape[:2], (S, S), image=im))
         return out
 
     def prompt_groups(self, proposals: Sequence[Proposals], frame_sizes: np.ndarray) -> ModelFrameGroups:
@@ -276,14 +293,19 @@ class EveryObjectSegmenter:
         S = self.size
         coords, labels, frames, records = [], [], [], []
         for f, props in enumerate(proposals):
+            at_model = props.masks.shape[1:] == (S, S) and self.proposal_size == "model"
             for r in range(len(props)):
                 pts = sample_points(props.masks[r], self.prompt_method, self.points_per_mask, rng)
                 pid = len(records)
-                coords.append(pts.astype(np.float32))
+                if at_model:  # integer pixels of the model frame, as upstream decodes them
+                    model_pts, frame_pts = pts.astype(np.float32), from_model_frame(pts, frame_sizes[f], S)
+                else:
+                    model_pts, frame_pts = to_model_frame(pts, frame_sizes[f], S), pts.astype(np.float32)
+                coords.append(model_pts)
                 labels.append(np.ones(len(pts), np.int64))
                 frames.append(f)
                 records.append(PromptGroup(
-                    points=from_model_frame(pts, frame_sizes[f], S), frames=f, prompt_id=pid,
+                    points=frame_pts, frames=f, prompt_id=pid,
                     kind=self.prompt_method,
                     proposal={"index": r, "area": int(props.area[r]),
                               "predicted_iou": float(props.predicted_iou[r]),
@@ -479,7 +501,7 @@ class EveryObjectSegmenter:
         timing["encode_s"] = _now(dev) - t0
 
         t0 = _now(dev)
-        props = self.frame_proposals(sam_embeddings, images)
+        props = self.frame_proposals(sam_embeddings, images, images_list)
         timing["proposals_s"] = _now(dev) - t0
 
         t0 = time.perf_counter()
@@ -523,6 +545,7 @@ class EveryObjectSegmenter:
             "stability_offset": self.stability_offset, "nms": self.nms, "nms_thresh": self.nms_thresh,
             "nms_score": self.nms_score, "skip_covered": self.skip_covered,
             "share_embeddings": self.share_embeddings, "mask_size": self.mask_size,
+            "proposal_size": self.proposal_size,
         }
 
 
@@ -535,7 +558,7 @@ SEGMENTER_OPTIONS = (
     "points_per_side", "points_per_batch", "proposal_iou_thresh", "proposal_stability_thresh",
     "proposal_nms_thresh", "max_proposals", "crop_n_layers", "prompt_method", "points_per_mask", "seed",
     "groups_per_batch", "pred_iou_thresh", "stability_thresh", "stability_offset", "nms", "nms_thresh",
-    "nms_score", "skip_covered", "share_embeddings",
+    "nms_score", "skip_covered", "share_embeddings", "proposal_size",
 )
 
 

@@ -80,7 +80,7 @@ def _segmenter(**kw):
     samv = FakeSamV()
     seg = EveryObjectSegmenter(samv, types.SimpleNamespace(img_size=S), groups_per_batch=2, **kw)
     props = [_proposals(m) for m in PROPOSALS]
-    seg.frame_proposals = lambda feats, images: props
+    seg.frame_proposals = lambda feats, images, originals=None: props
     groups = seg.prompt_groups(props, np.array([FRAME_HW] * N))
     samv.lookup = {tuple(c[0]): i for i, c in enumerate(groups.coords)}
     assert len(samv.lookup) == 5
@@ -306,3 +306,32 @@ def test_samv_backend_modes(tiny_models, synth_tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("HOME", str(tmp_path))
     with pytest.raises(MissingWeightsError, match="sam_vit_h_4b8939.pth"):
         every_object.samv_backend(scene, geo, SegmentOptions())
+
+
+def test_proposals_at_frame_size_and_own_encoding(tiny_models, synth_tiny):
+    """proposal_size="frames": proposals at 48 x 64 through SAM's post-processing, points sampled
+    there and mapped into the 128 square; share_embeddings=False re-encodes the uint8 square
+    frame with the proposal SAM (upstream's AMG input) instead of reusing SAM-V's embeddings."""
+    from samv3d.segment.proposals import ProposalGenerator
+    from samv3d.segment.prompt_groups import to_model_frame
+
+    _, samv, sam = tiny_models
+    frames = synth_tiny.scene.frames
+    kw = dict(points_per_side=2, proposal_iou_thresh=0.0, proposal_stability_thresh=0.0, max_proposals=2)
+    seg = EveryObjectSegmenter(samv, sam, proposal_size="frames", share_embeddings=False, **kw)
+    images = squash_frames(frames, 128)
+    props = seg.frame_proposals(None, images, frames.images)
+    assert all(p.masks.shape[1:] == (48, 64) for p in props)
+    u8 = images[0].to(torch.uint8).permute(1, 2, 0).numpy()
+    gen = ProposalGenerator(sam, points_per_side=2, pred_iou_thresh=0.0, stability_score_thresh=0.0, max_proposals=2)
+    emb, _ = gen.embed(u8)
+    ref = gen.from_embedding(emb, (48, 64), (128, 128))
+    np.testing.assert_array_equal(props[0].masks, ref.masks)
+    groups = seg.prompt_groups(props, frames.sizes)
+    for c, g in zip(groups.coords, groups.records):
+        assert g.points.min() >= 0 and np.all(g.points.max(0) < [64, 48])
+        np.testing.assert_allclose(c, to_model_frame(g.points, (48, 64), 128))
+        m = props[g.frame].masks[g.proposal["index"]]
+        assert m[g.points[:, 1].astype(int), g.points[:, 0].astype(int)].all()
+    with pytest.raises(ValueError, match="proposal_size"):
+        EveryObjectSegmenter(samv, sam, proposal_size="native")
