@@ -1,0 +1,80 @@
+"""``samv3d compare``: several methods on one synthetic scene, one table, per-view renders."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from samv3d.cli import main
+
+
+@pytest.fixture(scope="module")
+def scene_dir(tmp_path_factory):
+    from samv3d.synth import make_scene, write_synth
+
+    s = make_scene(views=4, objects=5, seed=4, size=(160, 120))
+    return write_synth(s, tmp_path_factory.mktemp("compare") / "scene")
+
+
+@pytest.fixture(autouse=True)
+def no_weights(tmp_path, monkeypatch):
+    monkeypatch.setenv("SAMV3D_HOME", str(tmp_path / "empty_home"))
+
+
+def test_compare_pointsam_geometric_labels(scene_dir, tmp_path, capsys):
+    out = tmp_path / "cmp"
+    rc = main(["compare", str(scene_dir), "--methods", "pointsam,geometric,labels,samv", "-o", str(out), "-q",
+               "--min-region-size", "10"])
+    assert rc == 0
+    with open(out / "comparison.csv") as fh:
+        rows = {r["method"]: r for r in csv.DictReader(fh)}
+    assert list(rows) == ["pointsam", "geometric", "labels"]
+    lab = rows["labels"]
+    for key in ("t_miou", "o_iou", "p50", "r50", "t_sr", "ap", "ap50", "mean_iou_3d"):
+        assert float(lab[key]) == pytest.approx(1.0), key
+    assert int(lab["num_gt"]) == 5 and int(lab["num_pred"]) == 5
+    ps = rows["pointsam"]
+    assert float(ps["t_miou"]) >= 0.9 and int(ps["num_matches"]) == 5 and float(ps["mean_iou_3d"]) >= 0.85
+    # per-stage timings: the baseline's own stages, one "segment" stage for the others, fusion for all
+    for stage in ("lift", "encode", "prompts", "predict", "masks", "nms", "fuse"):
+        assert float(ps[f"seconds_{stage}"]) >= 0
+    assert float(rows["geometric"]["seconds_segment"]) > 0 and rows["geometric"]["seconds_encode"] == ""
+    total = sum(float(v) for k, v in ps.items() if k.startswith("seconds_") and v != "")
+    assert float(ps["seconds"]) == pytest.approx(total)
+    js = json.loads((out / "comparison.json").read_text())
+    assert "samv" in js["skipped"] and js["gt_objects_3d"] == 5
+    assert js["methods"]["labels"]["metrics_3d"]["per_object"][0]["iou"] == 1.0
+    md = (out / "comparison.md").read_text()
+    assert "| labels | 100.0 | 100.0 | 100.0 | 100.0 |" in md and "Skipped:" in md and "- samv:" in md
+    assert md in capsys.readouterr().out
+    # one side-by-side image per view: GT + 3 methods, titles above
+    from PIL import Image
+
+    views = sorted(p.name for p in (out / "views").iterdir())
+    assert views == ["000000.png", "000001.png", "000002.png", "000003.png"]
+    im = np.asarray(Image.open(out / "views" / "000000.png"))
+    assert im.shape[1] == 4 * 160 + 3 * 4 and im.shape[0] > 120
+    # the labels panel equals the GT panel pixel for pixel (matched ids keep the GT colours)
+    assert np.array_equal(im[20:, :160], im[20:, 3 * 164 : 3 * 164 + 160])  # below the titles
+    from samv3d.scene import Tracks
+
+    tr = Tracks.load(out / "tracks" / "pointsam.npz")
+    assert tr.n_objects == 5 and tr.consistent
+
+
+def test_compare_resize_and_errors(scene_dir, tmp_path, capsys):
+    out = tmp_path / "r"
+    assert main(["compare", str(scene_dir), "--methods", "labels", "-o", str(out), "-q", "--resize", "256", "--no-views"]) == 0
+    js = json.loads((out / "comparison.json").read_text())
+    assert js["resize"] == 256 and js["rows"][0]["t_miou"] == 1.0
+    assert not (out / "views").exists()
+    capsys.readouterr()
+    # the only method unavailable: an error, not a table
+    assert main(["compare", str(scene_dir), "--methods", "samv", "-o", str(tmp_path / "s"), "-q"]) == 2
+    assert capsys.readouterr().err.startswith("samv3d compare: error: ")
+    assert not (tmp_path / "s" / "comparison.md").exists()
+    assert main(["compare", str(scene_dir), "--methods", "labels,nope", "-o", str(tmp_path / "n"), "-q"]) == 2
+    assert "unknown method" in capsys.readouterr().err
