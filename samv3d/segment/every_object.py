@@ -416,6 +416,7 @@ class EveryObjectSegmenter:
                  low_res_hw: tuple[int, int], frame_sizes: np.ndarray) -> Tracks:
         """Stage 7: survivors -> Tracks (ids 1..K in rank order, score = predicted IoU)."""
         S = self.size
+        dev = self.samv.device
         h, wN = low_res_hw
         w = wN // n_frames
         sizes = np.tile([S, S], (n_frames, 1)) if self.mask_size == "model" else np.asarray(frame_sizes, np.int64)
@@ -436,13 +437,13 @@ class EveryObjectSegmenter:
                 views.append(v)
                 lows.append(m)
             if views:
-                up = F.interpolate(torch.from_numpy(np.stack(lows))[:, None], (S, S), mode="bilinear",
-                                   align_corners=False)[:, 0] > 0.5
+                low_t = torch.from_numpy(np.stack(lows))[:, None].to(dev)
+                up = F.interpolate(low_t, (S, S), mode="bilinear", align_corners=False)[:, 0] > 0.5
                 for v, m in zip(views, up):
                     H, W = (int(x) for x in sizes[v])
                     if (H, W) != (S, S):
                         m = F.interpolate(m[None, None].float(), (H, W), mode="nearest-exact")[0, 0] > 0.5
-                    tracks.set_mask(k, v, m.numpy())
+                    tracks.set_mask(k, v, m.cpu().numpy())
             gi = cand.group[int(i)]
             g = groups.records[gi] if groups.records is not None else None
             records.append({

@@ -44,6 +44,7 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from samv3d.segment.filters import masks_to_boxes, stability_score, top_proposals
 from samv3d.segment.grid import build_all_layer_point_grids, generate_crop_boxes, is_box_near_crop_edge
@@ -280,8 +281,6 @@ class ProposalGenerator:
         )
 
     def _process_crop(self, emb, input_size, crop_box, layer, image_size, stats) -> _Candidates:
-        from samv3d.models.sam.transforms import postprocess_masks
-
         x0, y0, x1, y1 = (int(v) for v in crop_box)
         ch, cw = y1 - y0, x1 - x0
         dev = emb.device
@@ -305,7 +304,7 @@ class ProposalGenerator:
             stats["iou"] += int(len(keep))
             for c in range(0, len(keep), self.upsample_chunk):
                 k = keep[c:c + self.upsample_chunk]
-                logits = postprocess_masks(low[k][:, None], input_size, (ch, cw), S)[:, 0]
+                logits = _postprocess(low[k][:, None], input_size, (ch, cw), S)[:, 0]
                 st = stability_score(logits, self.mask_threshold, self.stability_score_offset)
                 ok = st >= self.stability_score_thresh if self.stability_score_thresh > 0 else torch.ones_like(st, dtype=torch.bool)
                 if not bool(ok.any()):
@@ -326,6 +325,17 @@ class ProposalGenerator:
                     out.points.append(p[pidx[kk[j]]])
                 stats["crop_edge"] += int((~near).sum())
         return out
+
+
+def _postprocess(low: torch.Tensor, input_size, original_size, img_size: int) -> torch.Tensor:
+    """SAM's ``postprocess_masks``, skipping its second resize when the frame fills the input
+    square at that very size (a bilinear resize to the same size is the identity, so the result
+    is bit-equal; the paper's 1024^2 frames save one 1024^2 resize per mask)."""
+    from samv3d.models.sam.transforms import postprocess_masks
+
+    if tuple(int(v) for v in input_size) == (img_size, img_size) == tuple(int(v) for v in original_size):
+        return F.interpolate(low, (img_size, img_size), mode="bilinear", align_corners=False)
+    return postprocess_masks(low, input_size, original_size, img_size)
 
 
 def _check_image(image: np.ndarray) -> np.ndarray:

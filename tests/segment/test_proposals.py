@@ -186,3 +186,14 @@ def test_crop_layers(sam_tiny):
         np.testing.assert_array_equal(pr.boxes[j], [xs.min(), ys.min(), xs.max(), ys.max()])
     # 1 + 4 crops x 4 points x 3 levels decoded
     assert pr.stats["decoded"] == 5 * 4 * 3
+
+
+def test_fast_postprocess_is_bit_equal_to_sam_postprocess():
+    from samv3d.models.sam.transforms import postprocess_masks
+    from samv3d.segment.proposals import _postprocess
+
+    low = torch.randn(3, 1, 16, 16, generator=torch.Generator().manual_seed(0)) * 4
+    torch.testing.assert_close(_postprocess(low, (64, 64), (64, 64), 64), postprocess_masks(low, (64, 64), (64, 64), 64),
+                               rtol=0, atol=0)
+    torch.testing.assert_close(_postprocess(low, (48, 64), (30, 40), 64), postprocess_masks(low, (48, 64), (30, 40), 64),
+                               rtol=0, atol=0)
