@@ -127,7 +127,7 @@ class PointSamConfig:
     stability_floor: float = 0.2
     nms_threshold: float = 0.95
     nms_size: int = 256
-    max_encode_points: int | None = 400_000
+    max_encode_points: int | None = 3_000_000
     prompt_search_px: int = 4
 
     def __post_init__(self) -> None:
@@ -313,6 +313,7 @@ class PointSamBaseline:
         geometry: Geometry,
         prompt_groups: Sequence[PromptGroup],
         encoded: EncodedScene | None = None,
+        prompt_frame_sizes: np.ndarray | None = None,
     ) -> Tracks:
         """Answer every prompt group in 3D and return the NMS survivors as consistent ``Tracks``.
 
@@ -323,6 +324,8 @@ class PointSamBaseline:
         geometry : Geometry the scene is lifted with (the same one fusion will use)
         prompt_groups : PromptGroups (points in their frames' original pixels)
         encoded : a previous :meth:`encode` result of the same scene to reuse
+        prompt_frame_sizes : (N, 2) sizes (H, W) of the pixel frames the prompts are in, when
+            not the frames' own (e.g. prompts sampled from label maps of another size)
 
         Returns
         -------
@@ -342,7 +345,12 @@ class PointSamBaseline:
         enc = encoded if encoded is not None else self.encode(frames, geometry)
         pts = enc.points
         cfg = self.config
-        frame_sizes = frames.sizes if frames is not None else geometry.cameras.sizes
+        if prompt_frame_sizes is not None:
+            frame_sizes = np.asarray(prompt_frame_sizes, np.int64).reshape(-1, 2)
+            if len(frame_sizes) != len(geometry):
+                raise ValueError(f"prompt_frame_sizes has {len(frame_sizes)} rows but the geometry has {len(geometry)} frames")
+        else:
+            frame_sizes = frames.sizes if frames is not None else geometry.cameras.sizes
         timing = dict(enc.timing)
         # 3. lift prompts through the inverse index
         t0 = time.perf_counter()
@@ -536,6 +544,7 @@ def pointsam_backend(scene: Scene, geometry: Geometry | None, options) -> Tracks
         raise InputError(f"{where}: --masks pointsam needs depth and cameras (an RGB-D layout or VGGT) to lift prompts into 3D")
     base, seg = _configs_from_extra(getattr(options, "extra", None))
     src = getattr(options, "prompts_from", None)
+    sizes = None
     if getattr(options, "prompts", None):
         groups = [_user_group(options.prompts, len(scene.frames))]
     elif src in (None, "labels"):
@@ -547,6 +556,7 @@ def pointsam_backend(scene: Scene, geometry: Geometry | None, options) -> Tracks
         if not scene.labels_consistent:
             raise InputError(f"{where}: --prompts-from labels needs label ids that are consistent across frames")
         groups = prompts_from_labels(scene)
+        sizes = np.array([np.asarray(m).shape[:2] for m in scene.labels], np.int64)  # the labels' pixels
     else:
         raise InputError(
             f"{where}: --masks pointsam: prompt source {src!r} is not supported (proposals need the SAM weights); "
@@ -554,6 +564,6 @@ def pointsam_backend(scene: Scene, geometry: Geometry | None, options) -> Tracks
         )
     baseline = PointSamBaseline(RegionGrowingSegmenter(seg), base, progress=bool(getattr(options, "progress", False)))
     try:
-        return baseline.run(scene, geometry, groups)
+        return baseline.run(scene, geometry, groups, prompt_frame_sizes=sizes)
     except ValueError as e:
         raise InputError(f"{where}: point-sam baseline: {e}") from None

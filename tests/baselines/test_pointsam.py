@@ -38,9 +38,21 @@ def easy_run(easy):
     return groups, PointSamBaseline().run(sc, sc.geometry, groups)
 
 
-def test_finds_every_object_in_3d(easy, easy_run):
+@pytest.fixture(scope="module", params=[4, 13], ids=["seed4", "seed13"])
+def easy_scenes(request, easy, easy_run):
+    """Two easy scenes (seed 4 is the shared ``easy`` one)."""
+    if request.param == 4:
+        return easy, easy_run
+    from samv3d.synth import make_scene
+
+    s = make_scene(views=4, objects=5, seed=request.param, size=(160, 120))
+    groups = prompts_from_labels(s.scene)
+    return s, (groups, PointSamBaseline().run(s.scene, s.scene.geometry, groups))
+
+
+def test_finds_every_object_in_3d(easy_scenes):
+    easy, (groups, tracks) = easy_scenes
     sc = easy.scene
-    groups, tracks = easy_run
     assert len(groups) == 5 and tracks.consistent
     assert tracks.ids.tolist() == [1, 2, 3, 4, 5]
     # one track per prompted object, ranked by stability (= score), statuses all "kept"
@@ -232,3 +244,14 @@ def test_backend_table_and_errors(easy):
     gt = sc.labels[f] == g0.object_id
     m = one.mask(0, f)
     assert (m & gt).sum() / (m | gt).sum() >= 0.8
+
+
+def test_backend_labels_at_another_size(easy, easy_run):
+    # label maps at twice the photos' size: prompts sampled there are mapped to the geometry
+    sc = easy.scene
+    big = [np.kron(m, np.ones((2, 2), m.dtype)) for m in sc.labels]
+    tracks = pointsam_backend(sc.replace(labels=big), sc.geometry, SegmentOptions())
+    _, ref = easy_run
+    res = score_tracks(tracks, sc.labels)
+    assert res["num_matches"] == 5 and res["t_miou"] >= 0.9
+    assert res["t_miou"] == pytest.approx(score_tracks(ref, sc.labels)["t_miou"], abs=0.02)
