@@ -35,7 +35,39 @@ sys.path.insert(0, str(REPO))
 
 
 def _rss_mb() -> float:
+    """Peak resident set size (includes resident pages of memory-mapped input files)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+class AnonPeak:
+    """Samples ``RssAnon`` (process memory excluding file-backed pages) every 20 ms."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.peak = 0.0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _now(self) -> float:
+        try:
+            for line in open("/proc/self/status"):
+                if line.startswith("RssAnon:"):
+                    return float(line.split()[1]) / 1024.0
+        except OSError:
+            pass
+        return 0.0
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, self._now())
+            self._stop.wait(0.02)
+
+    def stop(self) -> float:
+        self._stop.set()
+        self._t.join()
+        return max(self.peak, self._now())
 
 
 def case_9x518() -> dict:
@@ -47,12 +79,14 @@ def case_9x518() -> dict:
     sc = s.scene
     tracks = sc.label_tracks()
     rss0 = _rss_mb()
+    anon = AnonPeak()
     t = time.perf_counter()
     m = fuse(sc.geometry, tracks, sc.frames, LiftConfig(), FuseConfig(voxel_size=0.005))
     dt = time.perf_counter() - t
+    peak_anon = anon.stop()
     px = 9 * 518 * 518
     return {"case": "9 frames 518x518", "seconds": dt, "mpx_per_s": px / dt / 1e6, "voxels": m.n_points,
-            "objects": m.n_objects, "peak_rss_mb": _rss_mb(), "rss_before_fuse_mb": rss0}
+            "objects": m.n_objects, "peak_rss_mb": _rss_mb(), "rss_before_fuse_mb": rss0, "peak_anon_mb": peak_anon}
 
 
 def prepare_300x640(tmp: Path, n_frames: int = 300) -> None:
@@ -98,13 +132,16 @@ def case_300x640(tmp: Path) -> dict:
     frames = Frames([imgs[i] for i in range(n_frames)])
     tracks = Tracks.from_label_maps([labels[i] for i in range(n_frames)])
     rss0 = _rss_mb()
+    anon = AnonPeak()
     t = time.perf_counter()
     m = fuse(geo, tracks, frames, LiftConfig(depth_max=3.0), FuseConfig(voxel_size=0.01))
     dt = time.perf_counter() - t
+    peak_anon = anon.stop()
     px = n_frames * H * W
     return {"case": f"{n_frames} frames 640x480 streamed", "seconds": dt, "mpx_per_s": px / dt / 1e6,
             "voxels": m.n_points, "objects": m.n_objects, "peak_rss_mb": _rss_mb(), "rss_before_fuse_mb": rss0,
-            "input_bytes_mb": (depth.nbytes + conf.nbytes + imgs.nbytes + labels.nbytes) / 2**20}
+            "input_bytes_mb": (depth.nbytes + conf.nbytes + imgs.nbytes + labels.nbytes) / 2**20,
+            "peak_anon_mb": peak_anon}
 
 
 def main() -> None:
@@ -135,7 +172,8 @@ def main() -> None:
         d = json.loads(r.stdout.strip().splitlines()[-1])
         extra = f", input arrays {d['input_bytes_mb']:.0f} MB (memory-mapped)" if "input_bytes_mb" in d else ""
         print(f"{d['case']}: {d['seconds']:.2f} s, {d['mpx_per_s']:.1f} Mpx/s, {d['voxels']} voxels, "
-              f"{d['objects']} objects, peak RSS {d['peak_rss_mb']:.0f} MB (before fuse {d['rss_before_fuse_mb']:.0f} MB){extra}")
+              f"{d['objects']} objects, peak RSS {d['peak_rss_mb']:.0f} MB (before fuse {d['rss_before_fuse_mb']:.0f} MB; "
+              f"peak anonymous memory {d['peak_anon_mb']:.0f} MB){extra}")
 
 
 if __name__ == "__main__":

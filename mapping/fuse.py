@@ -7,16 +7,23 @@ number of frames):
    (``floor(p / voxel_size)``, world-origin grid) with one sort of packed int64 keys. Voxel keys
    map to voxel ids through a sorted key array (new keys are inserted per frame). Per voxel we
    accumulate the point sum (-> centroid), colour sum, point count, confidence sum and the number
-   of masked points; per ``(voxel, label)`` the vote weight, where a point inside mask ``k``
-   votes ``confidence x score_k`` for ``k`` and a point covered by no mask votes
-   ``confidence x background_weight`` for background (boundary-abstaining points only add
-   geometry).
+   of masked points; per ``(voxel, label)`` the vote weight, point/colour sums and the number of
+   frames, where a point inside mask ``k`` votes ``confidence x score_k`` for ``k`` and a point
+   covered by no mask votes ``confidence x background_weight`` for background, tagged with the
+   set of masks present in its frame (boundary-abstaining points only add geometry).
 2. **Associate** (per-view masks only, ``Tracks.consistent == False``): masks are grouped across
    views by voxel overlap (``mapping.associate``), then their votes are pooled per group.
 3. **Merge** labels whose vote supports overlap by ``>= merge_overlap``.
-4. **Label** each voxel with the winning label when it is an instance with vote share
-   ``>= vote_threshold`` and no exact tie; else -1 (kept as unassigned scene points).
-5. **Split** each instance into 3D-connected parts; the largest keeps the id, the rest become
+4. **Label** each voxel with the winning instance: its weight must beat every single opposing
+   label (each other instance, and the background votes of frames in which that instance was
+   segmented: a view that missed an object says nothing about it) and its share must be
+   ``>= vote_threshold``; else -1 (kept as unassigned scene points).
+5. **Parts**: a voxel can hold two surfaces (an object resting on the table). Minority
+   instances with share ``>= part_share`` seen in ``>= part_min_views`` frames keep their points
+   as their own map point; the voxel's remaining points form an unassigned point when they are
+   substantial. The map therefore has one point per (voxel, surface part), at the centroid of
+   that part's points.
+6. **Split** each instance into 3D-connected parts; the largest keeps the id, the rest become
    unassigned (reported). Instances under ``min_object_voxels`` dissolve.
 
 >>> from mapping.fuse import fuse
@@ -314,7 +321,7 @@ class VoxelVotes:
         self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
         self._vw.append(np.stack([Sp[7], Sp[0], Sp[1], Sp[2], Sp[3], Sp[4], Sp[5], Sp[8], np.ones(len(kp))]))
         self._buffered += len(kp)
-        if self._buffered > max(4_000_000, 2 * len(self._tab_k)):
+        if self._buffered > max(1_000_000, len(self._tab_k)):  # amortised: table at most doubles
             self._consolidate()
 
     def _consolidate(self) -> None:
@@ -396,8 +403,8 @@ def _winners(iv, ic, iw, bv, bs, bw, member, n_vox, vote_threshold):
     code ``c`` (its frame had a mask of ``c``). Instance ``k`` wins a voxel when its weight beats
     every single opposing label (each other instance, and the background counted against ``k``),
     strictly, and its share ``P_k / (P_k + other instances + background against k)`` is
-    ``>= vote_threshold``. Returns per voxel: code (-1 = unassigned), score, winner weight and
-    the winner's denominator.
+    ``>= vote_threshold``. Returns per voxel: code (-1 = unassigned), score, winner weight, the
+    winner's denominator and the winning row (-1); and per instance row its share.
     """
     ni = len(iv)
     lab = np.full(n_vox, -1, np.int64)

@@ -296,8 +296,10 @@ class InstanceMap:
         The cameras the map was built from.
     frame_names : list of str
     point_attrs : dict str -> (M,) array
-        Extra per-point arrays in the packed order (``n_obs``: lifted points merged into the
-        voxel, ``conf``: their mean depth confidence).
+        Extra per-point arrays in the packed order (from fusion: ``n_obs``, the lifted points
+        merged into this map point; ``conf``, the mean depth confidence of its voxel; ``voxel``,
+        the voxel id: a voxel holding two surfaces, e.g. an object on the table, gives one map
+        point per surface).
     meta : dict
         ``metric``, ``units``, stage reports (``lift``, ``fuse``), configs, timing.
 
