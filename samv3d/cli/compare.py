@@ -114,6 +114,25 @@ def _id_lut(tracks, metrics_2d: dict | None, gt_max: int):
     return lut
 
 
+def _consistency_counts(imap, geometry, tracks) -> dict | None:
+    """Verdict counts of :func:`mapping.consistency.check_consistency` (the checks ``samv3d map``
+    runs) over every (object, view) of a method's map; None where the checks do not apply."""
+    from mapping.consistency import VERDICTS, check_consistency
+
+    if imap.n_objects == 0 or not (tracks.frame_sizes == geometry.size).all():
+        return None
+    try:
+        rep = check_consistency(imap, geometry, tracks)
+    except ValueError as e:
+        log.info("compare: consistency checks skipped (%s)", e)
+        return None
+    counts = {v: 0 for v in VERDICTS}
+    for o in rep.objects:
+        for f in o["frames"]:
+            counts[f["verdict"]] = counts.get(f["verdict"], 0) + 1
+    return counts
+
+
 def _label_image(tracks, frame: int, size_hw: tuple[int, int], lut=None):
     import numpy as np
 
@@ -229,7 +248,8 @@ def run(args) -> int:
             m.xyz, m.instance, gt_map.xyz, gt_map.instance, {o.id: o.score for o in m.objects},
             max_distance=vs, min_region_size=args.min_region_size,
         )
-        results[name] = {"tracks": tracks, "map": m, "timings": timings, "metrics_3d": m3}
+        results[name] = {"tracks": tracks, "map": m, "timings": timings, "metrics_3d": m3,
+                         "consistency": _consistency_counts(m, geometry, tracks)}
         log.info("compare: %s: %d tracks, %d fused objects, %.2f s", name, tracks.n_objects, m.n_objects, sum(timings.values()))
     if not results:
         raise InputError("every method was skipped: " + "; ".join(f"{k}: {v}" for k, v in skipped.items()))
@@ -248,11 +268,16 @@ def run(args) -> int:
     scores["gt_objects_3d"] = int(gt_map.n_objects)
     scores["min_region_size"] = int(args.min_region_size)
     scores["skipped"] = skipped
+    scores["consistency"] = {k: r["consistency"] for k, r in results.items()}
     title = f"samv3d compare: {Path(args.scene).name}"
     paths = write_comparison(scores, out, title=title)
     md = paths["md"].read_text(encoding="utf-8")
     if skipped:
         md += "\nSkipped:\n\n" + "".join(f"- {k}: {v}\n" for k, v in skipped.items())
+    cons = {k: r["consistency"] for k, r in results.items() if r["consistency"]}
+    if cons:
+        md += "\n3D consistency checks (verdicts per fused object and view, mapping.consistency):\n\n"
+        md += "".join(f"- {k}: " + ", ".join(f"{v} {n}" for v, n in c.items()) + "\n" for k, c in cons.items())
     md += (f"\nGeometry: {geometry.source} ({'metric' if geometry.metric else 'non-metric'}), fusion voxel {vs:.4g}; "
            f"2D at {'native resolution' if args.resize is None else f'{args.resize}x{args.resize}'}; "
            f"3D against the map fused from the labels ({gt_map.n_objects} objects).\n")

@@ -8,6 +8,7 @@ import pytest
 import mapping.fuse
 import mapping.lift
 from mapping.config import FuseConfig, LiftConfig
+from mapping.consistency import check_consistency
 from mapping.instance_map import voxel_iou
 from samv3d.baselines import pointsam
 from samv3d.baselines.pointsam import PointSamBaseline, PointSamConfig, lift_prompt_group, pointsam_backend
@@ -69,6 +70,10 @@ def test_finds_every_object_in_3d(easy_scenes):
         assert voxel_iou(pts, gt, VOXEL) >= 0.7, (tid, oid_of_track[tid])
     res = score_tracks(tracks, sc.labels)
     assert res["num_matches"] == 5 and res["t_miou"] >= 0.9 and res["o_iou"] >= 0.9
+    # the same 3D consistency checks as SAM-V's masks: one record per object, mostly "ok"
+    rep = check_consistency(m, sc.geometry, tracks)
+    verdicts = [f["verdict"] for o in rep.objects for f in o["frames"]]
+    assert len(rep.objects) == 5 and verdicts.count("ok") >= 0.7 * len(verdicts)
     for stage in ("lift_s", "encode_s", "prompts_s", "predict_s", "masks_s", "nms_s"):
         assert tracks.meta["timing"][stage] >= 0
 

@@ -47,6 +47,13 @@ def test_compare_pointsam_geometric_labels(scene_dir, tmp_path, capsys):
     js = json.loads((out / "comparison.json").read_text())
     assert "samv" in js["skipped"] and js["gt_objects_3d"] == 5
     assert js["methods"]["labels"]["metrics_3d"]["per_object"][0]["iou"] == 1.0
+    # 3D consistency verdicts: one per (object, view where the labels show it)
+    from samv3d.io import load_scene
+
+    labels = load_scene(scene_dir).labels
+    pairs = sum(len(np.setdiff1d(np.unique(m), [0])) for m in labels)
+    assert sum(js["consistency"]["labels"].values()) == pairs
+    assert sum(js["consistency"]["pointsam"].values()) == pairs  # the baseline found every object in every view
     md = (out / "comparison.md").read_text()
     assert "| labels | 100.0 | 100.0 | 100.0 | 100.0 |" in md and "Skipped:" in md and "- samv:" in md
     assert md in capsys.readouterr().out
