@@ -64,8 +64,13 @@ class GeometricConfig:
         Points of a plane voxel that touches an object and stand farther than
         ``plane_rescue * plane_distance`` off the plane are given back to the object.
     min_plane_share : float
-        A RANSAC plane is removed only if it holds at least this share of all occupied voxels
-        (so the flat top of an object is never taken for a support plane).
+        A RANSAC plane is removed only if it holds at least this share of the voxels left ...
+    plane_extent_ratio : float
+        ... and (non-metric geometry) its largest patch's in-plane extent (std) is at least this
+        fraction of the extent of what is left ...
+    min_support_extent : float
+        ... or (metric geometry) at least this many metres (0.12 m std: a patch about 0.4 m
+        wide), so the flat top of an object is never taken for a support plane.
     ransac_iterations : int
     min_cluster_voxels : int
         Clusters with fewer voxels are dropped.
@@ -86,6 +91,8 @@ class GeometricConfig:
     max_planes: int = 3
     plane_rescue: float = 0.5
     min_plane_share: float = 0.15
+    plane_extent_ratio: float = 0.35
+    min_support_extent: float = 0.12
     ransac_iterations: int = 500
     min_cluster_voxels: int = 30
     max_objects: int = 64
@@ -153,8 +160,24 @@ def _fit_plane(P: np.ndarray) -> tuple[np.ndarray, float] | None:
     return n, -float(n @ c)
 
 
+def _spread(P: np.ndarray) -> float:
+    """In-plane extent of a point set: sqrt of the 2nd-largest covariance eigenvalue."""
+    if len(P) < 3:
+        return 0.0
+    ev = np.linalg.eigvalsh(np.cov((P - P.mean(0)).T))
+    return float(np.sqrt(max(ev[-2], 0.0)))
+
+
 def remove_planes(
-    centers: np.ndarray, distance: float, max_planes: int, min_share: float, iterations: int, rng: np.random.Generator
+    centers: np.ndarray,
+    distance: float,
+    max_planes: int,
+    min_share: float,
+    iterations: int,
+    rng: np.random.Generator,
+    extent_ratio: float = 0.35,
+    voxel: float | None = None,
+    min_extent: float | None = None,
 ) -> tuple[np.ndarray, list[dict]]:
     """RANSAC support-plane removal.
 
@@ -162,6 +185,10 @@ def remove_planes(
     ----------
     centers : (M, 3) float voxel centres
     distance : inlier distance
+    voxel : voxel edge of ``centers``; when given, the share and extent tests look at the
+        largest 26-connected patch of a plane's inliers (not at all of them)
+    min_extent : absolute minimum in-plane extent (std) of that patch; None: ``extent_ratio``
+        times the extent of the points left
 
     Returns
     -------
@@ -170,7 +197,6 @@ def remove_planes(
     """
     P = np.asarray(centers, dtype=np.float64)
     keep = np.ones(len(P), bool)
-    total = len(P)
     planes: list[dict] = []
     for _ in range(max_planes):
         idx = np.nonzero(keep)[0]
@@ -198,11 +224,22 @@ def remove_planes(
             inl = np.abs(Q @ nr + dr) < distance
         else:
             nr, dr = n[best], d[best]
-        share = inl.sum() / max(total, 1)
-        if share < min_share:
+        # the support is the largest connected patch of inliers (a plane through several objects'
+        # sides is a scatter of rings, not one patch); it must hold a good share of what is left
+        # and be wide (the flat top of an object is neither)
+        inl_idx = np.nonzero(inl)[0]
+        patch = inl_idx
+        if voxel is not None and len(inl_idx):
+            # connectivity on a 4x coarser grid: far surfaces are sampled sparsely
+            ijk = np.floor((Q[inl_idx] - P.min(0)) / (4 * voxel) + 1e-6).astype(np.int64)
+            ncomp, lab = voxel_components(ijk)
+            patch = inl_idx[lab == np.argmax(np.bincount(lab, minlength=ncomp))]
+        share = len(patch) / max(len(Q), 1)
+        wide = _spread(Q[patch]) >= (min_extent if min_extent is not None else extent_ratio * _spread(Q))
+        if share < min_share or not wide:
             break
-        keep[idx[inl]] = False
-        planes.append({"normal": nr.tolist(), "offset": float(dr), "inliers": int(inl.sum())})
+        keep[idx[inl_idx]] = False  # the whole plane goes (its patches split by occlusions too)
+        planes.append({"normal": nr.tolist(), "offset": float(dr), "inliers": int(len(inl_idx))})
     return keep, planes
 
 
@@ -250,7 +287,8 @@ def segment_geometric(
     centers = (uniq + 0.5) * vs + lo
     rng = np.random.default_rng(config.seed)
     keep, planes = remove_planes(
-        centers, config.plane_distance or 1.0 * vs, config.max_planes, config.min_plane_share, config.ransac_iterations, rng
+        centers, config.plane_distance or 1.0 * vs, config.max_planes, config.min_plane_share, config.ransac_iterations, rng,
+        config.plane_extent_ratio, vs, config.min_support_extent if geometry.metric else None,
     )
     # 3. components of the remaining voxels
     rest = np.nonzero(keep)[0]

@@ -27,7 +27,7 @@ def test_remove_planes_keeps_object_tops():
     c = np.stack(np.meshgrid(*[np.arange(10)] * 3, indexing="ij"), -1).reshape(-1, 3) * 0.01 + [0.2, 0.2, 0.01]
     shell = c[(c == c.min(0)).any(1) | (c == c.max(0)).any(1)]
     P = np.concatenate([table, shell])
-    keep, planes = remove_planes(P, 0.005, 3, 0.15, 300, rng)
+    keep, planes = remove_planes(P, 0.005, 3, 0.15, 300, rng, voxel=0.01, min_extent=0.12)
     assert len(planes) == 1
     assert abs(abs(planes[0]["normal"][2]) - 1) < 1e-6
     assert not keep[: len(table)].any()
