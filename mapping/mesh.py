@@ -56,7 +56,8 @@ class MeshConfig:
     Attributes
     ----------
     voxel_size : float or None
-        TSDF voxel edge in scene units (metres when metric). None: the instance map's voxel size.
+        TSDF voxel edge in scene units (metres when metric). None: the map's voxel size but at
+        least 1 cm for metric geometry, twice the map's voxel size otherwise.
     trunc_voxels : float
         TSDF truncation distance in voxels.
     depth_max : float or None
@@ -385,7 +386,10 @@ def export_meshes(
     out_dir = Path(out_dir)
     mesh_dir = out_dir / "meshes"
     mesh_dir.mkdir(parents=True, exist_ok=True)
-    vs = float(config.voxel_size or imap.voxel_size)
+    if config.voxel_size:
+        vs = float(config.voxel_size)
+    else:  # TSDF cost grows with the cube of 1/voxel: no finer than 1 cm (metric) / 2 map voxels
+        vs = max(float(imap.voxel_size), 0.01) if geometry.metric else 2.0 * float(imap.voxel_size)
     v, f, c = tsdf_scene_mesh(geometry, frames, vs, config, progress=progress)
     labels = label_vertices(v, imap.xyz, imap.instance, config.label_radius_voxels * float(imap.voxel_size))
     scene_mesh = LabelledMesh(v, f, c, labels)
