@@ -140,6 +140,11 @@ class _Candidates:
         return y0, x0, np.unpackbits(bits, count=h * w).reshape(h, w).astype(bool)
 
 
+def _group_record(g: PromptGroup) -> dict:
+    return {"prompt_id": int(g.prompt_id), "frame": int(g.frame), "points": g.points.tolist(), "kind": g.kind,
+            "proposal": dict(g.proposal)}
+
+
 class EveryObjectSegmenter:
     """SAM-V every-object mode, paper settings by default (module docstring, spec §3).
 
@@ -479,7 +484,8 @@ class EveryObjectSegmenter:
         ``meta["timing"]`` (seconds per stage: encode_s, proposals_s, sampling_s, decode_s,
         filter_s, nms_s, assemble_s), ``meta["total_s"]``, ``meta["counts"]``, ``meta["tracks"]`` (one record per
         track: prompt id, source view, prompt points, scores, proposal), ``meta["prompt_groups"]``
-        (all PromptGroups) and ``meta["config"]``.
+        (every group: ``prompt_id``, ``frame``, ``points`` in the frame's pixels, ``kind``,
+        ``proposal``) and ``meta["config"]``; all of it JSON-serialisable.
         """
         dev = self.samv.device
         t_all = _now(dev)
@@ -527,7 +533,7 @@ class EveryObjectSegmenter:
             "decoded": counts["decoded"], "skipped": counts["skipped"], "after_filters": counts["kept"],
             "tracks": int(len(keep)),
         }
-        tracks.meta["prompt_groups"] = groups.records
+        tracks.meta["prompt_groups"] = [_group_record(g) for g in groups.records]
         tracks.meta["config"] = self.config()
         log.info("every-object mode: %d frames, %d proposals, %d groups (%d skipped), %d after filters, %d tracks, %.2f s",
                  N, sum(len(p) for p in props), len(groups), counts["skipped"], counts["kept"], len(keep),
@@ -595,6 +601,17 @@ def _fit_tracks(tracks: Tracks, size: tuple[int, int]) -> Tracks:
     return out
 
 
+def _vggt_geometry(samv, frames: Frames, autocast_dtype=None):
+    """VGGT geometry of ``frames`` from SAM-V's own VGGT in SAM-V's squash mode: depth, confidence
+    and cameras at each frame's size, plus the pass's tokens for SAM-V to fuse (one VGGT pass)."""
+    from samv3d.geometry.vggt import VGGTGeometry
+
+    _vggt_geometry_checks(samv, frames)
+    backend = VGGTGeometry(samv.vggt, mode="squash", image_size=samv.vggt_input_size, squash_size=samv.sam_input_size,
+                           device=samv.device, autocast_dtype=autocast_dtype)
+    return backend.run(frames)
+
+
 def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
     """What ``--masks samv`` runs once the models are loaded.
 
@@ -602,7 +619,10 @@ def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
     one object (:class:`samv3d.segment.prompted.SamVPredictor`); ``options.prompts_from ==
     "labels"`` -> one prompt group per labelled object (the paper's prompt-conditioned
     protocol); otherwise every-object mode with ``options.extra`` as :class:`EveryObjectSegmenter`
-    options. Masks come at the geometry's depth size when a geometry is given.
+    options. Masks come at the geometry's depth size when a geometry is given. Without a
+    geometry, SAM-V's own VGGT pass (squash mode, the tokens SAM-V fuses) also gives the
+    depth and cameras: they are handed over in ``tracks.meta["geometry"]`` (the pipeline pops
+    it), so VGGT runs once.
     """
     from samv3d.errors import InputError
     from samv3d.segment.prompted import SamVPredictor
@@ -613,6 +633,8 @@ def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
     progress = bool(getattr(options, "progress", False))
     prompts = getattr(options, "prompts", None)
     src = getattr(options, "prompts_from", None)
+    frames = scene.frames
+    own_geometry = None
     t0 = time.perf_counter()
     if prompts or src == "labels":
         if src == "labels":
@@ -628,12 +650,15 @@ def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
 
             try:
                 groups = [as_prompt_group([tuple(p) for p in prompts])]
-                groups[0].check_in_frames(scene.frames.sizes)
+                groups[0].check_in_frames(frames.sizes)
             except ValueError as e:
                 raise InputError(f"{where}: --prompt: {e}") from None
-        pred = SamVPredictor(samv, geometry=False)
-        pred.set_frames(scene.frames)
+        if geometry is None:
+            _vggt_geometry_checks(samv, frames)
+        pred = SamVPredictor(samv, geometry=geometry is None)
+        pred.set_frames(frames)
         tracks = pred.predict_batch(groups)
+        own_geometry = pred.geometry
         tracks.meta["mode"] = "prompted"
         tracks.meta["timing"] = {"prompted_s": time.perf_counter() - t0}
     else:
@@ -646,11 +671,34 @@ def segment_scene(scene, geometry, samv, proposal_sam, options) -> Tracks:
             seg = EveryObjectSegmenter(samv, proposal_sam, progress=progress, **extra)
         except (TypeError, ValueError) as e:
             raise InputError(f"samv options: {e}") from None
-        tracks = seg.segment(scene.frames)
+        kw = {}
+        t_geo = 0.0
+        if geometry is None:
+            own_geometry, tokens = _vggt_geometry(samv, frames, seg.autocast_dtype)
+            t_geo = time.perf_counter() - t0
+            # SAM-V divides by 255 only when the max is > 1, VGGTGeometry always: for an all-dark
+            # scene the inputs differ and SAM-V runs its own VGGT pass
+            if max(int(im.max()) for im in frames.images) > 1:
+                kw = {"vggt_last_tokens": tokens.last, "vggt_patch_start_idx": tokens.patch_start_idx}
+        tracks = seg.segment(frames, **kw)
         tracks.meta["mode"] = "every-object"
+        if own_geometry is not None:
+            tracks.meta["timing"] = {"geometry_s": t_geo, **tracks.meta["timing"]}
     if geometry is not None:
         tracks = _fit_tracks(tracks, geometry.size)
+    elif own_geometry is not None:
+        tracks = _fit_tracks(tracks, own_geometry.size)
+        tracks.meta["geometry"] = own_geometry
     return tracks
+
+
+def _vggt_geometry_checks(samv, frames: Frames) -> None:
+    from samv3d.errors import InputError
+
+    if getattr(samv.vggt, "depth_head", None) is None:
+        raise InputError("SAM-V's VGGT has no depth head: give depth and poses with the frames")
+    if not frames.uniform:
+        raise InputError("frames differ in size: one VGGT geometry needs one frame size")
 
 
 def samv_backend(scene, geometry, options) -> Tracks:

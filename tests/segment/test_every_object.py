@@ -4,6 +4,7 @@ tiny golden SAM-V on a synthetic scene, through mapping.fuse."""
 
 from __future__ import annotations
 
+import json
 import types
 
 import numpy as np
@@ -141,8 +142,9 @@ def test_masks_at_frame_size_and_prompt_records():
     # PromptGroup records keep the points in the frame's own pixels (x * W / S, y * H / S)
     g = tr.meta["prompt_groups"][4]
     model_pts = samv.calls[2][0][0]
-    np.testing.assert_allclose(g.points, model_pts * np.array([FRAME_HW[1] / S, FRAME_HW[0] / S]), rtol=1e-6)
-    assert g.frame == 1 and g.kind == "pole_plus_diverse" and g.proposal["index"] == 1
+    np.testing.assert_allclose(g["points"], model_pts * np.array([FRAME_HW[1] / S, FRAME_HW[0] / S]), rtol=1e-6)
+    assert g["frame"] == 1 and g["kind"] == "pole_plus_diverse" and g["proposal"]["index"] == 1
+    json.dumps(tr.meta)  # the pipeline writes it into meta.json
 
 
 def test_mask_nms_option_and_thresholds():
@@ -258,8 +260,8 @@ def test_end_to_end_tiny_models_on_synthetic_scene_through_fuse(tiny_models, syn
     groups = tr.meta["prompt_groups"]
     for k, rec in enumerate(tr.meta["tracks"]):
         g = groups[rec["prompt_id"]]
-        pts = g.points * np.array([128 / 64, 128 / 48], np.float32)
-        r = samv.decode(enc_full, pts[None], np.ones((1, len(pts)), np.int64), np.array([g.frame]), False)
+        pts = np.float32(g["points"]) * np.array([128 / 64, 128 / 48], np.float32)
+        r = samv.decode(enc_full, pts[None], np.ones((1, len(pts)), np.int64), np.array([g["frame"]]), False)
         low = r["low_res_logits"][0, 0] > 0
         assert rec["predicted_iou"] == pytest.approx(float(r["iou_predictions"][0, 0]), abs=1e-5)
         for v in range(3):
@@ -281,7 +283,7 @@ def test_samv_backend_modes(tiny_models, synth_tiny, tmp_path, monkeypatch):
     scene, geo = synth_tiny.scene, synth_tiny.scene.geometry
     small = {"points_per_side": 2, "proposal_iou_thresh": 0.0, "proposal_stability_thresh": 0.0, "max_proposals": 2,
              "pred_iou_thresh": 0.0, "stability_thresh": 0.0}
-    tr = every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(extra=small))
+    tr = tr_own = every_object.segment_scene(scene, geo, samv, sam, SegmentOptions(extra=small))
     assert tr.meta["mode"] == "every-object" and tr.meta["counts"]["prompt_groups"] <= 6 and len(tr) >= 1
     assert np.all(tr.frame_sizes == geo.size)
     # --prompt X,Y@FRAME: one object, prompted mode
@@ -301,6 +303,18 @@ def test_samv_backend_modes(tiny_models, synth_tiny, tmp_path, monkeypatch):
     half = every_object._fit_tracks(tr, (24, 32))
     assert np.all(half.frame_sizes == (24, 32)) and half.ids.tolist() == tr.ids.tolist()
     np.testing.assert_array_equal(half.mask(0, 0), tr.mask(0, 0)[1::2, 1::2])  # pixel-centre nearest
+    # without a geometry, SAM-V's own VGGT pass hands depth + cameras over (one VGGT pass)
+    tr = every_object.segment_scene(scene, None, samv, sam, SegmentOptions(extra=small))
+    g = tr.meta.pop("geometry")
+    assert len(g) == 3 and g.size == (48, 64) and g.source == "vggt" and np.all(tr.frame_sizes == g.size)
+    assert "geometry_s" in tr.meta["timing"]
+    json.dumps(tr.meta)
+    # the shared VGGT pass gives SAM-V exactly the tokens of its own pass: same tracks
+    assert tr.ids.tolist() == tr_own.ids.tolist()
+    np.testing.assert_array_equal(tr.scores, tr_own.scores)
+    assert all(np.array_equal(tr.mask(k, f), tr_own.mask(k, f)) for k in range(len(tr)) for f in range(3))
+    tr = every_object.segment_scene(scene, None, samv, sam, SegmentOptions(prompts=[(30.0, 20.0, 1, 1)]))
+    assert tr.meta.pop("geometry").size == (48, 64)
     # the real backend looks for the released weights and names the missing file
     monkeypatch.setenv("SAMV3D_HOME", str(tmp_path))
     monkeypatch.setenv("HOME", str(tmp_path))
