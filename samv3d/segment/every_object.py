@@ -364,6 +364,7 @@ class EveryObjectSegmenter:
             bar = tqdm(total=M, desc="SAM-V decode", unit="group", leave=False)
         while todo < M:
             batch = []
+            first = todo
             while todo < M and len(batch) < self.groups_per_batch:
                 if coverage is not None and self._covered(groups, todo, coverage, w):
                     n_skip += 1
@@ -371,7 +372,7 @@ class EveryObjectSegmenter:
                     batch.append(todo)
                 todo += 1
             if bar is not None:
-                bar.update(len(batch))
+                bar.update(todo - first)
             if not batch:
                 continue
             dev = self.samv.device
