@@ -1,26 +1,303 @@
-"""The mapping pipeline: scene -> (geometry, tracks) -> fused instance map -> files.
+"""The mapping pipeline: scene -> geometry -> masks -> fused instance map -> checks -> files.
 
-``map_scene`` is what ``samv3d map`` runs once the geometry and the masks are chosen; later
-stages (geometry backends, segmentation backends, meshes, renders) plug in around it.
+``run_map`` is the whole ``samv3d map`` job; ``map_scene`` is its fusion + write core (also used
+on its own by code that already has geometry and masks).
 
->>> from samv3d.pipeline import map_scene
->>> m = map_scene(scene, scene.label_tracks(), "out/scene.ply")          # doctest: +SKIP
->>> m.meta["timing"]                                                     # doctest: +SKIP
+Stages (each timed, with the peak memory so far, in ``scene.map/meta.json``):
+
+1. ``load``: read the scene folder (any layout ``samv3d.io.load_scene`` reads);
+2. ``geometry``: the folder's depth + poses (``rgbd``) or VGGT (``vggt``); ``auto`` takes the
+   folder's when present, else VGGT when its weights are found;
+3. ``segment``: masks from a backend of ``samv3d.segment.backends`` (``labels``, ``geometric``,
+   ``pointsam``, ``samv``); ``auto`` takes SAM-V when its weights are found, else the geometric
+   segmenter when there is geometry;
+4. ``fuse``: ``mapping.fuse`` (one lifting code path for every backend);
+5. ``consistency``: ``mapping.consistency`` checks (and with ``repair`` the flagged masks are
+   repaired and fused again);
+6. ``mesh`` (optional): TSDF scene mesh, object meshes, ``scene.glb``;
+7. ``render`` (optional): orbit, top-down and per-frame renders, reprojection overlays;
+8. ``write``: ``scene.ply`` and ``scene.map/`` (with ``masks/``, ``consistency.json``,
+   ``meshes/``, ``renders/``, ``meta.json``), all in one atomic step: an interrupted run leaves
+   no output that looks complete.
+
+>>> from samv3d.pipeline import MapOptions, run_map
+>>> result = run_map("examples/tabletop", "out/scene.ply", MapOptions())   # doctest: +SKIP
+>>> result.map.objects[0].obb                                               # doctest: +SKIP
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import logging
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Mapping
+from typing import Any, Callable, Mapping
 
-from samv3d.errors import InputError
+from samv3d.errors import InputError, MissingWeightsError
 from samv3d.scene import Geometry, Scene, Tracks
 
-__all__ = ["map_scene"]
+__all__ = ["MapOptions", "MapResult", "run_map", "map_scene", "choose_geometry", "choose_masks", "options_from_config"]
 
 log = logging.getLogger("samv3d")
+
+GEOMETRY_CHOICES = ("auto", "rgbd", "vggt")
+MASK_CHOICES = ("auto", "labels", "geometric", "pointsam", "samv")
+
+
+# --------------------------------------------------------------------------------------------
+# options
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MapOptions:
+    """Every parameter of ``samv3d map`` (flags and config-file keys have these names).
+
+    Attributes
+    ----------
+    geometry : "auto" | "rgbd" | "vggt"
+    masks : "auto" | "labels" | "geometric" | "pointsam" | "samv"
+    prompts : list of (u, v, frame, label)
+        ``--prompt X,Y@FRAME``: segment one object in prompted mode (SAM-V).
+    prompts_from : None | "labels"
+        Sample each object's prompt group from the scene's labels (prompt-conditioned protocol).
+    ids : None | "consistent" | "per-view"
+        For ``masks="labels"``: whether label ids are one object across views.
+    mesh : bool or None
+        Export meshes (None: on when the input is small enough to mesh in a few seconds).
+    render : bool or None
+        Write renders (None: on when the map is small enough to render in a few seconds).
+    consistency : bool
+        Run the 3D consistency checks and write ``consistency.json``.
+    repair : bool
+        Repair the flagged (object, frame) masks and fuse again.
+    device : "cpu" | "cuda"
+    stride, max_frames : frame sub-sampling of the input.
+    weights : dict name -> path
+        Explicit checkpoints: ``sam``, ``vggt``, ``samv``.
+    render_views : int
+        Orbit views rendered with ``render``.
+    lift, fuse, consistency_options, meshing, segment : dict
+        Fields of ``mapping.config.LiftConfig``, ``FuseConfig``,
+        ``mapping.consistency.ConsistencyConfig``, ``mapping.mesh.MeshConfig`` and the
+        segmentation backend's own options.
+    """
+
+    geometry: str = "auto"
+    masks: str = "auto"
+    prompts: list = field(default_factory=list)
+    prompts_from: str | None = None
+    ids: str | None = None
+    mesh: bool | None = None
+    render: bool | None = None
+    consistency: bool = True
+    repair: bool = False
+    device: str = "cpu"
+    stride: int = 1
+    max_frames: int | None = None
+    weights: dict = field(default_factory=dict)
+    render_views: int = 8
+    lift: dict = field(default_factory=dict)
+    fuse: dict = field(default_factory=dict)
+    consistency_options: dict = field(default_factory=dict)
+    meshing: dict = field(default_factory=dict)
+    segment: dict = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if self.geometry not in GEOMETRY_CHOICES:
+            raise InputError(f"geometry must be one of {', '.join(GEOMETRY_CHOICES)}, got {self.geometry!r}")
+        if self.masks not in MASK_CHOICES:
+            raise InputError(f"masks must be one of {', '.join(MASK_CHOICES)}, got {self.masks!r}")
+        if self.ids not in (None, "consistent", "per-view"):
+            raise InputError(f"ids must be consistent or per-view, got {self.ids!r}")
+        if self.prompts_from not in (None, "labels"):
+            raise InputError(f"prompts_from must be 'labels', got {self.prompts_from!r}")
+        if self.device not in ("cpu", "cuda"):
+            raise InputError(f"device must be cpu or cuda, got {self.device!r}")
+        if self.stride < 1:
+            raise InputError(f"stride must be >= 1, got {self.stride}")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise InputError(f"max_frames must be >= 1, got {self.max_frames}")
+        unknown = set(self.weights) - {"sam", "vggt", "samv"}
+        if unknown:
+            raise InputError(f"weights: unknown checkpoint name(s) {sorted(unknown)}; known: sam, vggt, samv")
+
+
+_SECTIONS = {"lift", "fuse", "consistency_options", "meshing", "segment", "weights"}
+
+
+def options_from_config(path: str | Path, base: MapOptions | None = None) -> MapOptions:
+    """Read a TOML, JSON or YAML config file into ``MapOptions`` (unknown keys are errors).
+
+    Top-level keys are the ``MapOptions`` fields (``masks = "geometric"``, ``voxel_size`` goes
+    in ``[fuse]``); tables ``[lift]``, ``[fuse]``, ``[consistency_options]``, ``[meshing]``,
+    ``[segment]`` and ``[weights]`` hold the stage options.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: config file does not exist")
+    text = path.read_text()
+    suf = path.suffix.lower()
+    try:
+        if suf == ".toml":
+            import tomllib
+
+            doc = tomllib.loads(text)
+        elif suf in (".yaml", ".yml"):
+            try:
+                import yaml
+            except ImportError:
+                raise InputError(f"{path}: YAML configs need PyYAML (pip install pyyaml); TOML and JSON work as they are") from None
+            doc = yaml.safe_load(text) or {}
+        elif suf == ".json":
+            doc = json.loads(text)
+        else:
+            raise InputError(f"{path}: config must be .toml, .json or .yaml")
+    except InputError:
+        raise
+    except Exception as e:  # parse errors of any of the three formats
+        raise InputError(f"{path}: cannot parse config ({e})") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{path}: config must be a table/object at the top level")
+    opts = dataclasses.replace(base) if base is not None else MapOptions()
+    names = {f.name for f in dataclasses.fields(MapOptions)}
+    # compatibility: a "consistency" table configures the checks, a boolean switches them
+    if isinstance(doc.get("consistency"), dict):
+        doc = dict(doc)
+        doc["consistency_options"] = doc.pop("consistency")
+    unknown = sorted(set(doc) - names)
+    if unknown:
+        raise InputError(f"{path}: unknown config key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+    for k, v in doc.items():
+        if k in _SECTIONS:
+            if not isinstance(v, dict):
+                raise InputError(f"{path}: [{k}] must be a table")
+            setattr(opts, k, {**getattr(opts, k), **v})
+        elif k == "prompts":
+            setattr(opts, k, [tuple(p) for p in v])
+        else:
+            setattr(opts, k, v)
+    return opts
+
+
+def _stage_configs(opts: MapOptions):
+    from mapping.config import FuseConfig, LiftConfig
+    from mapping.consistency import ConsistencyConfig
+    from mapping.mesh import MeshConfig
+
+    out = []
+    for name, cls, d in (
+        ("lift", LiftConfig, opts.lift),
+        ("fuse", FuseConfig, opts.fuse),
+        ("consistency_options", ConsistencyConfig, opts.consistency_options),
+        ("meshing", MeshConfig, opts.meshing),
+    ):
+        try:
+            out.append(cls.from_dict(d))
+        except (TypeError, ValueError) as e:
+            raise InputError(f"[{name}]: {e}") from None
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# stage bookkeeping
+# --------------------------------------------------------------------------------------------
+
+
+def _peak_rss_mb() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return r / 1024.0 if sys.platform != "darwin" else r / (1024.0 * 1024.0)
+
+
+class _Stages:
+    def __init__(self) -> None:
+        self.records: dict[str, dict] = {}
+
+    def run(self, name: str, fn: Callable, *a, **kw):
+        t0 = time.perf_counter()
+        out = fn(*a, **kw)
+        self.records[name] = {"seconds": time.perf_counter() - t0, "peak_rss_mb": _peak_rss_mb()}
+        log.debug("stage %s: %.2f s", name, self.records[name]["seconds"])
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# choices
+# --------------------------------------------------------------------------------------------
+
+
+def _weights_found(names: list[str], opts: MapOptions) -> tuple[dict, list[str]]:
+    """Paths of the named checkpoints that can be found, and messages for the missing ones."""
+    from samv3d.weights import find_weights
+
+    found, missing = {}, []
+    for n in names:
+        key = {"vggt_1b": "vggt", "sam_vit_h": "sam", "samv_stage2": "samv"}.get(n, n)
+        try:
+            found[key] = find_weights(n, opts.weights.get(key))
+        except MissingWeightsError as e:
+            missing.append(str(e).splitlines()[0])
+        except KeyError:
+            missing.append(f"unknown checkpoint {n}")
+    return found, missing
+
+
+def choose_geometry(scene: Scene, opts: MapOptions) -> tuple[str, str]:
+    """Which geometry source ``opts.geometry`` resolves to, and why (one line)."""
+    if opts.geometry == "rgbd":
+        if scene.geometry is None:
+            raise InputError(
+                f"{scene.path}: --geometry rgbd needs depth and poses in the folder (samv3d layout depth/ + "
+                "cameras.json, ScanNet, TUM RGB-D or 7-Scenes)"
+            )
+        return "rgbd", "requested (--geometry rgbd)"
+    if opts.geometry == "vggt":
+        _, missing = _weights_found(["vggt_1b"], opts)
+        if missing:
+            raise MissingWeightsError(missing[0])
+        return "vggt", "requested (--geometry vggt)"
+    if scene.geometry is not None:
+        return "rgbd", f"the {scene.layout} folder has depth and camera poses"
+    found, missing = _weights_found(["vggt_1b"], opts)
+    if found:
+        return "vggt", f"the folder has no depth; VGGT weights found at {found['vggt']}"
+    raise MissingWeightsError(
+        f"{scene.path}: RGB only and no VGGT weights, so there is no geometry to lift masks with: "
+        f"{missing[0]}; or give a folder with depth + poses (samv3d layout depth/ + cameras.json, ScanNet, TUM, 7-Scenes)"
+    )
+
+
+def choose_masks(scene: Scene, has_geometry: bool, opts: MapOptions) -> tuple[str, str]:
+    """Which mask source ``opts.masks`` resolves to, and why (one line)."""
+    if opts.masks != "auto":
+        if opts.masks == "samv":
+            _, missing = _weights_found(["sam_vit_h", "vggt_1b", "samv_stage2"], opts)
+            if missing:
+                raise MissingWeightsError(f"--masks samv: {missing[0]}")
+        return opts.masks, f"requested (--masks {opts.masks})"
+    found, missing = _weights_found(["sam_vit_h", "vggt_1b", "samv_stage2"], opts)
+    if not missing:
+        return "samv", "SAM-V weights found (SAM ViT-H, VGGT-1B, SAM-V stage 2)"
+    if opts.prompts:
+        raise MissingWeightsError(f"--prompt needs SAM-V: {missing[0]}")
+    if has_geometry:
+        return "geometric", "SAM-V weights not found, using the weight-free geometric segmenter (run `samv3d weights` to see where they go)"
+    raise MissingWeightsError(f"no mask source: SAM-V weights missing ({missing[0]}) and no geometry for the geometric segmenter")
+
+
+# --------------------------------------------------------------------------------------------
+# fusion core
+# --------------------------------------------------------------------------------------------
 
 
 def map_scene(
@@ -45,16 +322,14 @@ def map_scene(
         association. None maps geometry only.
     out_path : path or None
         ``scene.ply`` (writes it and ``scene.map/``) or ``scene.map``; None writes nothing.
-    lift_cfg : mapping.config.LiftConfig, optional
-    fuse_cfg : mapping.config.FuseConfig, optional
+    lift_cfg, fuse_cfg : mapping.config.LiftConfig / FuseConfig, optional
     geometry : Geometry, optional
         Overrides ``scene.geometry`` (e.g. from a VGGT backend).
     progress : bool
-        tqdm bars.
     extra_files : dict relpath -> writer(path), optional
         Extra files written inside ``scene.map/`` in the same atomic step.
     meta : dict, optional
-        Merged into ``InstanceMap.meta`` (stage timings of earlier stages, provenance).
+        Merged into ``InstanceMap.meta``.
 
     Returns
     -------
@@ -75,17 +350,273 @@ def map_scene(
     fuse_cfg = fuse_cfg or FuseConfig()
     t0 = time.perf_counter()
     m = fuse(geo, tracks, scene.frames, lift_cfg, fuse_cfg, progress=progress)
-    t_fuse = time.perf_counter() - t0
     timing = dict((meta or {}).get("timing", {}))
-    timing["fuse_s"] = t_fuse
+    timing["fuse_s"] = time.perf_counter() - t0
     m.meta.update({k: v for k, v in (meta or {}).items() if k != "timing"})
     m.meta["timing"] = timing
-    m.meta["scene"] = {"path": None if scene.path is None else str(scene.path), "layout": scene.layout,
-                       "frames": len(scene.frames)}
+    m.meta["scene"] = {"path": None if scene.path is None else str(scene.path), "layout": scene.layout, "frames": len(scene.frames)}
     if out_path is not None:
         t1 = time.perf_counter()
         save_map(m, out_path, extra_files=extra_files)
         m.meta["timing"]["write_s"] = time.perf_counter() - t1
-    log.info("%s: %d objects, %d points (%d unassigned), voxel %.4g", out_path or "map", m.n_objects, m.n_points,
-             m.n_unassigned, m.voxel_size)
+    log.debug("%s: %d objects, %d points (%d unassigned), voxel %.4g", out_path or "map", m.n_objects, m.n_points, m.n_unassigned, m.voxel_size)
     return m
+
+
+# --------------------------------------------------------------------------------------------
+# the whole job
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MapResult:
+    """What ``run_map`` returns: the map, the masks, the reports and where everything went."""
+
+    map: Any
+    tracks: Tracks
+    geometry: Geometry
+    scene: Scene
+    output: Path
+    map_dir: Path | None
+    consistency: Any | None
+    meta: dict
+
+
+def _input_files(scene: Scene, limit: int = 5000) -> list[dict]:
+    paths = [p for p in scene.frames.paths if p is not None]
+    root = scene.path
+    out = []
+    for p in paths[:limit]:
+        try:
+            h = hashlib.sha256()
+            with open(p, "rb") as fh:
+                for chunk in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(chunk)
+            rel = os.path.relpath(p, root) if root is not None else str(p)
+            out.append({"path": rel, "bytes": p.stat().st_size, "sha256": h.hexdigest()})
+        except OSError:
+            continue
+    return out
+
+
+def _versions() -> dict:
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for pkg in ("samv3d", "numpy", "scipy", "torch", "open3d-cpu", "open3d", "trimesh", "opencv-python-headless", "pillow"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def _git_commit() -> str | None:
+    here = Path(__file__).resolve().parent.parent
+    try:
+        r = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() or None if r.returncode == 0 else None
+
+
+def _auto_mesh(geo: Geometry) -> bool:
+    # TSDF meshing costs about 1 s per 2 Mpx of depth on 2 cores
+    n, H, W = geo.depth.shape
+    return n * H * W <= 3_000_000
+
+
+def _auto_render(m) -> bool:
+    return m.n_points <= 3_000_000
+
+
+def _write_masks(tracks: Tracks, names: list[str]) -> Callable[[Path], None]:
+    def writer(path: Path) -> None:
+        from samv3d.io.images import write_labels_png
+
+        path.mkdir(parents=True, exist_ok=True)
+        for f, lab in enumerate(tracks.label_maps()):
+            write_labels_png(path / f"{names[f]}.png", lab)
+        tracks.save(path / "tracks.npz")
+
+    return writer
+
+
+def _write_json(doc: dict) -> Callable[[Path], None]:
+    def writer(path: Path) -> None:
+        path.write_text(json.dumps(doc, indent=1, default=_json_default))
+
+    return writer
+
+
+def _json_default(x):
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def _copy_tree(src: Path) -> Callable[[Path], None]:
+    def writer(path: Path) -> None:
+        shutil.copytree(src, path)
+
+    return writer
+
+
+def run_map(input_path: str | Path, output: str | Path, opts: MapOptions | None = None, progress: bool = True) -> MapResult:
+    """Run the whole ``samv3d map`` job; see the module docstring for the stages.
+
+    Parameters
+    ----------
+    input_path : scene folder (any layout ``load_scene`` reads)
+    output : ``scene.ply`` (the cloud; the bundle goes to ``scene.map/`` next to it) or
+        ``scene.map`` (the bundle only)
+    opts : MapOptions
+    progress : bool
+
+    Returns
+    -------
+    MapResult
+
+    Raises
+    ------
+    InputError / MissingWeightsError
+        Bad input, missing weights, unwritable output: nothing is written.
+    """
+    from mapping.consistency import check_consistency, repair_tracks
+    from mapping.io import map_dir_for, save_map
+    from mapping.mesh import export_meshes
+    from samv3d.io import load_scene
+    from samv3d.io.atomic import check_writable
+    from samv3d.segment.backends import SegmentOptions, run_backend
+
+    opts = opts or MapOptions()
+    opts.validate()
+    out = Path(output)
+    if out.suffix.lower() not in (".ply", ".map"):
+        raise InputError(f"{out}: -o must end in .ply (scene cloud + bundle) or .map (bundle only)")
+    check_writable(out)
+    lift_cfg, fuse_cfg, cons_cfg, mesh_cfg = _stage_configs(opts)
+    st = _Stages()
+    t_start = time.perf_counter()
+
+    scene = st.run("load", load_scene, input_path, stride=opts.stride, max_frames=opts.max_frames, progress=progress or None)
+    geo_src, geo_why = choose_geometry(scene, opts)
+    mask_src, mask_why = choose_masks(scene, geo_src is not None, opts)
+    if opts.prompts and mask_src != "samv":
+        raise InputError(f"--prompt needs --masks samv (or auto with SAM-V weights), not {mask_src}")
+    log.info("geometry: %s (%s)", geo_src, geo_why)
+    log.info("masks: %s (%s)", mask_src, mask_why)
+    seg_opts = SegmentOptions(
+        device=opts.device, weights=dict(opts.weights), prompts=list(opts.prompts), prompts_from=opts.prompts_from,
+        ids=opts.ids, progress=progress, extra=dict(opts.segment),
+    )
+
+    geometry: Geometry | None = None
+    if geo_src == "rgbd":
+        geometry = scene.geometry
+    elif not (mask_src == "samv"):
+        # SAM-V runs VGGT itself and hands its geometry over; other backends need it first
+        geometry = st.run("geometry", _vggt_geometry, scene, opts, progress)
+    tracks = st.run("segment", run_backend, mask_src, scene, geometry, seg_opts)
+    if geometry is None:
+        geometry = tracks.meta.pop("geometry", None)
+        if geometry is None:
+            geometry = st.run("geometry", _vggt_geometry, scene, opts, progress)
+    tracks.meta.pop("geometry", None)
+    if tracks.n_frames != len(geometry) or not (tracks.frame_sizes == geometry.size).all():
+        raise InputError(
+            f"{scene.path}: the {mask_src} masks are {tracks.frame_sizes[0][1]}x{tracks.frame_sizes[0][0]} x{tracks.n_frames} "
+            f"but the depth is {geometry.size[1]}x{geometry.size[0]} x{len(geometry)}"
+        )
+    m = st.run("fuse", map_scene, scene, tracks, None, lift_cfg, fuse_cfg, geometry, progress)
+    report = None
+    if opts.consistency or opts.repair:
+        report = st.run("consistency", check_consistency, m, geometry, tracks, cons_cfg, None, scene.frames.names, progress)
+        if opts.repair and report.flagged():
+            fixed, done = st.run("repair", repair_tracks, tracks, report, m, geometry, cons_cfg, frames=scene.frames)
+            log.info("repair: %d masks re-projected, %d trimmed; fusing again", len(done["reprojected"]), len(done["trimmed"]))
+            tracks = fixed
+            m = st.run("fuse_repaired", map_scene, scene, tracks, None, lift_cfg, fuse_cfg, geometry, progress)
+            before = report.summary
+            report = check_consistency(m, geometry, tracks, cons_cfg, None, scene.frames.names)
+            report.summary["before_repair"] = before
+            report.summary["repair"] = done
+        for o in report.objects:
+            try:
+                m.object(o["id"]).meta["consistency_score"] = o["score"]
+            except (KeyError, AttributeError):
+                pass
+
+    do_mesh = _auto_mesh(geometry) if opts.mesh is None else bool(opts.mesh)
+    do_render = _auto_render(m) if opts.render is None else bool(opts.render)
+    staging = Path(tempfile.mkdtemp(prefix=".samv3d-stage-", dir=out.parent if str(out.parent) else "."))
+    try:
+        extra: dict[str, Callable[[Path], None]] = {"masks": _write_masks(tracks, scene.frames.names)}
+        if report is not None:
+            extra["consistency.json"] = _write_json(report.to_json())
+        if do_mesh:
+            mesh_meta = st.run("mesh", export_meshes, m, geometry, scene.frames, staging / "mesh", mesh_cfg, progress)
+            extra["meshes"] = _copy_tree(staging / "mesh" / "meshes")
+            extra["scene.glb"] = lambda p: shutil.copy2(staging / "mesh" / "scene.glb", p)
+            m.meta["meshes"] = {k: v for k, v in mesh_meta.items() if k != "objects"}
+            for oid, rec in mesh_meta["objects"].items():
+                try:
+                    m.object(int(oid)).meta["mesh"] = rec
+                except KeyError:
+                    pass
+        if do_render:
+            from viz.views import write_renders
+
+            photos = {n: im for n, im in zip(scene.frames.names, scene.frames.images)}
+            consistency_doc = report.to_json() if report is not None else None
+            st.run(
+                "render", write_renders, m, staging / "renders", views=opts.render_views, frames=True, topdown=True,
+                progress=progress, photos=photos, consistency=consistency_doc,
+            )
+            extra["renders"] = _copy_tree(staging / "renders")
+        meta = {
+            "samv3d": _versions().get("samv3d"),
+            "command": "samv3d map",
+            "input": str(input_path),
+            "output": str(out),
+            "backends": {"geometry": {"choice": geo_src, "why": geo_why}, "masks": {"choice": mask_src, "why": mask_why}},
+            "options": dataclasses.asdict(opts),
+            "configs": {
+                "lift": dataclasses.asdict(lift_cfg), "fuse": dataclasses.asdict(fuse_cfg),
+                "consistency": dataclasses.asdict(cons_cfg), "mesh": dataclasses.asdict(mesh_cfg),
+            },
+            "scene": {"layout": scene.layout, "frames": len(scene.frames), "size_hw": list(geometry.size), "metric": geometry.metric},
+            "masks": {"objects": tracks.n_objects, "consistent": tracks.consistent, "backend_meta": tracks.meta},
+            "map": {"objects": m.n_objects, "points": m.n_points, "unassigned": m.n_unassigned, "voxel_size": m.voxel_size},
+            "consistency": None if report is None else report.summary,
+            "stages": st.records,
+            "versions": _versions(),
+            "git_commit": _git_commit(),
+            "platform": platform.platform(),
+            "inputs": _input_files(scene),
+        }
+        meta["total_seconds_before_write"] = time.perf_counter() - t_start
+        extra["meta.json"] = _write_json(meta)
+        m.meta["backends"] = meta["backends"]
+        st.run("write", save_map, m, out, extra_files=extra)
+        meta["stages"] = st.records
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    mdir = map_dir_for(out) if out.suffix.lower() == ".ply" else out
+    return MapResult(m, tracks, geometry, scene, out, mdir, report, meta)
+
+
+def _vggt_geometry(scene: Scene, opts: MapOptions, progress: bool) -> Geometry:
+    """VGGT geometry for the scene's frames (non-metric unless the folder has sensor depth)."""
+    from samv3d.geometry.vggt import VGGTGeometry
+
+    backend = VGGTGeometry.from_checkpoint(opts.weights.get("vggt"), device=opts.device)
+    sensor = scene.geometry.depth if scene.geometry is not None else None
+    geometry, _tokens = backend.run(scene.frames, sensor_depth=sensor)
+    return geometry

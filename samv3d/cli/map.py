@@ -1,49 +1,34 @@
-"""``samv3d map SCENE -o scene.ply``: lift a scene's multi-view masks into a fused instance map.
+"""``samv3d map INPUT -o scene.ply``: the whole job, from frames to a fused, checked instance map.
 
-Sources are pluggable tables so later backends add a choice without touching the rest:
-``MASK_SOURCES`` (``--masks``: now ``labels`` = the scene folder's ``labels/``) and
-``GEOMETRY_SOURCES`` (``--geometry``: now ``auto``/``rgbd`` = the scene folder's depth + cameras).
-Each entry is ``name -> callable(scene, args) -> Tracks | Geometry``.
+Argument parsing and messages only; the work is ``samv3d.pipeline.run_map``.
 
-Config precedence: defaults < ``--config FILE`` (JSON with ``"lift"`` / ``"fuse"`` sections, the
-fields of ``mapping.config.LiftConfig`` / ``FuseConfig``; unknown keys are errors) < flags.
+Config precedence: defaults < ``--config FILE`` (TOML / JSON / YAML with the ``MapOptions``
+fields at the top level and ``[lift]``, ``[fuse]``, ``[consistency_options]``, ``[meshing]``,
+``[segment]``, ``[weights]`` tables; unknown keys are errors) < flags given on the command line.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
+import re
 from pathlib import Path
 
 log = logging.getLogger("samv3d")
 
-
-def _labels_tracks(scene, args):
-    from samv3d.errors import InputError
-    from samv3d.scene import Tracks
-
-    if scene.labels is None:
-        raise InputError(f"{scene.path}: --masks labels needs a labels/ folder with one label map per frame")
-    consistent = scene.labels_consistent if args.ids is None else args.ids == "consistent"
-    return Tracks.from_label_maps(scene.labels, consistent=consistent)
+_PROMPT = re.compile(r"^\s*(-?[0-9.]+)\s*,\s*(-?[0-9.]+)\s*@\s*([0-9]+)\s*$")
 
 
-def _scene_geometry(scene, args):
-    from samv3d.errors import InputError
-
-    if scene.geometry is None:
-        raise InputError(
-            f"{scene.path}: the scene has no depth + cameras; --geometry {args.geometry} needs them "
-            "(a depth/ folder and cameras.json, or an RGB-D layout)"
-        )
-    return scene.geometry
+def parse_prompt(text: str, label: int = 1) -> tuple[float, float, int, int]:
+    """``"X,Y@FRAME"`` -> (x, y, frame, label)."""
+    m = _PROMPT.match(text)
+    if not m:
+        raise argparse.ArgumentTypeError(f"expected X,Y@FRAME (pixels, frame index), got {text!r}")
+    return float(m.group(1)), float(m.group(2)), int(m.group(3)), label
 
 
-#: ``--masks`` choices: name -> callable(scene, args) -> Tracks
-MASK_SOURCES = {"labels": _labels_tracks}
-#: ``--geometry`` choices: name -> callable(scene, args) -> Geometry
-GEOMETRY_SOURCES = {"auto": _scene_geometry, "rgbd": _scene_geometry}
+def _negative(text: str):
+    return parse_prompt(text, 0)
 
 
 def _positive(text: str) -> float:
@@ -57,101 +42,100 @@ def _positive(text: str) -> float:
 
 
 def add_parser(subparsers, common) -> None:
+    from samv3d.pipeline import GEOMETRY_CHOICES, MASK_CHOICES
+
     p = subparsers.add_parser(
         "map",
         parents=[common],
-        help="lift multi-view masks into a labelled point cloud and a fused instance map",
+        help="frames -> labelled point cloud + fused instance map (+ checks, meshes, renders)",
         description=(
-            "Lift every frame's masks through depth and cameras into 3D, fuse the views in a voxel "
-            "map with confidence-weighted votes, and write SCENE.ply (x y z, rgb, int32 instance, "
-            "float32 score) plus the scene.map/ bundle (map.json, objects/<id>.ply, scene.npz, "
-            "cameras.json) next to it."
+            "Get geometry (the folder's depth + poses, or VGGT) and multi-view masks (SAM-V, the "
+            "Point-SAM-style baseline, the weight-free geometric segmenter or the folder's labels), "
+            "lift the masks into 3D, fuse the views, check 3D consistency, and write OUT.ply "
+            "(x y z, rgb, int32 instance, float32 score) plus the OUT.map/ bundle (map.json, "
+            "objects/, masks/, consistency.json, meshes/, renders/, meta.json)."
         ),
     )
-    p.add_argument("scene", metavar="SCENE", help="scene folder (samv3d layout, RGB-D layouts, ...)")
-    p.add_argument("-o", "--output", default="scene.ply", metavar="OUT.ply",
-                   help="output scene cloud; the bundle goes to OUT.map/ (default scene.ply)")
-    p.add_argument("--masks", choices=sorted(MASK_SOURCES), default="labels",
-                   help="where the masks come from (labels: the scene's labels/ folder)")
+    p.add_argument("input", metavar="INPUT", help="scene folder: images, samv3d layout, ScanNet, TUM, 7-Scenes, IGGT")
+    p.add_argument("-o", "--output", default=None, metavar="OUT.ply",
+                   help="output cloud; the bundle goes to OUT.map/ (default scene.ply)")
+    p.add_argument("--geometry", choices=GEOMETRY_CHOICES, default=None,
+                   help="auto (default): the folder's depth + poses when present, else VGGT")
+    p.add_argument("--masks", choices=MASK_CHOICES, default=None,
+                   help="auto (default): SAM-V when its weights are found, else the geometric segmenter")
+    p.add_argument("--prompt", type=parse_prompt, action="append", default=None, metavar="X,Y@FRAME",
+                   help="a positive click on one object (prompted SAM-V mode); repeatable")
+    p.add_argument("--negative", type=_negative, action="append", default=None, metavar="X,Y@FRAME",
+                   help="a negative click for the prompted object; repeatable")
+    p.add_argument("--prompts-from", choices=("labels",), default=None,
+                   help="sample each object's prompt group from the folder's labels (prompt-conditioned protocol)")
     p.add_argument("--ids", choices=("consistent", "per-view"), default=None,
-                   help="label ids denote one object across views (consistent) or only within a view "
-                        "(per-view: masks are associated across views by 3D overlap); default: the scene's own flag")
-    p.add_argument("--geometry", choices=sorted(GEOMETRY_SOURCES), default="auto",
-                   help="where depth and cameras come from (auto/rgbd: the scene folder's)")
+                   help="with --masks labels: ids are one object across views, or per view only (associated in 3D)")
+    p.add_argument("--mesh", action=argparse.BooleanOptionalAction, default=None,
+                   help="export meshes (default: on for small inputs)")
+    p.add_argument("--render", action=argparse.BooleanOptionalAction, default=None,
+                   help="write renders (default: on unless the map is huge)")
+    p.add_argument("--consistency", action=argparse.BooleanOptionalAction, default=None,
+                   help="run the 3D consistency checks (default on)")
+    p.add_argument("--repair", action=argparse.BooleanOptionalAction, default=None,
+                   help="repair masks flagged by the consistency checks, then fuse again")
+    p.add_argument("--device", choices=("cpu", "cuda"), default=None, help="device for the models (default cpu)")
     p.add_argument("--voxel-size", type=_positive, default=None, metavar="M",
-                   help="voxel edge in scene units (metres for metric depth); default derived from the scene")
-    p.add_argument("--vote-threshold", type=float, default=None, metavar="F",
-                   help="minimum vote share for a voxel to take an instance (default 0.5)")
-    p.add_argument("--depth-min", type=float, default=None, metavar="M", help="drop points closer than this")
-    p.add_argument("--depth-max", type=float, default=None, metavar="M", help="drop points farther than this")
-    p.add_argument("--conf-min", type=float, default=None, metavar="C",
-                   help="absolute depth-confidence threshold (VGGT depth_conf >= 1)")
-    p.add_argument("--conf-percentile", type=float, default=None, metavar="P",
-                   help="drop the lowest P%% of each frame's depth confidences")
-    p.add_argument("--erode", type=int, default=None, metavar="PX",
-                   help="ignore mask evidence within PX pixels of mask boundaries")
-    p.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
+                   help="voxel edge in scene units (metres for metric depth); default derived from the depth")
+    p.add_argument("--stride", type=int, default=None, help="use every N-th frame")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")
-    p.add_argument("--config", type=Path, default=None, metavar="FILE",
-                   help='JSON config {"lift": {...}, "fuse": {...}} (fields of LiftConfig / FuseConfig)')
+    p.add_argument("--sam-weights", type=Path, default=None, metavar="PATH", help="SAM ViT-H checkpoint")
+    p.add_argument("--vggt-weights", type=Path, default=None, metavar="PATH", help="VGGT-1B model.pt")
+    p.add_argument("--samv-weights", type=Path, default=None, metavar="PATH", help="SAM-V slim checkpoint")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE", help="TOML / JSON / YAML config (see README)")
     p.set_defaults(func=run)
 
 
-def _configs(args):
-    from mapping.config import FuseConfig, LiftConfig
-    from samv3d.errors import InputError
+def options_from_args(args):
+    """``MapOptions`` from the config file (if any), then the flags given."""
+    from samv3d.pipeline import MapOptions, options_from_config
 
-    lift, fuse = {}, {}
-    if args.config is not None:
-        try:
-            doc = json.loads(Path(args.config).read_text())
-        except FileNotFoundError:
-            raise InputError(f"{args.config}: config file does not exist") from None
-        except (OSError, json.JSONDecodeError) as e:
-            raise InputError(f"{args.config}: cannot read config ({e})") from None
-        if not isinstance(doc, dict) or set(doc) - {"lift", "fuse"}:
-            raise InputError(f"{args.config}: config must be a JSON object with 'lift' and/or 'fuse' sections")
-        lift, fuse = dict(doc.get("lift", {})), dict(doc.get("fuse", {}))
-    for flag, key in (("depth_min", "depth_min"), ("depth_max", "depth_max"), ("conf_min", "conf_min"),
-                      ("conf_percentile", "conf_drop_percentile"), ("erode", "boundary_erosion_px")):
+    opts = options_from_config(args.config) if args.config is not None else MapOptions()
+    for flag in ("geometry", "masks", "prompts_from", "ids", "mesh", "render", "consistency", "repair", "device",
+                 "stride", "max_frames"):
         v = getattr(args, flag)
         if v is not None:
-            lift[key] = v
-    for flag, key in (("voxel_size", "voxel_size"), ("vote_threshold", "vote_threshold")):
-        v = getattr(args, flag)
+            setattr(opts, flag, v)
+    clicks = (args.prompt or []) + (args.negative or [])
+    if clicks:
+        if not args.prompt:
+            from samv3d.errors import InputError
+
+            raise InputError("--negative needs at least one --prompt")
+        opts.prompts = clicks
+    if args.voxel_size is not None:
+        opts.fuse = {**opts.fuse, "voxel_size": args.voxel_size}
+    for name in ("sam", "vggt", "samv"):
+        v = getattr(args, f"{name}_weights")
         if v is not None:
-            fuse[key] = v
-    try:
-        return LiftConfig.from_dict(lift), FuseConfig.from_dict(fuse)
-    except (TypeError, ValueError) as e:
-        raise InputError(f"{args.config or 'flags'}: {e}") from None
+            opts.weights = {**opts.weights, name: str(v)}
+    return opts
 
 
 def run(args) -> int:
-    from samv3d.errors import InputError
-    from samv3d.io import load_scene
-    from samv3d.io.atomic import check_writable
-    from samv3d.pipeline import map_scene
+    from samv3d.pipeline import run_map
 
-    out = Path(args.output)
-    if out.suffix.lower() not in (".ply", ".map"):
-        raise InputError(f"{out}: -o must end in .ply (scene cloud + bundle) or .map (bundle only)")
-    check_writable(out)
-    lift_cfg, fuse_cfg = _configs(args)
-    if args.stride < 1:
-        raise InputError(f"--stride must be >= 1, got {args.stride}")
-    progress = not args.quiet
-    scene = load_scene(args.scene, stride=args.stride, max_frames=args.max_frames, progress=progress or None)
-    geometry = GEOMETRY_SOURCES[args.geometry](scene, args)
-    tracks = MASK_SOURCES[args.masks](scene, args)
-    m = map_scene(scene, tracks, out, lift_cfg, fuse_cfg, geometry=geometry, progress=progress,
-                  meta={"command": {"masks": args.masks, "ids": "consistent" if tracks.consistent else "per-view",
-                                    "geometry": args.geometry}})
-    fr = m.meta["fuse"]
-    log.info(
-        "wrote %s (+ %s/): %d objects, %d points, %d unassigned; voxel %.4g%s; %.1f%% of masked points unassigned",
-        out, out.with_suffix(".map").name if out.suffix.lower() == ".ply" else out.name, m.n_objects, m.n_points,
-        m.n_unassigned, m.voxel_size, " (auto)" if fuse_cfg.voxel_size is None else "",
-        100 * fr["unassigned_masked_fraction"],
-    )
+    opts = options_from_args(args)
+    out = Path(args.output or "scene.ply")
+    res = run_map(args.input, out, opts, progress=not args.quiet)
+    m = res.map
+    log.info("")
+    log.info("%d objects, %d points (%d unassigned), voxel %.4g %s", m.n_objects, m.n_points, m.n_unassigned,
+             m.voxel_size, "m" if res.geometry.metric else "(scene units)")
+    if res.consistency is not None and not args.quiet:
+        log.info("consistency (object score = share of frames whose mask agrees with the 3D map):")
+        log.info(res.consistency.table(max_rows=20))
+    log.info("wrote %s", res.output)
+    if res.map_dir is not None:
+        mdir = res.map_dir
+        parts = ["map.json", "objects/", "masks/", "meta.json"]
+        for extra in ("consistency.json", "meshes/", "scene.glb", "renders/"):
+            if (mdir / extra.rstrip("/")).exists():
+                parts.append(extra)
+        log.info("wrote %s/ (%s)", mdir, ", ".join(parts))
     return 0

@@ -142,13 +142,13 @@ def test_cli_map_end_to_end(tmp_path):
     s = make_scene(views=3, objects=3, seed=2, size=(64, 48))
     write_synth(s, tmp_path / "scene", progress=False)
     out = tmp_path / "out" / "scene.ply"
-    assert main(["map", str(tmp_path / "scene"), "-o", str(out), "--voxel-size", "0.02", "-q"]) == 0
+    assert main(["map", str(tmp_path / "scene"), "-o", str(out), "--masks", "labels", "--voxel-size", "0.02", "-q"]) == 0
     m = samv3d.load_map(out)
     assert m.voxel_size == 0.02 and m.n_objects >= 2 and m.meta["consistent_ids"] is True
     assert set(m.ids.tolist()) <= {1, 2, 3}
     cfg = tmp_path / "cfg.json"
     cfg.write_text(json.dumps({"fuse": {"vote_threshold": 0.6}}))
-    assert main(["map", str(tmp_path / "scene"), "-o", str(tmp_path / "pv.ply"), "--ids", "per-view",
+    assert main(["map", str(tmp_path / "scene"), "-o", str(tmp_path / "pv.ply"), "--masks", "labels", "--ids", "per-view",
                  "--config", str(cfg), "-q"]) == 0
     pv = samv3d.load_map(tmp_path / "pv.ply")
     assert pv.meta["fuse_config"]["vote_threshold"] == 0.6 and pv.meta["consistent_ids"] is False

@@ -1,0 +1,199 @@
+"""`samv3d map`: the whole job end to end, outputs, the weight-free default, bad-input gallery."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import samv3d
+from samv3d.cli import main
+
+REPO = Path(__file__).resolve().parents[2]
+EXAMPLE = REPO / "examples" / "tabletop"
+
+
+def _gt_points(scene_dir: Path) -> dict[int, np.ndarray]:
+    """Ground-truth visible points per object: labelled pixels lifted with the scene's depth."""
+    sc = samv3d.load_scene(scene_dir)
+    out: dict[int, list] = {}
+    for f, lab in enumerate(sc.labels):
+        pw = sc.geometry.cameras.unproject_depth(sc.geometry.depth[f], f)
+        for i in np.unique(lab):
+            if i > 0:
+                p = pw[lab == i]
+                out.setdefault(int(i), []).append(p[np.isfinite(p[:, 0])])
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def _matched_ious(m, gt: dict[int, np.ndarray]) -> dict[int, float]:
+    from scipy.optimize import linear_sum_assignment
+
+    from mapping.instance_map import voxel_iou
+
+    ids = [o.id for o in m.objects]
+    M = np.array([[voxel_iou(m.object(i).points, g, m.voxel_size) for i in ids] for g in gt.values()])
+    r, c = linear_sum_assignment(-M)
+    res = {k: 0.0 for k in gt}
+    for i, j in zip(r, c):
+        res[list(gt)[i]] = float(M[i, j])
+    return res
+
+
+@pytest.fixture(scope="module")
+def small_scene(tmp_path_factory):
+    from samv3d.synth import make_scene, write_synth
+
+    s = make_scene(views=4, objects=3, seed=5, size=(160, 120))
+    return write_synth(s, tmp_path_factory.mktemp("map") / "scene", progress=False)
+
+
+def test_example_weight_free_default_meets_the_bar(tmp_path):
+    out = tmp_path / "x" / "scene.ply"
+    assert main(["map", str(EXAMPLE), "-o", str(out), "--no-mesh", "--no-render", "-q"]) == 0
+    m = samv3d.load_map(out)
+    meta = json.loads((out.with_suffix(".map") / "meta.json").read_text())
+    assert meta["backends"]["masks"]["choice"] == "geometric"
+    assert meta["backends"]["geometry"]["choice"] == "rgbd"
+    ious = _matched_ious(m, _gt_points(EXAMPLE))
+    assert min(ious.values()) >= 0.8, ious
+
+
+def test_map_writes_everything(small_scene, tmp_path):
+    out = tmp_path / "o" / "scene.ply"
+    assert main(["map", str(small_scene), "-o", str(out), "--mesh", "--render", "-q"]) == 0
+    d = out.with_suffix(".map")
+    for rel in ("map.json", "scene.npz", "cameras.json", "consistency.json", "meta.json", "scene.glb",
+                "masks/tracks.npz", "meshes/scene.ply", "renders/topdown.png", "renders/orbit_000.png"):
+        assert (d / rel).is_file(), rel
+    names = samv3d.load_scene(small_scene).frames.names
+    for n in names:
+        assert (d / "masks" / f"{n}.png").is_file()
+        assert (d / "renders" / "frames" / f"{n}.png").is_file()
+    meta = json.loads((d / "meta.json").read_text())
+    for k in ("load", "segment", "fuse", "consistency", "mesh", "render"):
+        assert meta["stages"][k]["seconds"] >= 0 and meta["stages"][k]["peak_rss_mb"] > 0
+    assert meta["inputs"] and all(len(f["sha256"]) == 64 for f in meta["inputs"])
+    assert meta["versions"]["numpy"] and "options" in meta and "configs" in meta
+    cons = json.loads((d / "consistency.json").read_text())
+    m = samv3d.load_map(out)
+    assert {o["id"] for o in cons["objects"]} == {o.id for o in m.objects}
+    mj = json.loads((d / "map.json").read_text())
+    assert all("mesh" in o["meta"] for o in mj["objects"])
+    # masks/ round-trips as Tracks
+    tr = samv3d.scene.Tracks.load(d / "masks" / "tracks.npz")
+    assert tr.n_frames == len(names) and tr.n_objects >= 1
+    # no temporary leftovers next to the outputs
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def test_config_file_and_flags(small_scene, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('masks = "labels"\nmesh = false\nrender = false\n[fuse]\nvoxel_size = 0.02\n')
+    out = tmp_path / "c" / "scene.ply"
+    assert main(["map", str(small_scene), "-o", str(out), "--config", str(cfg), "-q"]) == 0
+    m = samv3d.load_map(out)
+    assert m.voxel_size == pytest.approx(0.02)
+    meta = json.loads((out.with_suffix(".map") / "meta.json").read_text())
+    assert meta["backends"]["masks"]["choice"] == "labels"
+    # a flag overrides the file
+    out2 = tmp_path / "c2" / "scene.ply"
+    assert main(["map", str(small_scene), "-o", str(out2), "--config", str(cfg), "--voxel-size", "0.03", "-q"]) == 0
+    assert samv3d.load_map(out2).voxel_size == pytest.approx(0.03)
+
+
+def test_repair_flag_runs(small_scene, tmp_path):
+    out = tmp_path / "r" / "scene.ply"
+    assert main(["map", str(small_scene), "-o", str(out), "--masks", "labels", "--repair", "--no-mesh", "--no-render", "-q"]) == 0
+    cons = json.loads((out.with_suffix(".map") / "consistency.json").read_text())
+    assert "before_repair" in cons["summary"] or cons["summary"]["counts"]["ok"] == cons["summary"]["n_checked"]
+
+
+# ----------------------------------------------------------------------------------------------
+# bad-input gallery: exit 2, one line naming the problem, nothing written
+# ----------------------------------------------------------------------------------------------
+
+
+def _run_bad(args, capsys, out: Path, expect: str):
+    rc = main(args + ["-o", str(out), "--no-mesh", "--no-render"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2, err
+    assert err and expect.lower() in err[-1].lower(), err
+    assert len([ln for ln in err if "error" in ln]) == 1
+    assert not out.exists() and not out.with_suffix(".map").exists()
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_bad_empty_folder(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    _run_bad(["map", str(tmp_path / "empty")], capsys, tmp_path / "o.ply", "empty")
+
+
+def test_bad_mixed_sizes_rgb_only(tmp_path, capsys):
+    import cv2
+
+    d = tmp_path / "imgs"
+    d.mkdir()
+    cv2.imwrite(str(d / "a.png"), np.zeros((20, 30, 3), np.uint8))
+    cv2.imwrite(str(d / "b.png"), np.zeros((24, 30, 3), np.uint8))
+    # RGB only: no geometry and no VGGT weights -> missing weights, named
+    os.environ["SAMV3D_HOME"] = str(tmp_path / "nohome")
+    try:
+        _run_bad(["map", str(d)], capsys, tmp_path / "o.ply", "vggt")
+    finally:
+        os.environ.pop("SAMV3D_HOME")
+
+
+def test_bad_depth_of_wrong_size(small_scene, tmp_path, capsys):
+    import cv2
+
+    d = _copy(small_scene, tmp_path / "s")
+    dp = sorted((d / "depth").glob("*.png"))[0]
+    cv2.imwrite(str(dp), np.zeros((10, 10), np.uint16))
+    _run_bad(["map", str(d)], capsys, tmp_path / "o.ply", dp.name)
+
+
+def test_bad_nan_pose(small_scene, tmp_path, capsys):
+    d = _copy(small_scene, tmp_path / "s")
+    cj = json.loads((d / "cameras.json").read_text())
+    cj["frames"][1]["cam_from_world"][0][3] = float("nan")
+    (d / "cameras.json").write_text(json.dumps(cj).replace("NaN", "NaN"))
+    _run_bad(["map", str(d)], capsys, tmp_path / "o.ply", "finite")
+
+
+def test_bad_corrupt_png(small_scene, tmp_path, capsys):
+    d = _copy(small_scene, tmp_path / "s")
+    im = sorted((d / "images").glob("*.png"))[2]
+    im.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    _run_bad(["map", str(d)], capsys, tmp_path / "o.ply", im.name)
+
+
+def test_bad_unwritable_output(small_scene, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    _run_bad(["map", str(small_scene)], capsys, blocker / "sub" / "o.ply", "cannot create")
+
+
+def test_bad_missing_weights_for_samv(small_scene, tmp_path, capsys):
+    os.environ["SAMV3D_HOME"] = str(tmp_path / "nohome")
+    try:
+        _run_bad(["map", str(small_scene), "--masks", "samv"], capsys, tmp_path / "o.ply", ".pth")
+    finally:
+        os.environ.pop("SAMV3D_HOME")
+
+
+def test_bad_unknown_config_key(small_scene, tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("mask = 'labels'\n")
+    _run_bad(["map", str(small_scene), "--config", str(cfg)], capsys, tmp_path / "o.ply", "unknown config key")
+    cfg.write_text("[fuse]\nvoxel = 0.1\n")
+    _run_bad(["map", str(small_scene), "--config", str(cfg)], capsys, tmp_path / "o.ply", "voxel")
