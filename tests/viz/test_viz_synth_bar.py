@@ -106,7 +106,7 @@ def test_mesh_backend_on_the_maps_own_meshes_via_cli(synth_small, tmp_path):
     from PIL import Image
 
     from mapping.io import save_map
-    from mapping.mesh import export_meshes
+    from mapping.mesh import MeshConfig, export_meshes
     from samv3d.cli import main
 
     sc = synth_small.scene
@@ -114,7 +114,7 @@ def test_mesh_backend_on_the_maps_own_meshes_via_cli(synth_small, tmp_path):
     m.frame_names = list(sc.frames.names)
     ply = tmp_path / "scene.ply"
     save_map(m, ply)
-    export_meshes(m, sc.geometry, sc.frames, tmp_path / "scene.map")
+    export_meshes(m, sc.geometry, sc.frames, tmp_path / "scene.map", MeshConfig(voxel_size=m.voxel_size))
     out = tmp_path / "renders"
     assert main(["render", str(tmp_path / "scene.map"), "-o", str(out), "--views", "0", "--frames", "--backend", "mesh", "-q"]) == 0
     for f, name in enumerate(sc.frames.names):
