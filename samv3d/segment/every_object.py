@@ -86,15 +86,22 @@ def encode_scene(samv, images: torch.Tensor, *, autocast_dtype: torch.dtype | No
     """One SAM-V encode of the scene that also returns the per-frame SAM embeddings.
 
     images : (N, 3, S, S) float 0..255 at the SAM input size.
-    Returns ``(encoding, sam_embeddings)`` with ``sam_embeddings`` (N, D, G, G): the SAM image
-    encoder's output of the same pass (before fusion), reused by the proposal generator.
-    (A thin hook on ``SamV.encode(keep_intermediates=True)``; the other intermediates are dropped.)
+    Returns ``(encoding, sam_embeddings)`` with ``sam_embeddings`` (N, D, G, G) float32: the SAM
+    image encoder's output of the same pass (before fusion), reused by the proposal generator.
+    They are captured with a forward hook on ``samv.sam.image_encoder`` (one call per
+    ``sam_encode_chunk`` frames), so nothing else of the pass is kept.
     """
-    enc = samv.encode(images, autocast_dtype=autocast_dtype, keep_intermediates=True,
-                      vggt_last_tokens=vggt_last_tokens, vggt_patch_start_idx=vggt_patch_start_idx)
-    sam_feats = enc.extras.pop("sam_feats_bn")[0]
-    enc.extras.clear()
-    return enc, sam_feats
+    chunks: list[torch.Tensor] = []
+    hook = samv.sam.image_encoder.register_forward_hook(lambda mod, inp, out: chunks.append(out))
+    try:
+        enc = samv.encode(images, autocast_dtype=autocast_dtype, vggt_last_tokens=vggt_last_tokens,
+                          vggt_patch_start_idx=vggt_patch_start_idx)
+    finally:
+        hook.remove()
+    feats = torch.cat(chunks).float()
+    if feats.shape[0] != enc.n_frames:
+        raise RuntimeError(f"captured {feats.shape[0]} SAM embeddings for {enc.n_frames} frames")
+    return enc, feats
 
 
 @dataclass

@@ -207,6 +207,12 @@ def test_golden_everything_mode_through_our_decode_path(tiny_models):
     enc, feats = encode_scene(samv, sam_pre)
     torch.testing.assert_close(feats, case["outputs"]["shared"]["sam_feats_bn"][0], rtol=1e-4, atol=1e-5)
     assert enc.extras == {}
+    old, samv.sam_encode_chunk = samv.sam_encode_chunk, 2  # two encoder calls (2 + 1 frames): order kept
+    try:
+        _, feats2 = encode_scene(samv, sam_pre)
+    finally:
+        samv.sam_encode_chunk = old
+    torch.testing.assert_close(feats2, feats, rtol=1e-5, atol=1e-6)
     ei = em["inputs"]
     groups = ModelFrameGroups([p.numpy() for p in ei["points"]], [lab.numpy() for lab in ei["point_labels"]],
                               ei["frame_indices"].numpy())
