@@ -56,7 +56,8 @@ from samv3d.segment.prompt_groups import PromptGroup, from_model_frame, to_model
 from samv3d.segment.prompts import METHODS, sample_points
 from samv3d.segment.proposals import ProposalGenerator, Proposals
 
-__all__ = ["EveryObjectSegmenter", "ModelFrameGroups", "squash_frames", "encode_scene"]
+__all__ = ["EveryObjectSegmenter", "ModelFrameGroups", "TIMING_KEYS", "squash_frames", "encode_scene", "segment_scene",
+           "samv_backend", "load_models"]
 
 log = logging.getLogger("samv3d")
 
