@@ -33,6 +33,17 @@ points fall inside masks already produced (the union of the low-res masks that p
 filter chain in earlier batches); batches are refilled to ``groups_per_batch``. It is off by
 default (paper parity). Per-stage wall times land in ``tracks.meta["timing"]``.
 
+Usage::
+
+    from samv3d.segment.every_object import EveryObjectSegmenter, load_models
+    samv, sam = load_models(options)          # or your own SamV + original-weights Sam
+    tracks = EveryObjectSegmenter(samv, sam)(scene.frames)
+    tracks.meta["timing"], tracks.meta["counts"]
+
+``samv3d map --masks samv`` reaches it through :func:`samv_backend` (the
+``samv3d.segment.backends`` contract): every-object mode by default, prompted mode with
+``--prompt X,Y@FRAME``, one group per labelled object with ``--prompts-from labels``.
+
 Conventions: frames (H, W, 3) uint8 RGB; model frame = the S x S SAM input square (1024);
 prompt points are pixel (x, y) — integer pixels of the model frame for decoding, the frame's
 own pixels in the ``PromptGroup`` records; panorama view v = low-res columns ``[v*w, (v+1)*w)``.
