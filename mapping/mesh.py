@@ -97,11 +97,10 @@ class MeshConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "MeshConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown mesh option(s): {', '.join(bad)} (known: {', '.join(sorted(names))})")
-        return cls(**dict(d))
+        """Build from a dict; unknown keys raise ``ValueError`` naming them."""
+        from mapping.config import config_from_dict
+
+        return config_from_dict(cls, d, "mesh options")
 
 
 @dataclass

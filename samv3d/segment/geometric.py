@@ -102,11 +102,10 @@ class GeometricConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "GeometricConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        bad = sorted(set(d) - names)
-        if bad:
-            raise ValueError(f"unknown geometric-segmenter option(s): {', '.join(bad)}")
-        return cls(**dict(d))
+        """Build from a dict; unknown keys raise ``ValueError`` naming them."""
+        from mapping.config import config_from_dict
+
+        return config_from_dict(cls, d, "geometric-segmenter options")
 
 
 def _voxel_keys(ijk: np.ndarray) -> np.ndarray:

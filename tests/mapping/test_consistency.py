@@ -130,5 +130,5 @@ def test_projection_uses_frame_depth_as_zbuffer():
 
 
 def test_config_rejects_unknown_keys():
-    with pytest.raises(ValueError, match="unknown consistency option"):
+    with pytest.raises(ValueError, match="consistency options: unknown key"):
         ConsistencyConfig.from_dict({"leak": 1})

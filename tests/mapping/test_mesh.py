@@ -119,5 +119,5 @@ def test_label_vertices_radius():
 
 
 def test_mesh_config_rejects_unknown_keys():
-    with pytest.raises(ValueError, match="unknown mesh option"):
+    with pytest.raises(ValueError, match="mesh options: unknown key"):
         MeshConfig.from_dict({"voxel": 0.1})
