@@ -578,7 +578,6 @@ def repair_tracks(
         k = o["track"]
         if k is None:
             continue
-        tree = None
         for r in o["frames"]:
             f, v = r["frame"], r["verdict"]
             if v == "miss":

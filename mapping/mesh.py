@@ -24,7 +24,6 @@ world-to-camera matrix); depth z in metres; K in pixels.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 from dataclasses import dataclass

@@ -28,7 +28,6 @@ Conventions: world coordinates of the input ``Geometry`` (OpenCV camera-from-wor
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from dataclasses import dataclass
 from typing import Mapping
