@@ -88,6 +88,7 @@ BACKENDS: dict[str, str | Callable] = {
     "labels": labels_backend,
     "geometric": geometric_backend,
     "pointsam": "samv3d.baselines.pointsam:pointsam_backend",
+    "samv": "samv3d.segment.every_object:samv_backend",
 }
 
 
