@@ -301,6 +301,8 @@ class Cameras:
         d = np.asarray(depth, dtype=np.float64)
         H, W = (int(x) for x in self.sizes[frame])
         check_shape("depth", d, (H, W))
+        bad = ~(np.isfinite(d) & (d > 0))
+        d = np.where(bad, 0.0, d)
         u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
         K = self.K[frame]
         # allow skew: x = (u - cx - s*y)/fx with y = (v - cy)/fy
@@ -309,7 +311,6 @@ class Cameras:
         pc = np.stack([x * d, y * d, d], axis=-1)
         Twc = self.world_from_cam[frame]
         pw = pc @ Twc[:3, :3].T + Twc[:3, 3]
-        bad = ~(np.isfinite(d) & (d > 0))
         pw[bad] = np.nan
         return pw
 
