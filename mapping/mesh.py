@@ -43,6 +43,7 @@ __all__ = [
     "tsdf_scene_mesh",
     "label_vertices",
     "cut_object_mesh",
+    "split_by_label",
     "closed_object_mesh",
     "export_meshes",
 ]
@@ -254,14 +255,32 @@ def label_vertices(vertices: np.ndarray, points: np.ndarray, point_labels: np.nd
 
 def cut_object_mesh(mesh: LabelledMesh, obj_id: int) -> LabelledMesh:
     """The sub-mesh of faces whose three vertices carry ``obj_id`` (vertices re-indexed)."""
-    lab = mesh.labels
-    keep_f = np.all(lab[mesh.faces] == obj_id, axis=1)
-    faces = mesh.faces[keep_f]
-    used = np.unique(faces)
-    remap = np.full(len(mesh.vertices), -1, np.int64)
-    remap[used] = np.arange(len(used))
+    keep_f = np.all(mesh.labels[mesh.faces] == obj_id, axis=1)
+    return _submesh(mesh, mesh.faces[keep_f], obj_id)
+
+
+def split_by_label(mesh: LabelledMesh) -> dict[int, LabelledMesh]:
+    """``{label: sub-mesh}`` of the faces whose three vertices share that label (one pass)."""
+    fl = mesh.labels[mesh.faces]
+    same = (fl[:, 0] == fl[:, 1]) & (fl[:, 1] == fl[:, 2])
+    faces, lab = mesh.faces[same], fl[same, 0]
+    order = np.argsort(lab, kind="stable")
+    faces, lab = faces[order], lab[order]
+    cuts = np.flatnonzero(np.diff(lab)) + 1
+    out = {}
+    for chunk_f, chunk_l in zip(np.split(faces, cuts), np.split(lab, cuts)):
+        if len(chunk_l):
+            out[int(chunk_l[0])] = _submesh(mesh, chunk_f, int(chunk_l[0]))
+    return out
+
+
+def _submesh(mesh: LabelledMesh, faces: np.ndarray, label: int) -> LabelledMesh:
+    used = np.zeros(len(mesh.vertices), bool)
+    used[faces] = True
+    idx = np.flatnonzero(used)
+    remap = np.cumsum(used) - 1
     return LabelledMesh(
-        mesh.vertices[used], remap[faces].astype(np.int32), mesh.colors[used], np.full(len(used), obj_id, np.int32)
+        mesh.vertices[idx], remap[faces].astype(np.int32), mesh.colors[idx], np.full(len(idx), label, np.int32)
     )
 
 
@@ -395,7 +414,9 @@ def export_meshes(
 
     centers = geometry.cameras.centers
     glb = trimesh.Scene()
-    bg = cut_object_mesh(scene_mesh, -1)
+    parts = split_by_label(scene_mesh)
+    empty = LabelledMesh(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8), np.zeros(0, np.int32))
+    bg = parts.get(-1, empty)
     if len(bg.faces):
         glb.add_geometry(bg.to_trimesh(), node_name="background", geom_name="background")
     meta: dict = {"scene": "meshes/scene.ply", "glb": "scene.glb", "voxel_size": vs, "objects": {}}
@@ -407,7 +428,7 @@ def export_meshes(
     for ob in objs:
         oid = int(ob.id)
         rec: dict = {}
-        surf = cut_object_mesh(scene_mesh, oid)
+        surf = parts.get(oid, empty)
         if len(surf.faces) >= config.min_object_faces:
             tm = surf.to_trimesh()
             _export_trimesh(tm, mesh_dir / f"{oid}.ply")

@@ -121,3 +121,20 @@ def test_label_vertices_radius():
 def test_mesh_config_rejects_unknown_keys():
     with pytest.raises(ValueError, match="mesh options: unknown key"):
         MeshConfig.from_dict({"voxel": 0.1})
+
+
+def test_split_by_label_equals_per_label_cut():
+    from mapping.mesh import LabelledMesh, cut_object_mesh, split_by_label
+
+    rng = np.random.default_rng(0)
+    V = rng.normal(size=(200, 3)).astype(np.float32)
+    F = rng.integers(0, 200, size=(600, 3)).astype(np.int32)
+    L = rng.choice([-1, 2, 5], size=200).astype(np.int32)
+    m = LabelledMesh(V, F, np.zeros((200, 3), np.uint8), L)
+    parts = split_by_label(m)
+    for lab in (-1, 2, 5):
+        a, b = parts[lab], cut_object_mesh(m, lab)
+        np.testing.assert_array_equal(a.vertices, b.vertices)
+        np.testing.assert_array_equal(a.faces, b.faces)
+        assert (a.labels == lab).all()
+    assert sum(len(p.faces) for p in parts.values()) == int((L[F] == L[F][:, :1]).all(1).sum())
