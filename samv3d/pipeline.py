@@ -287,7 +287,8 @@ def choose_masks(scene: Scene, has_geometry: bool, opts: MapOptions) -> tuple[st
         return opts.masks, f"requested (--masks {opts.masks})"
     found, missing = _weights_found(["sam_vit_h", "vggt_1b", "samv_stage2"], opts)
     if not missing:
-        return "samv", "SAM-V weights found (SAM ViT-H, VGGT-1B, SAM-V stage 2)"
+        dirs = sorted({str(Path(f).parent) for f in found.values()})
+        return "samv", f"SAM-V weights found (SAM ViT-H, VGGT-1B, SAM-V stage 2) in {', '.join(dirs)}"
     if opts.prompts:
         raise MissingWeightsError(f"--prompt needs SAM-V: {missing[0]}")
     if has_geometry:
