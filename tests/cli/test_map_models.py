@@ -101,7 +101,13 @@ def patched_models(tiny, monkeypatch):
     calls = {"load_models": [], "vggt_checkpoint": [], "samv_vggt_forward": 0}
 
     def load_models(options):
-        calls["load_models"].append(dict(options.weights))
+        # the real lookup of the three files (as load_samv does, before loading), then the tiny models
+        from samv3d.weights import find_weights
+
+        w = options.weights
+        for name, key in (("sam_vit_h", "sam"), ("vggt_1b", "vggt"), ("samv_stage2", "samv")):
+            find_weights(name, w.get(key))
+        calls["load_models"].append(dict(w))
         return samv, sam
 
     def from_checkpoint(cls, path=None, device=None, **kw):
@@ -175,6 +181,25 @@ def test_map_masks_samv_every_object(scene_dirs, tiny, weights_home, patched_mod
     assert home.is_dir()
 
 
+
+def test_map_masks_samv_no_survivor_writes_an_empty_map(scene_dirs, weights_home, patched_models, tmp_path):
+    """Every mask filtered out: exit 0, a valid map with 0 objects (all points unassigned)."""
+    import samv3d
+
+    rgbd, _ = scene_dirs
+    weights_home()
+    out = tmp_path / "z" / "scene.ply"
+    cfg = _config(tmp_path, {**SMALL, "pred_iou_thresh": 1e9})
+    assert main(["map", str(rgbd), "-o", str(out), "--masks", "samv", "--config", str(cfg), *QUIET]) == 0
+    meta = _meta(out)
+    c = meta["masks"]["backend_meta"]["counts"]
+    assert c["decoded"] == c["prompt_groups"] >= 1 and c["after_filters"] == 0 and c["tracks"] == 0
+    assert meta["masks"]["objects"] == 0 and meta["map"]["objects"] == 0
+    m = samv3d.load_map(out)
+    assert m.n_objects == 0 and m.n_points > 0 and m.n_unassigned == m.n_points
+    tr = Tracks.load(out.with_suffix(".map") / "masks" / "tracks.npz")
+    assert tr.n_objects == 0 and tr.n_frames == 3 and not tr.label_map(0).any()
+
 # --------------------------------------------------------------------------------------------
 # 2. --masks auto: samv when the weights are found, geometric when not
 # --------------------------------------------------------------------------------------------
@@ -234,3 +259,147 @@ def test_map_geometry_vggt_on_plain_images(scene_dirs, weights_home, patched_mod
     assert m.n_points > 0 and m.n_objects == meta["map"]["objects"] == meta["masks"]["objects"] >= 0
     if m.n_objects == 0:  # random geometry may hold no cluster: still a valid, complete map
         assert (d / "map.json").is_file() and json.loads((d / "map.json").read_text())["objects"] == []
+
+
+# --------------------------------------------------------------------------------------------
+# 4. --masks samv on RGB only: SAM-V's own VGGT pass is the geometry (one VGGT forward)
+# --------------------------------------------------------------------------------------------
+
+
+def test_map_samv_rgb_only_one_vggt_pass(scene_dirs, weights_home, patched_models, tmp_path):
+    import samv3d
+
+    _, rgb = scene_dirs
+    home = weights_home()
+    out = tmp_path / "r" / "scene.ply"
+    assert main(["map", str(rgb), "-o", str(out), "--masks", "samv", "--config", str(_config(tmp_path)), *QUIET]) == 0
+    # exactly one VGGT aggregator pass (geometry + SAM-V features), no separate VGGT loaded
+    assert patched_models["samv_vggt_forward"] == 1
+    assert patched_models["vggt_checkpoint"] == [] and len(patched_models["load_models"]) == 1
+    meta = _meta(out)
+    assert meta["backends"]["geometry"]["choice"] == "vggt"
+    assert str(home / "model.pt") in meta["backends"]["geometry"]["why"]
+    assert meta["backends"]["masks"]["choice"] == "samv"
+    assert meta["scene"]["size_hw"] == [48, 64] and meta["scene"]["metric"] is False
+    assert "geometry" not in meta["stages"]  # handed over by the segment stage ...
+    bm = meta["masks"]["backend_meta"]
+    assert bm["timing"]["geometry_s"] > 0 and "geometry" not in bm  # ... and timed there, not serialised
+    tr = Tracks.load(out.with_suffix(".map") / "masks" / "tracks.npz")
+    assert tr.n_objects >= 1 and np.all(tr.frame_sizes == (48, 64))
+    np.testing.assert_array_equal(tr.ids, np.arange(1, tr.n_objects + 1))
+    m = samv3d.load_map(out)
+    assert m.n_points > 0 and m.n_objects == meta["map"]["objects"]
+    cams = json.loads((out.with_suffix(".map") / "cameras.json").read_text())
+    assert len(cams["frames"]) == 3
+
+
+# --------------------------------------------------------------------------------------------
+# 5. --prompt X,Y@FRAME: prompted mode, one object; without SAM-V weights: exit 2 naming the file
+# --------------------------------------------------------------------------------------------
+
+
+def test_map_prompt_selects_prompted_mode(scene_dirs, weights_home, patched_models, tmp_path):
+    rgbd, rgb = scene_dirs
+    weights_home()
+    out = tmp_path / "p" / "scene.ply"
+    assert main(["map", str(rgbd), "-o", str(out), "--prompt", "30,20@1", "--negative", "5,5@0", *QUIET]) == 0
+    meta = _meta(out)
+    assert meta["backends"]["masks"]["choice"] == "samv"  # auto: the weights are found
+    assert meta["options"]["prompts"] == [[30.0, 20.0, 1, 1], [5.0, 5.0, 0, 0]]
+    bm = meta["masks"]["backend_meta"]
+    assert bm["mode"] == "prompted" and bm["prompt_ids"] == [0] and np.shape(bm["iou_predictions"]) == (1, 1)
+    tr = Tracks.load(out.with_suffix(".map") / "masks" / "tracks.npz")
+    assert tr.n_objects == 1 and tr.ids.tolist() == [1] and tr.n_frames == 3
+    assert tr.scores[0] == pytest.approx(bm["iou_predictions"][0][0], rel=1e-6)
+    assert meta["map"]["objects"] <= 1
+    # RGB only: the prompted predictor's VGGT pass is the geometry, one forward
+    patched_models["samv_vggt_forward"] = 0
+    out2 = tmp_path / "p2" / "scene.ply"
+    assert main(["map", str(rgb), "-o", str(out2), "--masks", "samv", "--prompt", "30,20@1", *QUIET]) == 0
+    assert patched_models["samv_vggt_forward"] == 1 and patched_models["vggt_checkpoint"] == []
+    meta2 = _meta(out2)
+    assert meta2["backends"]["geometry"]["choice"] == "vggt" and meta2["masks"]["backend_meta"]["mode"] == "prompted"
+    assert meta2["masks"]["objects"] == 1
+
+
+def _bad(args, capsys, out: Path) -> str:
+    rc = main(args + ["-o", str(out), *QUIET])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2, err
+    assert len(err) == 1 and err[0].startswith("samv3d map: error: "), err
+    assert not out.exists() and not out.with_suffix(".map").exists()
+    return err[0]
+
+
+def test_map_prompt_without_weights_exits_2(scene_dirs, weights_home, patched_models, tmp_path, capsys):
+    rgbd, _ = scene_dirs
+    msg = _bad(["map", str(rgbd), "--prompt", "30,20@1"], capsys, tmp_path / "n.ply")
+    assert "--prompt needs SAM-V" in msg and "sam_vit_h_4b8939.pth" in msg
+    weights_home(("sam_vit_h_4b8939.pth", "model.pt"))  # only the SAM-V file missing: named
+    msg = _bad(["map", str(rgbd), "--prompt", "30,20@1"], capsys, tmp_path / "n.ply")
+    assert "sam_v_stage2.pth" in msg and "huggingface.co/Frank-Gong123/SAM-V" in msg
+    msg = _bad(["map", str(rgbd), "--masks", "samv", "--prompt", "30,20@1"], capsys, tmp_path / "n.ply")
+    assert "--masks samv" in msg and "sam_v_stage2.pth" in msg
+    assert patched_models["load_models"] == []  # failed before loading anything
+    # weights present, prompt outside the 64 x 48 frame: exit 2 naming the problem
+    weights_home()
+    msg = _bad(["map", str(rgbd), "--prompt", "64,20@0"], capsys, tmp_path / "n.ply")
+    assert "--prompt" in msg and "outside" in msg
+    msg = _bad(["map", str(rgbd), "--masks", "geometric", "--prompt", "30,20@1"], capsys, tmp_path / "n.ply")
+    assert "--prompt needs --masks samv" in msg
+
+
+# --------------------------------------------------------------------------------------------
+# 6. samv3d compare with samv scored (tiny models) or skipped (no weights)
+# --------------------------------------------------------------------------------------------
+
+
+def test_compare_scores_samv_with_tiny_models(scene_dirs, tiny, weights_home, patched_models, tmp_path, capsys):
+    from samv3d.io import load_scene
+    from samv3d.segment.backends import SegmentOptions
+    from samv3d.segment.every_object import segment_scene
+
+    rgbd, _ = scene_dirs
+    weights_home()
+    out = tmp_path / "cmp"
+    # the prompt-conditioned protocol: one prompt group per labelled object for samv and pointsam
+    rc = main(["compare", str(rgbd), "--methods", "samv,pointsam,labels", "-o", str(out), "-q",
+               "--prompts-from", "labels", "--min-region-size", "5"])
+    assert rc == 0, capsys.readouterr().err
+    with open(out / "comparison.csv") as fh:
+        rows = {r["method"]: r for r in csv.DictReader(fh)}
+    assert list(rows) == ["samv", "pointsam", "labels"]
+    js = json.loads((out / "comparison.json").read_text())
+    assert js["skipped"] == {}
+    assert float(rows["labels"]["t_miou"]) == pytest.approx(1.0)
+    # samv was run (its own stage timings), fused and scored like the others
+    sv = rows["samv"]
+    assert float(sv["seconds_prompted"]) > 0 and float(sv["seconds_fuse"]) >= 0
+    assert int(sv["num_gt"]) == 3 and int(sv["num_pred"]) == 3  # one track per labelled object
+    assert 0.0 <= float(sv["t_miou"]) <= 1.0
+    # what compare scored is exactly the backend's output on the scene's own geometry
+    tr = Tracks.load(out / "tracks" / "samv.npz")
+    samv, sam, _ = tiny
+    scene = load_scene(rgbd)
+    ref = segment_scene(scene, scene.geometry, samv, sam, SegmentOptions(prompts_from="labels"))
+    assert tr.n_objects == ref.n_objects == 3 and ref.meta["mode"] == "prompted"
+    assert tr.ids.tolist() == sorted(set(np.unique(np.stack(scene.labels)).tolist()) - {0})  # track id = label id
+    np.testing.assert_array_equal(tr.ids, ref.ids)
+    assert all(np.array_equal(tr.label_map(f), ref.label_map(f)) for f in range(3))
+    assert (out / "views" / f"{scene.frames.names[0]}.png").is_file()
+    assert "| samv |" in (out / "comparison.md").read_text()
+
+
+def test_compare_without_weights_skips_samv(scene_dirs, weights_home, patched_models, tmp_path, capsys):
+    rgbd, _ = scene_dirs
+    out = tmp_path / "cmp"
+    rc = main(["compare", str(rgbd), "--methods", "samv,pointsam,labels", "-o", str(out), "-q", "--no-views",
+               "--min-region-size", "5"])
+    assert rc == 0
+    with open(out / "comparison.csv") as fh:
+        assert [r["method"] for r in csv.DictReader(fh)] == ["pointsam", "labels"]
+    js = json.loads((out / "comparison.json").read_text())
+    assert list(js["skipped"]) == ["samv"] and "sam_vit_h_4b8939.pth" in js["skipped"]["samv"]
+    md = (out / "comparison.md").read_text()
+    assert "Skipped:" in md and "- samv: " in md and "sam_vit_h_4b8939.pth" in md
+    assert patched_models["load_models"] == []
