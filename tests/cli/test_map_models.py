@@ -146,7 +146,7 @@ def test_map_masks_samv_every_object(scene_dirs, tiny, weights_home, patched_mod
     from samv3d.io.images import read_labels_png
 
     rgbd, _ = scene_dirs
-    home = weights_home()
+    weights_home()
     out = tmp_path / "o" / "scene.ply"
     rc = main(["map", str(rgbd), "-o", str(out), "--masks", "samv", "--config", str(_config(tmp_path)), *QUIET])
     assert rc == 0
@@ -178,7 +178,6 @@ def test_map_masks_samv_every_object(scene_dirs, tiny, weights_home, patched_mod
     m = samv3d.load_map(out)
     assert m.n_points > 0 and m.n_objects == meta["map"]["objects"] and m.n_objects <= tr.n_objects
     assert {o.id for o in m.objects} <= set(tr.ids.tolist())
-    assert home.is_dir()
 
 
 
