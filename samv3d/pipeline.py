@@ -122,6 +122,8 @@ class MapOptions:
             raise InputError(f"ids must be consistent or per-view, got {self.ids!r}")
         if self.prompts_from not in (None, "labels"):
             raise InputError(f"prompts_from must be 'labels', got {self.prompts_from!r}")
+        if self.prompts and self.prompts_from:
+            raise InputError("--prompt and --prompts-from are exclusive: give clicks or sample prompts from labels, not both")
         if self.device not in ("cpu", "cuda"):
             raise InputError(f"device must be cpu or cuda, got {self.device!r}")
         if self.stride < 1:

@@ -127,7 +127,7 @@ def run(args) -> int:
     log.info("")
     log.info("%d objects, %d points (%d unassigned), voxel %.4g %s", m.n_objects, m.n_points, m.n_unassigned,
              m.voxel_size, "m" if res.geometry.metric else "(scene units)")
-    if res.consistency is not None and not args.quiet:
+    if res.consistency is not None and not args.quiet and res.consistency.objects:
         log.info("consistency (object score = share of frames whose mask agrees with the 3D map):")
         log.info(res.consistency.table(max_rows=20))
     log.info("wrote %s", res.output)
