@@ -80,12 +80,12 @@ def case_9x518() -> dict:
     tracks = sc.label_tracks()
     rss0 = _rss_mb()
     anon = AnonPeak()
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     m = fuse(sc.geometry, tracks, sc.frames, LiftConfig(), FuseConfig(voxel_size=0.005))
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     peak_anon = anon.stop()
     px = 9 * 518 * 518
-    return {"case": "9 frames 518x518", "seconds": dt, "mpx_per_s": px / dt / 1e6, "voxels": m.n_points,
+    return {"case": "9 frames 518x518", "seconds": dt, "cpu_s": cpu, "load": os.getloadavg()[0], "mpx_per_s": px / dt / 1e6, "voxels": m.n_points,
             "objects": m.n_objects, "peak_rss_mb": _rss_mb(), "rss_before_fuse_mb": rss0, "peak_anon_mb": peak_anon}
 
 
@@ -133,15 +133,19 @@ def case_300x640(tmp: Path) -> dict:
     tracks = Tracks.from_label_maps([labels[i] for i in range(n_frames)])
     rss0 = _rss_mb()
     anon = AnonPeak()
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     m = fuse(geo, tracks, frames, LiftConfig(depth_max=3.0), FuseConfig(voxel_size=0.01))
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     peak_anon = anon.stop()
     px = n_frames * H * W
-    return {"case": f"{n_frames} frames 640x480 streamed", "seconds": dt, "mpx_per_s": px / dt / 1e6,
+    return {"case": f"{n_frames} frames 640x480 streamed", "seconds": dt, "cpu_s": cpu, "load": os.getloadavg()[0], "mpx_per_s": px / dt / 1e6,
             "voxels": m.n_points, "objects": m.n_objects, "peak_rss_mb": _rss_mb(), "rss_before_fuse_mb": rss0,
             "input_bytes_mb": (depth.nbytes + conf.nbytes + imgs.nbytes + labels.nbytes) / 2**20,
             "peak_anon_mb": peak_anon}
+
+
+def px_cpu(d: dict) -> float:
+    return d["mpx_per_s"] * d["seconds"] / max(d["cpu_s"], 1e-9)
 
 
 def main() -> None:
@@ -171,7 +175,8 @@ def main() -> None:
             continue
         d = json.loads(r.stdout.strip().splitlines()[-1])
         extra = f", input arrays {d['input_bytes_mb']:.0f} MB (memory-mapped)" if "input_bytes_mb" in d else ""
-        print(f"{d['case']}: {d['seconds']:.2f} s, {d['mpx_per_s']:.1f} Mpx/s, {d['voxels']} voxels, "
+        print(f"{d['case']}: {d['seconds']:.2f} s wall, {d['cpu_s']:.2f} s CPU, load {d['load']:.2f}, "
+              f"{d['mpx_per_s']:.1f} Mpx/s (wall), {px_cpu(d):.1f} Mpx/CPU-s, {d['voxels']} voxels, "
               f"{d['objects']} objects, peak RSS {d['peak_rss_mb']:.0f} MB (before fuse {d['rss_before_fuse_mb']:.0f} MB; "
               f"peak anonymous memory {d['peak_anon_mb']:.0f} MB){extra}")
 

@@ -339,6 +339,88 @@ def _boundary(code_map: np.ndarray, r: int) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+class _LiftCache:
+    """Per-call tables that do not change from frame to frame: camera poses (inverted once),
+    per-(K, size) normalised ray coordinates and per-size pixel grids."""
+
+    def __init__(self, geometry: Geometry) -> None:
+        self.Twc = geometry.cameras.world_from_cam  # (N, 4, 4), inverted once (not per frame)
+        self._rays: dict = {}
+        self._pix: dict = {}
+        self._buf: dict = {}
+
+    def buffer(self, name: str, shape: tuple, dtype) -> np.ndarray:
+        """A reused scratch array (grown, never shrunk): no fresh pages per frame."""
+        n = int(np.prod(shape))
+        b = self._buf.get(name)
+        if b is None or b.dtype != dtype or b.size < n:
+            b = self._buf[name] = np.empty(max(n, 0 if b is None else b.size), dtype)
+        return b[:n].reshape(shape)
+
+    def rays(self, K: np.ndarray, H: int, W: int):
+        """``(xn (W,), yn (H,))`` float64 for a skew-free ``K`` (None when K has skew)."""
+        if K[0, 1] != 0:
+            return None
+        key = (K.tobytes(), H, W)
+        r = self._rays.get(key)
+        if r is None:
+            # the same float64 operations as per pixel: yn = (v - cy) / fy, xn = (u - cx - 0) / fx
+            yn = (np.arange(H, dtype=np.int64) - K[1, 2]) / K[1, 1]
+            xn = (np.arange(W, dtype=np.int64) - K[0, 2] - K[0, 1] * 0.0) / K[0, 0]
+            r = self._rays[key] = (xn, yn)
+            if len(self._rays) > 64:
+                self._rays.pop(next(iter(self._rays)))
+        return r
+
+    def pixels(self, H: int, W: int) -> np.ndarray:
+        """(H * W,) int64 view of the (u, v) int32 pairs of every pixel (gather, then view back)."""
+        key = (H, W)
+        g = self._pix.get(key)
+        if g is None:
+            uv = np.empty((H, W, 2), np.int32)
+            uv[..., 0] = np.arange(W, dtype=np.int32)[None, :]
+            uv[..., 1] = np.arange(H, dtype=np.int32)[:, None]
+            g = self._pix[key] = uv.reshape(-1, 2).view(np.int64).reshape(-1)
+        return g
+
+
+def _world_points(d: np.ndarray, flat: np.ndarray, z: np.ndarray, K: np.ndarray, Twc: np.ndarray, cache: _LiftCache) -> np.ndarray:
+    """(M, 3) float32 world points of the pixels ``flat`` (float64 arithmetic, float32 result).
+
+    Per pixel ``((R[i,0] xn + R[i,1] yn) + R[i,2]) z + t[i]`` with ``xn = (u - cx) / fx``,
+    ``yn = (v - cy) / fy``: the ray term is built once per frame on the dense grid from the
+    separable per-column / per-row tables (the same float64 operations in the same order as per
+    point), then gathered at the kept pixels into a reused work buffer.
+    """
+    H, W = d.shape
+    M = len(flat)
+    R = Twc[:3, :3]
+    t = Twc[:3, 3]
+    r = cache.rays(K, H, W)
+    if r is None:  # skewed intrinsics: per point
+        z = z.astype(np.float64)
+        v = (flat // W).astype(np.int64)
+        u = (flat % W).astype(np.int64)
+        yn = (v - K[1, 2]) / K[1, 1]
+        xn = (u - K[0, 2] - K[0, 1] * yn) / K[0, 0]
+        xyz = np.empty((M, 3), dtype=np.float32)
+        for i in range(3):
+            xyz[:, i] = (R[i, 0] * xn + R[i, 1] * yn + R[i, 2]) * z + t[i]
+        return xyz
+    xn, yn = r
+    ray = cache.buffer("ray", (H, W), np.float64)
+    g = cache.buffer("gather", (M,), np.float64)
+    xyz = np.empty((M, 3), dtype=np.float32)
+    for i in range(3):  # one contiguous channel at a time (numpy is slow on length-3 inner loops)
+        np.add((R[i, 0] * xn)[None, :], (R[i, 1] * yn)[:, None], out=ray)
+        np.add(ray, R[i, 2], out=ray)
+        np.take(ray.reshape(-1), flat, out=g)
+        np.multiply(g, z, out=g)  # float32 depth, upcast exactly
+        np.add(g, t[i], out=g)
+        xyz[:, i] = g
+    return xyz
+
+
 def _lift_one(
     geometry: Geometry,
     f: int,
@@ -348,48 +430,60 @@ def _lift_one(
     track_ids: np.ndarray,
     frames: Frames | None,
     cfg: LiftConfig,
+    cache: _LiftCache | None = None,
 ) -> LiftedPoints:
+    if cache is None:
+        cache = _LiftCache(geometry)
     H, W = geometry.size
-    d = geometry.depth[f]
-    conf_full = geometry.confidence_or_ones(f)
+    d = np.asarray(geometry.depth[f])
+    conf_full = np.asarray(geometry.confidence_or_ones(f))
     report = {k: 0 for k in FILTERS}
     s = int(cfg.pixel_stride)
-    grid = np.zeros((H, W), dtype=bool)
-    grid[::s, ::s] = True
-    report["pixels"] = int(grid.sum())
-
-    valid = np.isfinite(d) & (d > 0)
-    keep = grid & valid
-    report["invalid_depth"] = int(report["pixels"] - keep.sum())
+    if s > 1:
+        grid = np.zeros((H, W), dtype=bool)
+        grid[::s, ::s] = True
+        report["pixels"] = int(grid.sum())
+    else:
+        grid = None
+        report["pixels"] = H * W
 
     with np.errstate(invalid="ignore"):
-        rng = (d >= cfg.depth_min) & (d <= cfg.depth_max)
-    n0 = int(keep.sum())
-    keep &= rng
-    report["depth_range"] = n0 - int(keep.sum())
+        valid = np.isfinite(d) & (d > 0)
+    keep = valid if grid is None else grid & valid
+    n_keep = int(np.count_nonzero(keep))
+    report["invalid_depth"] = int(report["pixels"] - n_keep)
+
+    if cfg.depth_min > 0 or np.isfinite(cfg.depth_max):
+        with np.errstate(invalid="ignore"):
+            rng = (d >= cfg.depth_min) & (d <= cfg.depth_max)
+        keep = keep & rng
+        n0, n_keep = n_keep, int(np.count_nonzero(keep))
+        report["depth_range"] = n0 - n_keep
+        valid_rng = valid & rng
+    else:  # every valid depth is in range
+        valid_rng = valid
 
     if cfg.conf_min > 0:
-        n0 = int(keep.sum())
         keep &= conf_full >= cfg.conf_min
-        report["confidence"] = n0 - int(keep.sum())
+        n0, n_keep = n_keep, int(np.count_nonzero(keep))
+        report["confidence"] = n0 - n_keep
 
-    if cfg.conf_drop_percentile > 0 and keep.any():
+    if cfg.conf_drop_percentile > 0 and n_keep:
         thr = np.percentile(conf_full[keep], cfg.conf_drop_percentile)
-        n0 = int(keep.sum())
         keep &= conf_full >= thr
-        report["confidence_percentile"] = n0 - int(keep.sum())
+        n0, n_keep = n_keep, int(np.count_nonzero(keep))
+        report["confidence_percentile"] = n0 - n_keep
 
     if cfg.flying_pixel_jump > 0:
-        n0 = int(keep.sum())
-        keep &= ~_closer_neighbour(d, valid & rng, float(cfg.flying_pixel_jump))
-        report["flying_pixel"] = n0 - int(keep.sum())
+        keep &= ~_closer_neighbour(d, valid_rng, float(cfg.flying_pixel_jump))
+        n0, n_keep = n_keep, int(np.count_nonzero(keep))
+        report["flying_pixel"] = n0 - n_keep
 
     # masks of this frame -> (pixel, track) pairs
     labelled_full = None
     weight_full = None
     if masks is not None:
         mpix, mk = _mask_pixels(masks, mask_size, H, W)
-        labelled_full = np.ones((H, W), dtype=bool)
         if cfg.mask_depth_edge_px > 0 and len(mpix):
             bad = _mask_depth_edges(d, valid, mpix, mk, W, int(cfg.mask_depth_edge_px), float(cfg.mask_depth_jump))
             if bad.any():
@@ -397,7 +491,7 @@ def _lift_one(
                 flag[mpix[bad]] = True
                 flag = flag.reshape(H, W)
                 report["mask_depth_edge"] = int((keep & flag).sum())
-                labelled_full &= ~flag
+                labelled_full = ~flag
         if cfg.boundary_erosion_px > 0 or cfg.boundary_soft_px > 0:
             # exclusive code map, best score on top (as Tracks.label_map), local codes 1..n
             code = np.zeros(H * W, dtype=np.uint16 if len(masks) < 65535 else np.int32)
@@ -414,31 +508,21 @@ def _lift_one(
                 report["mask_boundary"] = n_b
                 if cfg.boundary_mode == "drop":
                     keep &= ~bnd
-                labelled_full &= ~bnd
+                labelled_full = ~bnd if labelled_full is None else labelled_full & ~bnd
             if cfg.boundary_soft_px > 0:
                 weight_full = _boundary_weight(code, float(cfg.boundary_soft_px))
 
     flat = np.flatnonzero(keep)
-    v = (flat // W).astype(np.int64)
-    u = (flat % W).astype(np.int64)
-    z = d.reshape(-1)[flat].astype(np.float64)
-    Kf = geometry.cameras.K[f]
-    yn = (v - Kf[1, 2]) / Kf[1, 1]
-    xn = (u - Kf[0, 2] - Kf[0, 1] * yn) / Kf[0, 0]
-    Twc = geometry.cameras.world_from_cam[f]
-    R = Twc[:3, :3]
-    t = Twc[:3, 3]
-    xyz = np.empty((len(flat), 3), dtype=np.float32)
-    for i in range(3):
-        xyz[:, i] = (R[i, 0] * xn + R[i, 1] * yn + R[i, 2]) * z + t[i]
+    M = len(flat)
+    z = np.take(d.reshape(-1), flat)
+    xyz = _world_points(d, flat, z, geometry.cameras.K[f], cache.Twc[f], cache)
 
     im = _frame_rgb(frames, f, H, W)
     if im is None:
-        rgb = np.full((len(flat), 3), 128, dtype=np.uint8)
+        rgb = np.full((M, 3), 128, dtype=np.uint8)
     else:
-        rgb = im.reshape(-1, 3)[flat]
+        rgb = np.take(np.asarray(im).reshape(-1, 3), flat, axis=0)
 
-    M = len(flat)
     if masks is None:
         labelled = np.zeros(M, dtype=bool)
         ptr = np.zeros(M + 1, np.int64)
@@ -447,45 +531,62 @@ def _lift_one(
         ptrack = np.full(M, -1, np.int32)
         pscore = np.zeros(M, np.float32)
     else:
-        labelled = labelled_full.reshape(-1)[flat]
-        pt_of_pix = np.full(H * W, -1, dtype=np.int64)
-        pt_of_pix[flat] = np.arange(M)
-        pidx = pt_of_pix[mpix]
-        ok = pidx >= 0
-        ok[ok] &= labelled[pidx[ok]]
-        pidx = pidx[ok]
-        mtrack = mk[ok]
-        order = np.lexsort((mtrack, pidx))
-        pidx = pidx[order]
-        mtrack = mtrack[order].astype(np.int32)
-        mscore = scores[mtrack].astype(np.float32)
-        counts = np.bincount(pidx, minlength=M)
-        ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        ptrack = np.full(M, -1, np.int32)
-        pscore = np.zeros(M, np.float32)
-        if len(pidx):
-            # primary = highest score, ties -> lower index: sort by (point, -score, track)
-            o2 = np.lexsort((mtrack, -mscore, pidx))
-            first = np.ones(len(o2), dtype=bool)
-            first[1:] = pidx[o2][1:] != pidx[o2][:-1]
-            sel = o2[first]
-            ptrack[pidx[sel]] = mtrack[sel]
-            pscore[pidx[sel]] = mscore[sel]
+        labelled = np.ones(M, dtype=bool) if labelled_full is None else labelled_full.reshape(-1)[flat]
+        trk = np.full(H * W, -1, dtype=np.int32)
+        trk[mpix] = mk
+        if np.count_nonzero(trk >= 0) == len(mpix):
+            # exclusive masks (label maps, NMS'd SAM masks): at most one mask per pixel, so the
+            # CSR rows are a cumulative count and the primary mask is the only one
+            ptrack = trk[flat]
+            if labelled_full is not None:
+                ptrack[~labelled] = -1
+            has = ptrack >= 0
+            ptr = np.zeros(M + 1, np.int64)
+            np.cumsum(has, out=ptr[1:])
+            mtrack = ptrack[has]
+            mscore = scores[mtrack].astype(np.float32)
+            pscore = np.zeros(M, np.float32)
+            pscore[has] = mscore
+        else:
+            pt_of_pix = np.full(H * W, -1, dtype=np.int64)
+            pt_of_pix[flat] = np.arange(M)
+            pidx = pt_of_pix[mpix]
+            ok = pidx >= 0
+            ok[ok] &= labelled[pidx[ok]]
+            pidx = pidx[ok]
+            mtrack = mk[ok]
+            order = np.lexsort((mtrack, pidx))
+            pidx = pidx[order]
+            mtrack = mtrack[order].astype(np.int32)
+            mscore = scores[mtrack].astype(np.float32)
+            counts = np.bincount(pidx, minlength=M)
+            ptr = np.zeros(M + 1, np.int64)
+            np.cumsum(counts, out=ptr[1:])
+            ptrack = np.full(M, -1, np.int32)
+            pscore = np.zeros(M, np.float32)
+            if len(pidx):
+                # primary = highest score, ties -> lower index: sort by (point, -score, track)
+                o2 = np.lexsort((mtrack, -mscore, pidx))
+                first = np.ones(len(o2), dtype=bool)
+                first[1:] = pidx[o2][1:] != pidx[o2][:-1]
+                sel = o2[first]
+                ptrack[pidx[sel]] = mtrack[sel]
+                pscore[pidx[sel]] = mscore[sel]
 
     report["points"] = M
     return LiftedPoints(
         xyz=xyz,
         rgb=np.ascontiguousarray(rgb, dtype=np.uint8),
         frame=np.full(M, f, dtype=np.int32),
-        pixel=np.stack([u, v], axis=1).astype(np.int32),
-        depth=z.astype(np.float32),
+        pixel=np.take(cache.pixels(H, W), flat).view(np.int32).reshape(M, 2),
+        depth=z.astype(np.float32, copy=False),
         conf=conf_full.reshape(-1)[flat].astype(np.float32),
         weight=np.ones(M, np.float32) if weight_full is None else weight_full.reshape(-1)[flat],
         labelled=labelled,
         mask_ptr=ptr,
-        mask_track=mtrack,
+        mask_track=mtrack.astype(np.int32, copy=False),
         mask_score=mscore,
-        primary_track=ptrack,
+        primary_track=ptrack.astype(np.int32, copy=False),
         primary_score=pscore,
         track_ids=track_ids,
         sizes=geometry.cameras.sizes,
@@ -532,6 +633,7 @@ def lift_frames(
     index = frame_masks_index(tracks) if tracks is not None else None
     scores = tracks.scores.astype(np.float32) if tracks is not None else None
     track_ids = tracks.ids.astype(np.int64) if tracks is not None else np.zeros(0, np.int64)
+    cache = _LiftCache(geometry)
     it = idx
     if progress:
         from tqdm import tqdm
@@ -543,7 +645,7 @@ def lift_frames(
         if tracks is not None:
             masks = index.get(f, [])
             msize = (int(tracks.frame_sizes[f][0]), int(tracks.frame_sizes[f][1]))
-        yield _lift_one(geometry, f, masks, msize, scores, track_ids, frames, config)
+        yield _lift_one(geometry, f, masks, msize, scores, track_ids, frames, config, cache)
 
 
 def lift(
