@@ -148,7 +148,10 @@ def options_from_config(path: str | Path, base: MapOptions | None = None) -> Map
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: config file does not exist")
-    text = path.read_text()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read config ({e})") from None
     suf = path.suffix.lower()
     try:
         if suf == ".toml":
@@ -496,7 +499,7 @@ def run_map(input_path: str | Path, output: str | Path, opts: MapOptions | None 
     from mapping.mesh import export_meshes
     from samv3d.io import load_scene
     from samv3d.io.atomic import check_writable
-    from samv3d.segment.backends import SegmentOptions, run_backend
+    from samv3d.segment.backends import SegmentOptions, backend_options, run_backend
 
     opts = opts or MapOptions()
     opts.validate()
@@ -517,7 +520,7 @@ def run_map(input_path: str | Path, output: str | Path, opts: MapOptions | None 
     log.info("masks: %s (%s)", mask_src, mask_why)
     seg_opts = SegmentOptions(
         device=opts.device, weights=dict(opts.weights), prompts=list(opts.prompts), prompts_from=opts.prompts_from,
-        ids=opts.ids, progress=progress, extra=dict(opts.segment),
+        ids=opts.ids, progress=progress, extra=backend_options(opts.segment, mask_src),
     )
 
     geometry: Geometry | None = None

@@ -17,6 +17,13 @@ Outputs in ``OUT/``: ``comparison.md`` / ``.csv`` / ``.json`` (:func:`samv3d.eva
 ``views/<frame>.png`` (the labels and every method's masks side by side per view,
 :mod:`viz.overlay`; a prediction matched to a GT object is drawn in that object's colour) and ``tracks/<method>.npz`` (each method's masks, ``Tracks.save``). A method
 whose weights are missing is reported as skipped with the reason, unless it is the only one.
+
+``--config FILE`` (TOML, JSON or YAML, read by :func:`samv3d.pipeline.options_from_config`, the
+same file ``samv3d map --config`` takes) sets the methods' options: ``[segment]`` keys go to every
+method, ``[segment.<method>]`` tables (e.g. ``[segment.pointsam]``) to that method only;
+``[lift]`` and ``[fuse]`` configure the shared lifting and fusion; ``[weights]``, ``device``,
+``stride``, ``max_frames`` and ``prompts_from`` apply as in ``samv3d map``. Flags given on the
+command line win; keys that only ``samv3d map`` uses are ignored with a warning.
 """
 
 from __future__ import annotations
@@ -81,11 +88,40 @@ def add_parser(subparsers, common) -> None:
                    help="fusion voxel edge for every method (default derived from the scene)")
     p.add_argument("--min-region-size", type=int, default=100, metavar="N",
                    help="3D AP: instances with fewer fused points are not evaluated (ScanNet: 100)")
-    p.add_argument("--device", default="cpu", help="device for model backends (cpu, cuda)")
-    p.add_argument("--stride", type=int, default=1, help="use every N-th frame (default 1)")
+    p.add_argument("--device", default=None, help="device for model backends (cpu, cuda; default cpu)")
+    p.add_argument("--stride", type=int, default=None, help="use every N-th frame (default 1)")
     p.add_argument("--max-frames", type=int, default=None, help="use at most this many frames")
     p.add_argument("--no-views", action="store_true", help="do not write the per-view side-by-side images")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="TOML/JSON/YAML options ([segment], [segment.<method>], [lift], [fuse], [weights], device, "
+                        "stride, max_frames, prompts_from); flags given win")
     p.set_defaults(func=run)
+
+
+#: MapOptions fields ``samv3d compare --config`` uses; the others only mean something to ``samv3d map``
+_CONFIG_USED = ("lift", "fuse", "segment", "weights", "device", "stride", "max_frames", "prompts_from")
+
+
+def _options(args):
+    """``MapOptions`` from ``--config`` (if any) with the flags given on the command line on top."""
+    import dataclasses
+
+    from samv3d.pipeline import MapOptions, options_from_config
+
+    defaults = MapOptions()
+    opts = options_from_config(args.config) if args.config is not None else MapOptions()
+    ignored = [f.name for f in dataclasses.fields(MapOptions)
+               if f.name not in _CONFIG_USED and getattr(opts, f.name) != getattr(defaults, f.name)]
+    if ignored:
+        log.warning("compare: %s: ignoring %s (used by samv3d map only)", args.config, ", ".join(ignored))
+    for flag in ("device", "stride", "max_frames", "prompts_from"):
+        v = getattr(args, flag)
+        if v is not None:
+            setattr(opts, flag, v)
+    if args.voxel_size is not None:
+        opts.fuse = {**opts.fuse, "voxel_size": args.voxel_size}
+    opts.validate()
+    return opts
 
 
 def _stage_timings(tracks, segment_seconds: float) -> dict[str, float]:
@@ -181,25 +217,33 @@ def run(args) -> int:
     from samv3d.io import load_scene
     from samv3d.io.atomic import atomic_path, check_writable
     from samv3d.scene import Tracks
-    from samv3d.segment.backends import BACKENDS, SegmentOptions, run_backend
+    from samv3d.segment.backends import BACKENDS, SegmentOptions, backend_options, run_backend
 
     methods = list(args.methods)
     unknown = [m for m in methods if m not in KNOWN_METHODS and m not in BACKENDS]
     if unknown:
         raise InputError(f"--methods: unknown method(s) {', '.join(unknown)}; known: {', '.join(sorted(set(KNOWN_METHODS) | set(BACKENDS)))}")
-    if args.stride < 1:
+    if args.stride is not None and args.stride < 1:
         raise InputError(f"--stride must be >= 1, got {args.stride}")
     if args.min_region_size < 1:
         raise InputError(f"--min-region-size must be >= 1, got {args.min_region_size}")
     if args.voxel_size is not None and not args.voxel_size > 0:
         raise InputError(f"--voxel-size must be > 0, got {args.voxel_size}")
+    opts = _options(args)
+    cfgs = []
+    for section, cls in (("lift", LiftConfig), ("fuse", FuseConfig)):
+        try:
+            cfgs.append(cls.from_dict(getattr(opts, section)))
+        except (TypeError, ValueError) as e:
+            raise InputError(f"{args.config or 'compare'}: [{section}]: {e}") from None
+    lift_cfg, fuse_cfg = cfgs
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: -o must be a folder (it is a file)")
     check_writable(out / "comparison.md")
     progress = not args.quiet
 
-    scene = load_scene(args.scene, stride=args.stride, max_frames=args.max_frames, progress=progress or None)
+    scene = load_scene(args.scene, stride=opts.stride, max_frames=opts.max_frames, progress=progress or None)
     if scene.labels is None:
         raise InputError(f"{scene.path}: samv3d compare scores against the scene's labels; the folder has no labels/")
     if scene.geometry is None:
@@ -209,9 +253,8 @@ def run(args) -> int:
         )
     geometry = scene.geometry
     gt_tracks = Tracks.from_label_maps(scene.labels, consistent=scene.labels_consistent)
-    lift_cfg = LiftConfig()
-    vs = float(args.voxel_size) if args.voxel_size is not None else auto_voxel_size(geometry)
-    fuse_cfg = FuseConfig(voxel_size=vs)
+    vs = float(fuse_cfg.voxel_size) if fuse_cfg.voxel_size is not None else auto_voxel_size(geometry)
+    fuse_cfg = fuse_cfg.replace(voxel_size=vs)
     t0 = time.perf_counter()
     gt_map = fuse(geometry, gt_tracks, scene.frames, lift_cfg, fuse_cfg)
     log.info("compare: ground-truth map fused from the labels: %d objects (%.2f s, voxel %.4g)", gt_map.n_objects,
@@ -227,10 +270,11 @@ def run(args) -> int:
             skipped[name] = reason
             log.warning("compare: skipping %s: %s", name, reason)
             continue
-        opts = SegmentOptions(device=args.device, prompts_from=args.prompts_from, progress=progress)
+        seg_opts = SegmentOptions(device=opts.device, weights=dict(opts.weights), prompts_from=opts.prompts_from,
+                                  progress=progress, extra=backend_options(opts.segment, name))
         t0 = time.perf_counter()
         try:
-            tracks = run_backend(name, scene, geometry, opts)
+            tracks = run_backend(name, scene, geometry, seg_opts)
         except MissingWeightsError as e:
             if len(methods) == 1:
                 raise
@@ -264,7 +308,7 @@ def run(args) -> int:
     )
     scores["scene"] = None if scene.path is None else str(scene.path)
     scores["geometry"] = {"source": geometry.source, "metric": bool(geometry.metric), "voxel_size": vs,
-                          "voxel_size_auto": args.voxel_size is None}
+                          "voxel_size_auto": opts.fuse.get("voxel_size") is None}
     scores["gt_objects_3d"] = int(gt_map.n_objects)
     scores["min_region_size"] = int(args.min_region_size)
     scores["skipped"] = skipped

@@ -21,7 +21,7 @@ from typing import Callable
 from samv3d.errors import InputError
 from samv3d.scene import Geometry, Scene, Tracks
 
-__all__ = ["SegmentOptions", "BACKENDS", "get_backend", "run_backend", "labels_backend", "geometric_backend"]
+__all__ = ["SegmentOptions", "BACKENDS", "backend_options", "get_backend", "run_backend", "labels_backend", "geometric_backend"]
 
 
 @dataclass
@@ -44,7 +44,8 @@ class SegmentOptions:
         For ``labels``: "consistent" or "per-view" (default: the scene's own flag).
     progress : bool
     extra : dict
-        Backend-specific options (from the config file's ``[segment.<backend>]`` table).
+        Backend-specific options (the config file's ``[segment]`` keys plus its
+        ``[segment.<backend>]`` table, see :func:`backend_options`).
     """
 
     device: str = "cpu"
@@ -90,6 +91,20 @@ BACKENDS: dict[str, str | Callable] = {
     "pointsam": "samv3d.baselines.pointsam:pointsam_backend",
     "samv": "samv3d.segment.every_object:samv_backend",
 }
+
+
+def backend_options(table: dict | None, name: str) -> dict:
+    """The options of backend ``name`` from a config file's ``[segment]`` table: its plain keys
+    (shared by every backend) overridden by its own ``[segment.<name>]`` sub-table; the other
+    backends' sub-tables are dropped.
+
+    >>> backend_options({"min_cluster_voxels": 30, "pointsam": {"k": 8}}, "pointsam")
+    {'min_cluster_voxels': 30, 'k': 8}
+    """
+    table = dict(table or {})
+    shared = {k: v for k, v in table.items() if not (k in BACKENDS and isinstance(v, dict))}
+    own = table.get(name)
+    return {**shared, **own} if isinstance(own, dict) else shared
 
 
 def get_backend(name: str) -> Callable[[Scene, Geometry | None, SegmentOptions], Tracks]:

@@ -85,3 +85,36 @@ def test_compare_resize_and_errors(scene_dir, tmp_path, capsys):
     assert not (tmp_path / "s" / "comparison.md").exists()
     assert main(["compare", str(scene_dir), "--methods", "labels,nope", "-o", str(tmp_path / "n"), "-q"]) == 2
     assert "unknown method" in capsys.readouterr().err
+
+
+def test_compare_config(scene_dir, tmp_path, capsys):
+    """``--config``: [segment] keys for every method, [segment.<method>] for one, [fuse]/[lift] shared;
+    flags win; keys only ``samv3d map`` uses are ignored; bad keys exit 2 naming the file."""
+    cfg = tmp_path / "cmp.toml"
+    cfg.write_text('mesh = true\n[fuse]\nvoxel_size = 0.01\n[lift]\ndepth_max = 5.0\n'
+                   '[segment.geometric]\nmax_objects = 2\n[segment.pointsam]\nk = 8\n')
+    out = tmp_path / "c"
+    args = ["compare", str(scene_dir), "--methods", "geometric,labels", "-o", str(out), "-q", "--no-views",
+            "--config", str(cfg), "--min-region-size", "10"]
+    assert main(args) == 0
+    js = json.loads((out / "comparison.json").read_text())
+    rows = {r["method"]: r for r in js["rows"]}
+    assert rows["geometric"]["num_pred"] == 2 and rows["labels"]["num_pred"] == 5  # max_objects reached geometric only
+    assert js["geometry"]["voxel_size"] == 0.01 and not js["geometry"]["voxel_size_auto"]
+    assert main(args + ["--voxel-size", "0.02"]) == 0  # the flag wins over [fuse]
+    assert json.loads((out / "comparison.json").read_text())["geometry"]["voxel_size"] == 0.02
+    capsys.readouterr()
+    cfg.write_text("[lift]\nno_such_knob = 1\n")
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("samv3d compare: error: ") and "cmp.toml" in err and "no_such_knob" in err
+
+
+def test_backend_options():
+    from samv3d.segment.backends import backend_options
+
+    table = {"seed": 3, "geometric": {"max_objects": 2, "seed": 4}, "pointsam": {"k": 8}}
+    assert backend_options(table, "geometric") == {"seed": 4, "max_objects": 2}
+    assert backend_options(table, "pointsam") == {"seed": 3, "k": 8}
+    assert backend_options(table, "labels") == {"seed": 3}
+    assert backend_options(None, "samv") == {}
