@@ -11,7 +11,9 @@ Cases (each runs in its own subprocess so peak RSS is per case):
     Lifting keeps depth <= 3 m (Open3D's reconstruction default ``depth_max``), voxel 1 cm.
 
 Throughput counts input pixels (frames x H x W) over the wall time of ``fuse`` (lifting,
-voxel hashing, voting, association/merge/split and building the InstanceMap).
+voxel hashing, voting, association/merge/split and building the InstanceMap); the CPU time
+(``time.process_time``, all threads) and the load average are printed next to it, since the
+machine may be shared. Lazily imported modules (scipy.sparse) are imported before timing.
 
 Usage: ``python benchmarks/bench_mapping.py [9x518] [300x640] [--frames N]``
 """
@@ -70,9 +72,18 @@ class AnonPeak:
         return max(self.peak, self._now())
 
 
+def _warm_imports() -> None:
+    """Import what fusion imports lazily (scipy.sparse for connected components, cv2): a one-time
+    process cost (~0.5 s), not lifting + fusion throughput."""
+    import cv2  # noqa: F401
+    import scipy.sparse.csgraph  # noqa: F401
+
+
 def case_9x518() -> dict:
     from mapping.config import FuseConfig, LiftConfig
     from mapping.fuse import fuse
+
+    _warm_imports()
     from samv3d.synth import make_scene
 
     s = make_scene(views=9, objects=6, seed=0, size=(518, 518), shadows=False)
@@ -121,6 +132,8 @@ def case_300x640(tmp: Path) -> dict:
     from mapping.config import FuseConfig, LiftConfig
     from mapping.fuse import fuse
     from samv3d.scene import Cameras, Frames, Geometry, Tracks
+
+    _warm_imports()
 
     depth = np.load(tmp / "depth.npy", mmap_mode="r")
     conf = np.load(tmp / "conf.npy", mmap_mode="r")

@@ -368,7 +368,7 @@ class VoxelVotes:
         lo = np.zeros(3, np.int64)
         ext = []
         tmp = np.empty(M, np.float32)
-        for i in range(3):
+        for i in range(3):  # per axis: contiguous 1-D passes (numpy is slow on (M, 3) reductions)
             np.divide(xyz[:, i], vs32, out=tmp)
             np.floor(tmp, out=tmp)
             gi = tmp.astype(np.int64)
@@ -380,11 +380,11 @@ class VoxelVotes:
         if bx + by + bz + cb > 63:  # pragma: no cover
             raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
         key = g[0]
-        key <<= by
+        key <<= by + bz + cb
+        g[1] <<= bz + cb
         key |= g[1]
-        key <<= bz
+        g[2] <<= cb
         key |= g[2]
-        key <<= cb
         key |= lcode
         del g
         # runs of equal keys in raster order (neighbouring pixels share voxels), one sort of runs
@@ -436,23 +436,31 @@ class VoxelVotes:
             self._consolidate()
 
     def _consolidate(self) -> None:
+        """Fold the buffered per-frame rows into the sorted vote table.
+
+        The buffered rows are sorted and summed on their own, then merged into the table
+        (``searchsorted``: matching keys add, new keys are inserted), so the table is never
+        re-sorted. Voxels with no instance vote so far: their per-signature background rows are
+        collapsed into one "against any" row to bound the table; every row of such a voxel is a
+        background row, so the collapsed keys keep the table sorted.
+        """
         if not self._vk:
             return
-        k = np.concatenate([self._tab_k] + self._vk)
-        w = np.concatenate([self._tab_w] + self._vw, axis=1)
+        k, w = _reduce(np.concatenate(self._vk), np.concatenate(self._vw, axis=1))
         self._vk, self._vw, self._buffered = [], [], 0
-        k, w = _reduce(k, w)
-        # voxels with no instance vote so far: their per-signature background rows carry no
-        # information yet; collapse them into one "against any" row to bound the table
+        if len(self._tab_k):
+            k, w = _merge_sorted(self._tab_k, self._tab_w, k, w)
         code = k & _CODE_MASK
         vid = k >> _CODE_BITS
         inst_vox = np.zeros(self.n, dtype=bool)
         inst_vox[vid[code < BG_FLAG]] = True
-        col = (code >= BG_FLAG) & ~inst_vox[vid]
+        any_code = BG_FLAG | ANY_SIG
+        col = (code >= BG_FLAG) & (code != any_code) & ~inst_vox[vid]
         if col.any():
-            k = k.copy()
-            k[col] = (vid[col] << _CODE_BITS) | (BG_FLAG | ANY_SIG)
-            k, w = _reduce(k, w)
+            k[col] = (vid[col] << _CODE_BITS) | any_code
+            st = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+            if len(st) < len(k):
+                k, w = k[st], np.add.reduceat(w, st, axis=1)
         self._tab_k, self._tab_w = k, w
 
     # -- results -----------------------------------------------------------------------------
@@ -482,6 +490,21 @@ class VoxelVotes:
     def colors(self) -> np.ndarray:
         c = self.sum_rgb[: self.n] / np.maximum(self.count[: self.n], 1)[:, None]
         return np.clip(np.rint(c), 0, 255).astype(np.uint8)
+
+
+def _merge_sorted(ka: np.ndarray, wa: np.ndarray, kb: np.ndarray, wb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Merge two sorted unique key tables with (C, R) payloads: equal keys add, new keys insert.
+    ``wa`` is updated in place where keys match."""
+    pos = np.searchsorted(ka, kb)
+    hit = np.zeros(len(kb), dtype=bool)
+    inr = pos < len(ka)
+    hit[inr] = ka[pos[inr]] == kb[inr]
+    if hit.any():
+        wa[:, pos[hit]] += wb[:, hit]
+    new = ~hit
+    if not new.any():
+        return ka, wa
+    return np.insert(ka, pos[new], kb[new]), np.insert(wa, pos[new], wb[:, new], axis=1)
 
 
 def _reduce(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
