@@ -515,7 +515,9 @@ def _reduce(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ks = k[o]
     st = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     if w.ndim == 2:
-        return ks[st], np.add.reduceat(w[:, o], st, axis=1)
+        if len(st) == len(ks):  # already unique: a permutation, no sums
+            return ks, np.take(w, o, axis=1)
+        return ks[st], np.add.reduceat(np.take(w, o, axis=1), st, axis=1)
     return ks[st], np.add.reduceat(w[o].astype(np.float64), st)
 
 
