@@ -210,7 +210,11 @@ def projection_labels(imap, geometry: Geometry, frame: int, match_voxels: float 
 
 
 def _object_projection(imap, geometry: Geometry, frame: int, radius: float, tree, labels_of_tree) -> np.ndarray:
-    """(H, W) int32: the nearest *labelled* map point's id within ``radius`` of each lifted pixel."""
+    """(H, W) int32: the nearest *labelled* map point's id within ``radius`` of each lifted pixel.
+
+    Conventions: pixels are lifted through ``geometry`` (z-depth, OpenCV camera-from-world);
+    ``radius`` in world units; 0 where the depth is invalid or no labelled point is near.
+    """
     H, W = geometry.size
     flat = geometry.cameras.unproject_depth(geometry.depth[frame], frame).reshape(-1, 3)
     ok = np.isfinite(flat[:, 0])

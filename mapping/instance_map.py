@@ -62,7 +62,11 @@ class OrientedBox:
         return self.center + (s * (self.extent / 2)) @ self.R.T
 
     def quaternion_xyzw(self) -> np.ndarray:
-        """The rotation as a unit quaternion (x, y, z, w) (ROS ``geometry_msgs/Quaternion``)."""
+        """The rotation as a unit quaternion (x, y, z, w) (ROS ``geometry_msgs/Quaternion``).
+
+        Conventions: scalar last; ``R``'s columns are the box axes in world coordinates, so the
+        quaternion rotates box-frame vectors into the world frame.
+        """
         from scipy.spatial.transform import Rotation
 
         return Rotation.from_matrix(self.R).as_quat()

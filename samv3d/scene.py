@@ -231,7 +231,10 @@ class Cameras:
 
     @property
     def world_from_cam(self) -> np.ndarray:
-        """(N, 4, 4) camera-to-world poses (inverse of ``cam_from_world``)."""
+        """(N, 4, 4) camera-to-world poses (inverse of ``cam_from_world``).
+
+        Conventions: OpenCV camera axes; column 3 is the camera centre in world coordinates.
+        """
         return invert_pose(self.cam_from_world)
 
     @property
@@ -321,6 +324,8 @@ class Cameras:
         with ``s = W'/W`` (x) and ``H'/H`` (y): the image plane is stretched corner to corner.
         """
         new = np.asarray(size, dtype=np.int64)
+        if new.shape not in ((2,), self.sizes.shape):
+            raise ValueError(f"size must have shape (2,) or {self.sizes.shape} (H, W), got {new.shape}")
         new = np.broadcast_to(new, self.sizes.shape).copy()
         sx = new[:, 1] / self.sizes[:, 1]
         sy = new[:, 0] / self.sizes[:, 0]

@@ -206,6 +206,8 @@ def test_rescaled_maps_pixel_centres_and_corners():
     back = small.rescaled((48, 64))
     np.testing.assert_allclose(back.K, cams.K, atol=1e-12)
     np.testing.assert_array_equal(back.cam_from_world, cams.cam_from_world)
+    with pytest.raises(ValueError, match=r"size must have shape \(2,\)"):
+        cams.rescaled((24, 16, 3))
 
 
 def test_cameras_validation_and_json():

@@ -197,7 +197,11 @@ class OrthoCamera:
     size: tuple[int, int]
 
     def project(self, points_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(uv (M, 2) float64, z (M,) float64) of world points."""
+        """(uv (M, 2) float64, z (M,) float64) of world points ``(M, 3)``.
+
+        Conventions: OpenCV camera-from-world; ``u = scale * x_cam + cx``, ``v = scale * y_cam +
+        cy`` (integer uv = pixel centres); ``z`` is camera z (larger = farther).
+        """
         P = np.asarray(points_world, dtype=np.float64)
         check_shape("points_world", P, (None, 3))
         T = np.asarray(self.cam_from_world, dtype=np.float64)

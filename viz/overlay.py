@@ -155,6 +155,9 @@ def reprojection_overlay(imap, frame: int, image: np.ndarray, alpha: float = 0.5
     Returns ``(overlay (H, W, 3) uint8, rendered id image (H, W) int32)``. The render is made at
     the photo's size (the camera is rescaled if the photo has another resolution). ``kw`` goes to
     :func:`viz.render.render_instance_map`.
+
+    Conventions: ``image`` (H, W, 3) uint8 is frame ``frame`` of ``imap.cameras`` (OpenCV
+    camera-from-world, integer pixel centres).
     """
     from viz.render import render_instance_map
 

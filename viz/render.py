@@ -94,7 +94,11 @@ def _camera_at(camera: Cameras | OrthoCamera, frame: int, size: tuple[int, int] 
 
 def _project(cam, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(uv (M, 2) float64, z (M,) float64); same maths as ``Cameras.project`` but written per
-    coordinate (an (M, 3) @ (3, 3) matmul is ~50x slower than this for millions of points)."""
+    coordinate (an (M, 3) @ (3, 3) matmul is ~50x slower than this for millions of points).
+
+    Conventions: as ``Cameras.project`` (OpenCV camera-from-world, integer uv = pixel centres);
+    ``xyz`` (M, 3) is checked by the public callers.
+    """
     if isinstance(cam, OrthoCamera):
         return cam.project(xyz)
     T = cam.cam_from_world[0]
@@ -466,6 +470,9 @@ def _pixel_rays(cam, H: int, W: int) -> np.ndarray:
 
     Pinhole directions have camera z = 1 (so ``t_hit`` is z-depth); orthographic rays are
     parallel, starting on the camera plane z = 0.
+
+    Conventions: OpenCV camera-from-world; rays through integer pixel centres (not ``u + 0.5``
+    as Open3D's ``create_rays_pinhole``).
     """
     u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     if isinstance(cam, OrthoCamera):

@@ -59,7 +59,12 @@ def framing_bounds(imap, pad: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
 
 
 def orbit_for_map(imap, n_views: int = 8, size: tuple[int, int] = (480, 640), elevation_deg: float = 30.0, fov_deg: float = 50.0) -> Cameras:
-    """Turntable cameras framing :func:`framing_bounds`, up = :func:`viz.camera.estimate_up`."""
+    """Turntable cameras framing :func:`framing_bounds`, up = :func:`viz.camera.estimate_up`.
+
+    Conventions: returns OpenCV camera-from-world ``Cameras`` of image size ``size = (H, W)``
+    (integer pixel centres), looking at the bounds' centre from ``elevation_deg`` above the
+    ground plane.
+    """
     lo, hi = framing_bounds(imap)
     center = 0.5 * (lo + hi)
     radius = fit_radius(lo, hi, fov_deg, size, margin=1.0)
@@ -129,6 +134,9 @@ def render_topdown(
 
     The label text is drawn on ``rgb`` only (``ids`` stays decodable). Returns the render and the
     camera (so callers can place more marks).
+
+    Conventions: the camera looks down the estimated world up axis (:func:`viz.camera.estimate_up`);
+    ``size`` is the longer side or an explicit ``(H, W)``.
     """
     lo, hi = framing_bounds(imap)
     cam = topdown_camera(lo, hi, _map_up(imap), size=size)

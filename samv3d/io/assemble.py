@@ -80,7 +80,10 @@ def read_matrix_txt(path: str | Path, shape: tuple[int, int], what: str) -> np.n
 
 
 def check_K(K: np.ndarray, what: str) -> np.ndarray:
-    """Validate a 3x3 intrinsics matrix (finite, positive focal lengths, last row [0, 0, 1])."""
+    """Validate a 3x3 intrinsics matrix (finite, positive focal lengths, last row [0, 0, 1]).
+
+    Conventions: K in pixels, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (skew allowed).
+    """
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3):
         raise InputError(f"{what}: K must be 3x3, got shape {K.shape}")

@@ -55,7 +55,11 @@ def _K(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
 
 
 def tum_intrinsics(folder: str | Path) -> tuple[np.ndarray, str | None]:
-    """(K, camera) for a TUM sequence folder, from its name; camera None = ROS default."""
+    """(K, camera) for a TUM sequence folder, from its name; camera None = ROS default.
+
+    Conventions: K in pixels of the 640x480 images, TUM's published calibration values (their
+    principal points follow the ROS/OpenCV convention: integer coordinates are pixel centres).
+    """
     name = Path(folder).resolve().name.lower()
     m = re.search(r"(?:freiburg|fr)([123])(?![0-9])", name)
     if m:

@@ -51,7 +51,11 @@ def build_all_layer_point_grids(n_per_side: int, n_layers: int, scale_per_layer:
 
 
 def point_grid_pixels(n_per_side: int, size_hw: tuple[int, int]) -> np.ndarray:
-    """(n^2, 2) float32 pixel (x, y) prompts of the grid on an ``(H, W)`` image."""
+    """(n^2, 2) float32 pixel (x, y) prompts of the grid on an ``(H, W)`` image.
+
+    Conventions: SAM's automatic-mask grid, ``x = (i + 0.5) / n * W`` (points as SAM's own
+    generator passes them to its predictor); ``size_hw`` is (H, W).
+    """
     H, W = size_hw
     return (build_point_grid(n_per_side) * np.array([W, H], np.float64)).astype(np.float32)
 

@@ -145,6 +145,10 @@ def test_unprojection_matches_projection():
     uv = cam @ K[:, None].transpose(-1, -2)
     u = uv[..., 0] / uv[..., 2]
     torch.testing.assert_close(u[0, 3], torch.arange(8.0), atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match=r"intrinsics must have shape \(2, 3, 3\)"):
+        unproject_depth_map_to_point_map(depth, extri, K[:1])
+    with pytest.raises(ValueError, match=r"extrinsics must have shape"):
+        unproject_depth_map_to_point_map(depth, extri[:, :2], K)
 
 
 def test_load_vggt_strict_prefix_and_errors(tmp_path, monkeypatch):

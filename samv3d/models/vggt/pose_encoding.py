@@ -26,7 +26,11 @@ __all__ = [
 
 
 def quat_to_mat(q: Tensor) -> Tensor:
-    """(..., 4) XYZW quaternions (any norm > 0) -> (..., 3, 3) rotation matrices."""
+    """(..., 4) XYZW quaternions (any norm > 0) -> (..., 3, 3) rotation matrices.
+
+    Conventions: scalar-last (x, y, z, w) as VGGT and scipy; ``R`` acts on column vectors
+    (``x' = R x``).
+    """
     if q.shape[-1] != 4:
         raise ValueError(f"quaternions must have shape (..., 4), got {tuple(q.shape)}")
     i, j, k, r = q.unbind(-1)
@@ -46,6 +50,8 @@ def mat_to_quat(R: Tensor) -> Tensor:
     """(..., 3, 3) rotations -> (..., 4) unit XYZW quaternions with non-negative w.
 
     Uses the best-conditioned of the four standard candidates (largest diagonal term).
+
+    Conventions: scalar-last (x, y, z, w) as VGGT and scipy, sign fixed by ``w >= 0``.
     """
     if R.shape[-2:] != (3, 3):
         raise ValueError(f"rotation matrices must have shape (..., 3, 3), got {tuple(R.shape)}")
@@ -119,7 +125,13 @@ def extri_intri_to_pose_encoding(extrinsics: Tensor, intrinsics: Tensor, image_s
 
 
 def closed_form_inverse_se3(T: Tensor) -> Tensor:
-    """(..., 3|4, 4) rigid transforms -> (..., 4, 4) inverses ``[R^T | -R^T t]``."""
+    """(..., 3|4, 4) rigid transforms -> (..., 4, 4) inverses ``[R^T | -R^T t]``.
+
+    Conventions: rigid ``[R | t]`` with orthonormal ``R`` (either direction: camera-from-world in,
+    world-from-camera out, or the reverse).
+    """
+    if T.ndim < 2 or tuple(T.shape[-2:]) not in ((3, 4), (4, 4)):
+        raise ValueError(f"T must have shape (..., 3|4, 4), got {tuple(T.shape)}")
     R = T[..., :3, :3]
     t = T[..., :3, 3:]
     Rt = R.transpose(-1, -2)
@@ -150,6 +162,10 @@ def unproject_depth_map_to_point_map(depth: Tensor, extrinsics: Tensor, intrinsi
     if depth.ndim != 3:
         raise ValueError(f"depth must be (S, H, W) or (S, H, W, 1), got {tuple(depth.shape)}")
     S, H, W = depth.shape
+    if extrinsics.ndim != 3 or extrinsics.shape[0] != S or tuple(extrinsics.shape[-2:]) not in ((3, 4), (4, 4)):
+        raise ValueError(f"extrinsics must have shape ({S}, 3|4, 4), got {tuple(extrinsics.shape)}")
+    if tuple(intrinsics.shape) != (S, 3, 3):
+        raise ValueError(f"intrinsics must have shape ({S}, 3, 3), got {tuple(intrinsics.shape)}")
     d = depth.double()
     K = intrinsics.double()
     v, u = torch.meshgrid(torch.arange(H, dtype=torch.float64, device=d.device), torch.arange(W, dtype=torch.float64, device=d.device), indexing="ij")
