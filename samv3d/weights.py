@@ -28,6 +28,7 @@ __all__ = [
     "find_weights",
     "load_state_dict_file",
     "strict_load",
+    "key_listing",
 ]
 
 
@@ -175,7 +176,9 @@ def load_state_dict_file(path: str | Path, key: str | None = None) -> dict:
     return dict(obj)
 
 
-def _listing(title: str, items: list[str], n: int = 20) -> str:
+def key_listing(title: str, items: list[str], n: int = 20) -> str:
+    """``"\n  title (count): a, b, ... (+k more)"`` (first ``n`` items), or ``""`` when empty: the
+    lines checkpoint errors use to list missing / unexpected / mis-shaped keys."""
     if not items:
         return ""
     more = f" ... (+{len(items) - n} more)" if len(items) > n else ""
@@ -200,8 +203,8 @@ def strict_load(module, state_dict: Mapping, what: str = "checkpoint", assign: b
         raise CheckpointMismatchError(
             f"{what} does not match the model: {len(missing)} missing, {len(unexpected)} unexpected, "
             f"{len(shape)} mis-shaped keys"
-            + _listing("missing", missing)
-            + _listing("unexpected", unexpected)
-            + _listing("mis-shaped", shape)
+            + key_listing("missing", missing)
+            + key_listing("unexpected", unexpected)
+            + key_listing("mis-shaped", shape)
         )
     module.load_state_dict(sd, strict=True, assign=assign)

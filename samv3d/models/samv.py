@@ -642,13 +642,6 @@ def trainable_state_dict(model: SamV, prefixes: Sequence[str] = TRAINABLE_PREFIX
     return {k: v for k, v in model.state_dict().items() if k.startswith(tuple(prefixes))}
 
 
-def _listing(title: str, items: list[str], n: int = 20) -> str:
-    if not items:
-        return ""
-    more = f" ... (+{len(items) - n} more)" if len(items) > n else ""
-    return f"\n  {title} ({len(items)}): " + ", ".join(items[:n]) + more
-
-
 def load_slim_checkpoint(model: SamV, path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
     """Load a released SAM-V checkpoint into ``model`` (which already holds base SAM + VGGT),
     with upstream's verification (``utils/checkpoint.py``), reading with ``weights_only=True``.
@@ -664,7 +657,7 @@ def load_slim_checkpoint(model: SamV, path: str | os.PathLike, map_location: str
     Returns the file's metadata (everything but the tensors) plus ``loaded_keys``.
     """
     from samv3d.errors import InputError, MissingWeightsError
-    from samv3d.weights import CheckpointMismatchError
+    from samv3d.weights import CheckpointMismatchError, key_listing
 
     p = Path(path)
     if not p.is_file():
@@ -713,9 +706,9 @@ def load_slim_checkpoint(model: SamV, path: str | os.PathLike, map_location: str
             f"SAM-V checkpoint {p} does not match the model: {len(unexpected)} unexpected, "
             f"{len(missing)} missing trainable, {len(shape)} mis-shaped keys"
             + "".join(f"\n  {q}" for q in problems)
-            + _listing("unexpected", unexpected)
-            + _listing("missing", missing)
-            + _listing("mis-shaped", shape)
+            + key_listing("unexpected", unexpected)
+            + key_listing("missing", missing)
+            + key_listing("mis-shaped", shape)
         )
     model.load_state_dict(dict(sd), strict=False)
     meta = {k: v for k, v in obj.items() if k != "model_state_dict" and k != "optimizer_state_dict"}
