@@ -1,7 +1,8 @@
 """The ``samv3d`` command: argument parsing and messages only, no algorithms.
 
 Each subcommand lives in its own module ``samv3d/cli/<name>.py`` defining
-``add_parser(subparsers)`` (registers the subparser, sets ``func=run``) and ``run(args) -> int``.
+``add_parser(subparsers, common)`` (registers the subparser with the shared ``-v``/``-q`` parent
+``common``, sets ``func=run``) and ``run(args) -> int``.
 Modules are imported when the parser is built, and must import heavy libraries (torch,
 open3d) inside ``run`` so ``samv3d --help`` stays instant.
 

@@ -33,6 +33,8 @@ import logging
 import time
 from pathlib import Path
 
+from samv3d.cli._args import resize
+
 log = logging.getLogger("samv3d")
 
 #: methods ``--methods`` understands (a backend that is not installed yet is reported as skipped)
@@ -46,19 +48,6 @@ def _methods(text: str) -> list[str]:
     if len(set(names)) != len(names):
         raise argparse.ArgumentTypeError(f"methods listed twice in {text!r}")
     return names
-
-
-def _resize(text: str):
-    t = text.lower()
-    if t in ("none", "native", "0"):
-        return None
-    try:
-        v = int(t)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--resize takes an integer size (1024 = the benchmark protocol) or 'native', got {text!r}") from None
-    if v <= 0:
-        raise argparse.ArgumentTypeError(f"--resize must be > 0, got {text!r}")
-    return v
 
 
 def add_parser(subparsers, common) -> None:
@@ -77,8 +66,8 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("--methods", type=_methods, default=["samv", "pointsam"], metavar="M1,M2,...",
                    help=f"comma-separated methods ({', '.join(KNOWN_METHODS)}; default samv,pointsam)")
     p.add_argument("-o", "--output", type=Path, required=True, metavar="OUT/", help="output folder")
-    p.add_argument("--resize", type=_resize, default=None, metavar="S",
-                   help="score at SxS like the benchmark (1024: labels legacy-nearest); default: the labels' native size")
+    p.add_argument("--resize", type=resize, default=None, metavar="N|WxH",
+                   help="score at NxN like the benchmark (1024: labels legacy-nearest) or WxH; default: the labels' native size")
     p.add_argument("--prompts-from", choices=("labels",), default=None,
                    help="prompt the promptable methods with one group per labelled object (the paper's "
                         "prompt-conditioned protocol); default: each method's own default")
@@ -122,6 +111,13 @@ def _options(args):
         opts.fuse = {**opts.fuse, "voxel_size": args.voxel_size}
     opts.validate()
     return opts
+
+
+def _resize_text(size) -> str:
+    if size is None:
+        return "native resolution"
+    h, w = (size, size) if isinstance(size, int) else size
+    return f"{w}x{h}"
 
 
 def _stage_timings(tracks, segment_seconds: float) -> dict[str, float]:
@@ -323,7 +319,7 @@ def run(args) -> int:
         md += "\n3D consistency checks (verdicts per fused object and view, mapping.consistency):\n\n"
         md += "".join(f"- {k}: " + ", ".join(f"{v} {n}" for v, n in c.items()) + "\n" for k, c in cons.items())
     md += (f"\nGeometry: {geometry.source} ({'metric' if geometry.metric else 'non-metric'}), fusion voxel {vs:.4g}; "
-           f"2D at {'native resolution' if args.resize is None else f'{args.resize}x{args.resize}'}; "
+           f"2D at {_resize_text(args.resize)}; "
            f"3D against the map fused from the labels ({gt_map.n_objects} objects).\n")
     with atomic_path(paths["md"]) as tmp:
         tmp.write_text(md, encoding="utf-8")

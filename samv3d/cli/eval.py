@@ -2,23 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
 
+from samv3d.cli._args import resize
+
 log = logging.getLogger("samv3d")
-
-
-def _resize(text: str):
-    t = text.lower()
-    if t in ("native", "none", "0"):
-        return None
-    try:
-        if "x" in t:
-            w, h = (int(x) for x in t.split("x"))
-            return (h, w)
-        return int(t)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--resize takes N, WxH or 'native', got {text!r}") from None
 
 
 def add_parser(subparsers, common) -> None:
@@ -38,7 +26,7 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("pred", metavar="PRED", help="predictions: tracks .npz, tracks.json, scene.map/ or label folder")
     p.add_argument("--gt", required=True, metavar="SCENE", help="scene folder with labels (samv3d, IGGT, ... layouts)")
     p.add_argument("--json", metavar="FILE", help="write the metrics (fractions in [0, 1]) to this JSON file")
-    p.add_argument("--resize", type=_resize, default=None, metavar="N",
+    p.add_argument("--resize", type=resize, default=None, metavar="N",
                    help="evaluate at NxN (1024 = the benchmark's protocol) or WxH; default: native")
     p.add_argument("--ignore-ids", type=int, nargs="*", default=[], metavar="ID", help="GT ids to ignore")
     p.add_argument("--per-object", action="store_true", help="also print each GT object's T-mIoU and O-IoU")

@@ -9,23 +9,14 @@ splatter by default).
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
+
+from samv3d.cli._args import image_size
 
 log = logging.getLogger("samv3d")
 
 _BACKENDS = ("points", "mesh", "open3d")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
-    if not (8 <= w <= 8192 and 8 <= h <= 8192):
-        raise argparse.ArgumentTypeError(f"size {text!r} out of range (8..8192 per side)")
-    return h, w
 
 
 def add_parser(subparsers, common) -> None:
@@ -42,7 +33,7 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("--topdown", action="store_true", help="top-down orthographic map with object ids")
     p.add_argument("--color", choices=("instance", "rgb", "consistency", "confidence"), default="instance")
     p.add_argument("--shaded", action="store_true", help="Lambert shading and outlines (default: flat, id-decodable)")
-    p.add_argument("--size", type=_size, default=(480, 640), metavar="WxH", help="orbit view size (default 640x480)")
+    p.add_argument("--size", type=image_size, default=(480, 640), metavar="WxH", help="orbit view size (default 640x480)")
     p.add_argument("--gif", action="store_true", help="also write orbit.gif")
     p.add_argument(
         "--overlay", metavar="SCENE", default=None,

@@ -2,21 +2,12 @@
 
 from __future__ import annotations
 
-import argparse
 import logging
 import time
 
+from samv3d.cli._args import image_size
+
 log = logging.getLogger("samv3d")
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be WxH, e.g. 640x480, got {text!r}") from None
-    if w < 8 or h < 8:
-        raise argparse.ArgumentTypeError(f"size must be at least 8x8, got {text!r}")
-    return w, h
 
 
 def add_parser(subparsers, common) -> None:
@@ -34,7 +25,7 @@ def add_parser(subparsers, common) -> None:
     p.add_argument("--views", type=int, default=8, help="number of cameras (default 8)")
     p.add_argument("--objects", type=int, default=6, help="number of objects (default 6)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--size", type=_size, default=(640, 480), help="image size WxH (default 640x480)")
+    p.add_argument("--size", type=image_size, default=(480, 640), metavar="WxH", help="image size WxH (default 640x480)")
     p.add_argument("--fov", type=float, default=60.0, help="horizontal field of view, degrees (default 60)")
     p.add_argument("--depth-noise", type=float, default=0.0, metavar="M", help="Gaussian depth noise std in metres")
     p.add_argument(
@@ -71,7 +62,7 @@ def run(args) -> int:
         views=args.views,
         objects=args.objects,
         seed=args.seed,
-        size=args.size,
+        size=(args.size[1], args.size[0]),  # make_scene takes (W, H)
         depth_noise=args.depth_noise,
         color_noise=args.color_noise,
         touching=args.touching,
@@ -91,7 +82,7 @@ def run(args) -> int:
     except ValueError as e:  # inconsistent options (e.g. --stacked with only thin objects)
         raise InputError(str(e)) from e
     out = write_synth(synth, args.out, depth_format=args.depth_format, progress=False if args.quiet else None)
-    W, H = args.size
+    H, W = args.size
     log.info(
         "wrote %s: %d views %dx%d, %d objects (%s) in %.1f s",
         out, args.views, W, H, len(synth.objects), ", ".join(f"{o.id}:{o.shape}" for o in synth.objects), time.perf_counter() - t0,

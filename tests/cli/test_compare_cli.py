@@ -118,3 +118,4 @@ def test_backend_options():
     assert backend_options(table, "pointsam") == {"seed": 3, "k": 8}
     assert backend_options(table, "labels") == {"seed": 3}
     assert backend_options(None, "samv") == {}
+
