@@ -82,9 +82,12 @@ def test_masks_are_lifted_pixels_of_the_grown_set(easy, easy_run):
     sc = easy.scene
     _, tracks = easy_run
     pts = mapping.lift.lift(sc.geometry, None, sc.frames)
+    n = 0
     for k, f, y0, x0, crop in tracks.items():
         idx = pts.pixel_index(f)[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]]
         assert np.all(idx[crop] >= 0)  # every mask pixel has a lifted point
+        n += int(crop.sum())
+    assert tracks.n_objects == len(easy.object_ids) and n > 1000  # not vacuous: masks were checked
 
 
 def test_same_lifting_code_path_as_fusion(easy, monkeypatch):
