@@ -28,6 +28,7 @@ interrupted run leaves only hidden ``.*.partial`` names, never a complete-lookin
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -281,8 +282,10 @@ def _load_dir(d: Path) -> InstanceMap:
     ver = doc.get("schema_version")
     if ver != SCHEMA_VERSION:
         raise InputError(f"{mj}: schema_version {ver!r} is not supported (expected {SCHEMA_VERSION})")
+    if npz.is_file() and not zipfile.is_zipfile(npz):
+        raise InputError(f"{npz}: cannot read (not an .npz archive: truncated or corrupt?)")
     try:
-        with np.load(npz) as z:
+        with np.load(npz, allow_pickle=False) as z:
             a = {k: z[k] for k in z.files}
     except (OSError, ValueError) as e:
         raise InputError(f"{npz}: cannot read ({e})") from e

@@ -21,6 +21,7 @@ Conventions (stated once here, used everywhere in samv3d, ``mapping`` and ``viz`
 from __future__ import annotations
 
 import dataclasses
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -744,8 +745,10 @@ class Tracks:
     @classmethod
     def load(cls, path: str | Path) -> "Tracks":
         path = Path(path)
+        if path.is_file() and not zipfile.is_zipfile(path):
+            raise ValueError(f"{path}: not a samv3d tracks file (not an .npz archive: truncated or corrupt?)")
         try:
-            with np.load(path) as z:
+            with np.load(path, allow_pickle=False) as z:
                 return cls.from_arrays({k: z[k] for k in z.files})
         except (OSError, KeyError, ValueError) as e:
             raise ValueError(f"{path}: not a samv3d tracks file ({e})") from e

@@ -360,7 +360,7 @@ def test_tracks_arrays_and_file_round_trip(tmp_path):
                 np.testing.assert_array_equal(other.mask(k, f), masks[k, f])
         assert not other.has_mask(1, 0)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="not a samv3d tracks file"):
+    with pytest.raises(ValueError, match="not a samv3d tracks file .not an .npz archive"):
         Tracks.load(tmp_path / "bad.npz")
     sub = tr.subset([2, 0])
     assert sub.ids.tolist() == [11, 4]

@@ -133,6 +133,9 @@ def test_extra_files_hook_and_errors(tmp_path):
     (tmp_path / "bad.ply").write_bytes(b"not a ply")
     with pytest.raises(InputError, match="not a PLY"):
         load_map(tmp_path / "bad.ply")
+    (tmp_path / "only.map" / "scene.npz").write_bytes(b"truncated")
+    with pytest.raises(InputError, match=r"only.map/scene.npz: cannot read \(not an .npz archive"):
+        load_map(tmp_path / "only.map")
 
 
 def test_cli_map_end_to_end(tmp_path):
