@@ -107,12 +107,6 @@ class GeometricConfig:
         return config_from_dict(cls, d, "geometric-segmenter options")
 
 
-def _voxel_keys(ijk: np.ndarray) -> np.ndarray:
-    """Pack (M, 3) int64 voxel coordinates (|c| < 2^20) into (M,) int64 keys."""
-    b = np.int64(1 << 20)
-    return ((ijk[:, 0] + b) << 42) | ((ijk[:, 1] + b) << 21) | (ijk[:, 2] + b)
-
-
 def voxel_components(ijk: np.ndarray) -> tuple[int, np.ndarray]:
     """26-connected components of a set of occupied voxels.
 
@@ -127,18 +121,20 @@ def voxel_components(ijk: np.ndarray) -> tuple[int, np.ndarray]:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
+    from mapping.fuse import pack_keys  # the fusion's voxel keys (21 bits per axis)
+
     ijk = np.asarray(ijk, dtype=np.int64)
     if ijk.ndim != 2 or ijk.shape[1] != 3:
         raise ValueError(f"ijk must have shape (M, 3), got {ijk.shape}")
     M = len(ijk)
     if M == 0:
         return 0, np.zeros(0, np.int64)
-    keys = _voxel_keys(ijk)
+    keys = pack_keys(ijk)
     order = np.argsort(keys)
     skeys = keys[order]
     rows, cols = [], []
     for off in _HALF_OFFSETS:
-        nk = _voxel_keys(ijk + off)
+        nk = pack_keys(ijk + off)
         pos = np.searchsorted(skeys, nk)
         pos = np.minimum(pos, M - 1)
         hit = skeys[pos] == nk
@@ -258,6 +254,7 @@ def segment_geometric(
 
     Conventions: world frame of ``geometry``; integer pixel centres.
     """
+    from mapping.fuse import pack_keys
     from mapping.lift import LiftConfig, lift
 
     n, H, W = geometry.depth.shape
@@ -303,13 +300,13 @@ def segment_geometric(
     # keep their bottom rim instead of losing a whole inlier band to the table
     pd = config.plane_distance or 1.0 * vs
     rescue_obj = np.zeros(len(uniq), np.int64)
+    ukeys = pack_keys(uniq)
     if planes:
         plane_vox = np.nonzero(~keep)[0]
-        skeys_all = _voxel_keys(uniq)
-        ordk = np.argsort(skeys_all)
-        sk = skeys_all[ordk]
+        ordk = np.argsort(ukeys)
+        sk = ukeys[ordk]
         for off in np.concatenate([_HALF_OFFSETS, -_HALF_OFFSETS]):
-            nk = _voxel_keys(uniq[plane_vox] + off)
+            nk = pack_keys(uniq[plane_vox] + off)
             pos = np.minimum(np.searchsorted(sk, nk), len(sk) - 1)
             hit = sk[pos] == nk
             nb_obj = np.zeros(len(plane_vox), np.int64)
@@ -319,8 +316,8 @@ def segment_geometric(
     plane_n = np.array([p_["normal"] for p_ in planes], dtype=np.float64).reshape(-1, 3)
     plane_d = np.array([p_["offset"] for p_ in planes], dtype=np.float64)
     # 5. back-project at full resolution: lift each frame's own pixels, look up their voxels
-    keys_sorted_idx = np.argsort(_voxel_keys(uniq))
-    keys_sorted = _voxel_keys(uniq)[keys_sorted_idx]
+    keys_sorted_idx = np.argsort(ukeys)
+    keys_sorted = ukeys[keys_sorted_idx]
     tracks = Tracks(np.tile([H, W], (n, 1)), np.arange(1, len(order) + 1), sizes[order].astype(np.float32) / max(1, sizes.max()))
     frames = range(n)
     if progress:
@@ -332,7 +329,7 @@ def segment_geometric(
         ok = np.isfinite(pw[:, 0])
         fi = np.floor((pw[ok] - lo) / vs).astype(np.int64)
         inb = np.all((fi >= 0) & (fi < (1 << 20)), axis=1)
-        k = _voxel_keys(np.where(inb[:, None], fi, 0))
+        k = pack_keys(np.where(inb[:, None], fi, 0))
         pos = np.minimum(np.searchsorted(keys_sorted, k), len(keys_sorted) - 1)
         hit = (keys_sorted[pos] == k) & inb
         obj = np.zeros(len(k), np.int64)
