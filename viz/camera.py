@@ -221,6 +221,9 @@ def topdown_camera(lo, hi, up, size: int | tuple[int, int] = 800, margin: float 
     """
     lo = np.asarray(lo, dtype=np.float64)
     hi = np.asarray(hi, dtype=np.float64)
+    check_shape("lo", lo, (3,))
+    check_shape("hi", hi, (3,))
+    check_shape("up", np.asarray(up), (3,))
     up = _unit(up, "up")
     center = 0.5 * (lo + hi)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])

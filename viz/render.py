@@ -210,7 +210,6 @@ def splat(
     # z-buffer keys: quantised depth in the high bits, point index in the low bits, so one
     # ``np.minimum.at`` per splat offset keeps the nearest point (ties: the lower index) and no
     # sort is needed
-    n = len(sel)
     ibits = max(1, int(M - 1).bit_length())
     zbits = 62 - ibits
     zs = z[sel]
@@ -314,7 +313,11 @@ def shade(rgb: np.ndarray, depth: np.ndarray, cam, smooth: int = 5, ambient: flo
     """
     import cv2
 
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
     H, W = depth.shape
+    check_shape("rgb", rgb, (H, W, 3))
     valid = depth > 0
     d = depth.astype(np.float32)
     if smooth > 1:

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from samv3d.scene import Cameras
+from samv3d.scene import Cameras, check_shape
 from viz.camera import OrthoCamera, estimate_up, fit_radius, orbit_cameras, scene_bounds, topdown_camera
 from viz.render import Render, render_instance_map, render_views
 
@@ -90,11 +90,18 @@ def draw_labels(image: np.ndarray, points_uv: np.ndarray, texts: Sequence[str], 
     import cv2
 
     img = np.ascontiguousarray(image.copy())
+    texts = list(texts)
+    uv = np.asarray(points_uv, dtype=np.float64)
+    if uv.size == 0:
+        uv = uv.reshape(0, 2)
+    check_shape("points_uv", uv, (len(texts), 2))
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {img.shape}")
     H, W = img.shape[:2]
     fs = scale if scale is not None else max(0.4, min(H, W) / 600.0)
     th = max(1, int(round(fs * 2)))
     line = cv2.LINE_AA
-    for (u, v), t in zip(np.asarray(points_uv, dtype=np.float64), texts):
+    for (u, v), t in zip(uv, texts):
         if not (np.isfinite(u) and np.isfinite(v)) or not (0 <= u < W and 0 <= v < H):
             continue
         (tw, tht), _ = cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, fs, th)

@@ -170,6 +170,8 @@ def point_cells(coords: Tensor, grid: int, size: int | Sequence[int]) -> Tensor:
 
     Conventions: pixel (x, y) of the S x S SAM input frame.
     """
+    if coords.ndim < 1 or coords.shape[-1] != 2:
+        raise ValueError(f"coords must have shape (..., 2), got {tuple(coords.shape)}")
     if isinstance(size, (int, float)):
         sh = sw = float(size)
     else:

@@ -56,3 +56,20 @@ def test_topdown_camera_frames_box_and_looks_down():
     np.testing.assert_allclose(np.ptp(uv[:, 0]), W - 1, atol=1e-6)  # the long side fills the image
     top, bottom = cam.project(np.array([[0, 0, 0.4], [0, 0, 0.0]]))[1]
     assert top < bottom  # higher points are nearer to a top-down camera
+
+
+def test_shape_errors_name_the_argument():
+    import numpy as np
+    import pytest
+
+    from viz.render import shade
+    from viz.views import draw_labels
+
+    with pytest.raises(ValueError, match=r"lo must have shape \(3\)"):
+        topdown_camera([0, 0], [1, 1, 1], [0, 0, 1])
+    img = np.zeros((8, 10, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"points_uv must have shape \(2, 2\)"):
+        draw_labels(img, [[1, 2, 3], [4, 5, 6]], ["a", "b"])
+    assert np.array_equal(draw_labels(img, [], []), img)  # nothing to draw
+    with pytest.raises(ValueError, match=r"rgb must have shape \(8, 10, 3\)"):
+        shade(img[:, :5], np.ones((8, 10), np.float32), None)
