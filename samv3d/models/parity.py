@@ -17,7 +17,7 @@ import importlib
 import json
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 __all__ = ["RUNNERS", "MANIFESTS", "resolve", "run_case", "write_manifest", "main"]
 

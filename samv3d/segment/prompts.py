@@ -26,8 +26,6 @@ Conventions: pixel (x, y) = (column, row), integer coordinates are pixel centres
 
 from __future__ import annotations
 
-from typing import Sequence
-
 import numpy as np
 
 from samv3d.segment.prompt_groups import PromptGroup

@@ -25,7 +25,7 @@ def _largest_frames(tracks: Tracks, k: int) -> list[int]:
 def _inject(synth, tracks: Tracks, rng):
     """Swap two objects in one frame, dilate one by 15 px into the background, delete one."""
     bad = tracks.copy()
-    K, N = tracks.n_objects, tracks.n_frames
+    K = tracks.n_objects
     ks = rng.permutation(K)
     a, b, c, d = (int(x) for x in ks[:4])
     fa = _largest_frames(tracks, a)[0]
