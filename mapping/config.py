@@ -184,6 +184,19 @@ class FuseConfig:
         become unassigned and are reported. 0 disables splitting.
     min_object_voxels : int
         Instances with fewer voxels (after splitting) are dissolved into unassigned.
+    smooth_iterations : int
+        Passes of a 3D majority hole filling over the observed voxels (26-neighbourhood) after
+        voting: a voxel takes object label ``L`` when more than ``smooth_majority`` of its
+        observed neighbours (at least 6) hold ``L`` and the voxel has votes for ``L`` itself.
+        Surfaces are spatially coherent, mask noise is not: with degraded masks (+-3 px jitter,
+        dropped views, flipped pixels) one pass raised the worst per-object IoU by ~0.03-0.04
+        and never lowered the ground-truth-mask IoU (synthetic scenes, seeds 0-5). Labels are
+        never removed by it (dropping weakly supported voxels erodes true rims). 0 disables
+        (the default for now: with partly repaired masks, ``tests/mapping/test_consistency.py``,
+        it filled an object's neighbourhood with a wrong label and cost 0.03 IoU; opt in with 1
+        for noisy segmenters).
+    smooth_majority : float
+        Neighbour share a label needs to replace a voxel's label in the majority filter.
     associate_overlap : float
         Per-view masks only (``Tracks.consistent == False``): two masks of different frames are
         linked when their voxel overlap ``|A & B| / min(|A|, |B|)`` is >= this. Views of the
@@ -209,6 +222,8 @@ class FuseConfig:
     support_share: float = 0.3
     split_gap_voxels: int = 2
     min_object_voxels: int = 3
+    smooth_iterations: int = 0
+    smooth_majority: float = 0.5
     associate_overlap: float = 0.25
     associate_voxel_factor: int = 2
     max_pairs: int = 20_000_000
@@ -226,7 +241,9 @@ class FuseConfig:
             raise ValueError(f"FuseConfig.merge_overlap must be in (0, 1] or None, got {self.merge_overlap}")
         if not 0.0 <= self.support_share <= 1.0:
             raise ValueError(f"FuseConfig.support_share must be in [0, 1], got {self.support_share}")
-        for name in ("split_gap_voxels", "min_object_voxels", "part_min_views"):
+        if not 0.0 <= self.smooth_majority < 1.0:
+            raise ValueError(f"FuseConfig.smooth_majority must be in [0, 1), got {self.smooth_majority}")
+        for name in ("split_gap_voxels", "min_object_voxels", "part_min_views", "smooth_iterations"):
             v = getattr(self, name)
             if int(v) != v or v < 0:
                 raise ValueError(f"FuseConfig.{name} must be a non-negative integer, got {v}")

@@ -17,7 +17,9 @@ number of frames):
 4. **Label** each voxel with the winning instance: its weight must beat every single opposing
    label (each other instance, and the background votes of frames in which that instance was
    segmented: a view that missed an object says nothing about it) and its share must be
-   ``>= vote_threshold``; else -1 (kept as unassigned scene points).
+   ``>= vote_threshold``; else -1 (kept as unassigned scene points). Then a 3D majority filter
+   over the observed voxels (``smooth_iterations``) fills holes where most neighbours hold one
+   object and the voxel has votes for it.
 5. **Parts**: a voxel can hold two surfaces (an object resting on the table). Minority
    instances with share ``>= part_share`` seen in ``>= part_min_views`` frames keep their points
    as their own map point; the voxel's remaining points form an unassigned point when they are
@@ -597,6 +599,71 @@ def _winners(iv, ic, iw, bv, bs, bw, member, n_vox, vote_threshold):
     return lab, score, win_w, den_v, win_row, row_share
 
 
+_OFFS26 = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
+                    if (dx, dy, dz) != (0, 0, 0)], dtype=np.int64)
+
+
+def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
+    """(len(vox), 26) voxel ids of the 26 grid neighbours of voxels ``vox`` (-1: not observed)."""
+    g = unpack_keys(acc.vkey[vox])
+    out = np.full((len(vox), 26), -1, np.int64)
+    n = len(acc.keys)
+    for j, off in enumerate(_OFFS26):
+        q = g + off
+        ok = np.all((q >= -_OFF) & (q < _OFF), axis=1)
+        qk = pack_keys(q[ok])
+        pos = np.minimum(np.searchsorted(acc.keys, qk), n - 1)
+        hit = acc.keys[pos] == qk
+        col = np.full(len(qk), -1, np.int64)
+        col[hit] = acc.kid[pos[hit]]
+        out[ok, j] = col
+    return out
+
+
+def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
+    """3D majority hole filling over the observed-voxel graph (26-neighbourhood).
+
+    An unassigned (or differently labelled) voxel with instance votes takes object label ``L``
+    when more than ``majority`` of its observed neighbours (at least 6) hold ``L`` and the
+    voxel itself has votes for ``L``: mask noise (a single-view hole from an eroded or jittered
+    boundary, flipped pixels, a dropped view) is outvoted by the coherent surface around it, but
+    a voxel never takes a label that no view saw there. Labels are never removed (dropping
+    weakly supported object voxels also erodes true object rims with exact masks).
+    Returns new labels and winner rows, and a count.
+    """
+    cand = np.unique(iv)
+    nb = _neighbour_ids(acc, cand)
+    rk = (iv << _CODE_BITS) | ic  # instance rows by (voxel, code) for lookups
+    ro = np.argsort(rk, kind="stable")
+    rks = rk[ro]
+    filled = 0
+    for _ in range(iterations):
+        nl = np.where(nb >= 0, lab[np.maximum(nb, 0)], -2)  # -2: not observed
+        n_obs = (nl != -2).sum(axis=1)
+        # most frequent object label among the neighbours (ties: the smaller code)
+        srt = np.sort(nl, axis=1)
+        best = np.full(len(cand), -1, np.int64)
+        best_n = np.zeros(len(cand), np.int64)
+        run = np.ones(len(cand), np.int64)
+        for j in range(1, 27):
+            same = srt[:, j] == srt[:, j - 1] if j < 26 else np.zeros(len(cand), bool)
+            prev = srt[:, j - 1]
+            upd = ~same & (prev >= 0) & (run > best_n)
+            best = np.where(upd, prev, best)
+            best_n = np.where(upd, run, best_n)
+            run = np.where(same, run + 1, 1)
+        cur = lab[cand]
+        q = (cand << _CODE_BITS) | np.maximum(best, 0)
+        pos = np.minimum(np.searchsorted(rks, q), len(rks) - 1)
+        ok = (best >= 0) & (best != cur) & (n_obs >= 6) & (best_n > majority * n_obs) & (rks[pos] == q)
+        if not ok.any():
+            break
+        lab[cand[ok]] = best[ok]
+        win_row[cand[ok]] = ro[pos[ok]]
+        filled += int(ok.sum())
+    return lab, win_row, {"filled": filled}
+
+
 def _vmax(v, w, n):
     out = np.zeros(n)
     np.maximum.at(out, v, w)
@@ -817,6 +884,14 @@ def fuse_points(
                 member[sidx, merged_into[group_of_track[tr_present]] + 1] = True
     bs = np.where(bs == ANY_SIG, n_sig, bs)
     lab_code, vscore, win_w, den_v, win_row, row_share = _winners(iv, ic, iw, bv, bs, bw, member, n_vox, cfg.vote_threshold)
+    if cfg.smooth_iterations > 0 and len(iv):
+        lab_code, win_row, frep["smoothed"] = _mode_filter(
+            acc, iv, ic, lab_code, win_row, int(cfg.smooth_iterations), float(cfg.smooth_majority))
+        on = win_row >= 0
+        r_on = win_row[on]
+        vscore[on] = row_share[r_on]
+        win_w[on] = iw[r_on]
+        den_v[on] = iw[r_on] / np.maximum(row_share[r_on], 1e-12)
 
     # output points ("parts"): the winner of each voxel, minority instances whose share passes
     # cfg.part_share (an object touching another surface inside one voxel keeps its points), and

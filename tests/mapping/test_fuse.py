@@ -206,3 +206,24 @@ def test_background_counts_only_where_the_object_was_segmented():
     f2 = batch([(x, [])] * 3 + [(centre(9, 9, 0), [0])], frame=2)  # segmented in frame 2, not here
     m = fused([f0, f1, f2])
     assert label_at(m, x) == -1 and m.meta["fuse"]["frame_mask_sets"] == 2  # {0}, {1}
+
+
+def test_majority_filter_fills_holes_with_voted_labels_only():
+    # a 5x5x1 slab of object 0; the centre voxel's own votes lost to background (1 vs 2) and the
+    # voxel next to it has no vote for object 0 at all (only background)
+    slab = [(centre(i, j, 0), [0]) for i in range(5) for j in range(5) if (i, j) not in ((2, 2), (2, 3))]
+    hole = [(centre(2, 2, 0), [0])] + [(centre(2, 2, 0), [])] * 2
+    bare = [(centre(2, 3, 0), [])]
+    pts = slab + hole + bare
+    off = fused([batch(pts)])
+    assert label_at(off, centre(2, 2, 0)) == -1 and label_at(off, centre(2, 3, 0)) == -1
+    on = fused([batch(pts)], CFG.replace(smooth_iterations=1))
+    assert label_at(on, centre(2, 2, 0)) == 1  # 7 of 8 observed neighbours hold object 0, it has votes
+    assert label_at(on, centre(2, 3, 0)) == -1  # never a label that no view saw there
+    assert on.meta["fuse"]["smoothed"]["filled"] == 1
+    # the filled voxel takes the object's own points (its background points stay unassigned)
+    assert on.object(1).n_points == off.object(1).n_points + 1
+    # an edge voxel with fewer than 6 observed neighbours is left alone
+    edge = [(centre(i, 0, 0), [0]) for i in range(1, 4)] + [(centre(0, 0, 0), [0]), (centre(0, 0, 0), [])] * 1
+    e = fused([batch(edge + [(centre(0, 0, 0), [])])], CFG.replace(smooth_iterations=1))
+    assert label_at(e, centre(0, 0, 0)) == -1
