@@ -192,6 +192,10 @@ def options_from_config(path: str | Path, base: MapOptions | None = None) -> Map
             setattr(opts, k, [tuple(p) for p in v])
         else:
             setattr(opts, k, v)
+    try:  # the stage tables are checked here, where the message can name the file
+        _stage_configs(opts)
+    except InputError as e:
+        raise InputError(f"{path}: {e}") from None
     return opts
 
 

@@ -196,6 +196,6 @@ def test_bad_unknown_config_key(small_scene, tmp_path, capsys):
     cfg.write_text("mask = 'labels'\n")
     _run_bad(["map", str(small_scene), "--config", str(cfg)], capsys, tmp_path / "o.ply", "unknown config key")
     cfg.write_text("[fuse]\nvoxel = 0.1\n")
-    _run_bad(["map", str(small_scene), "--config", str(cfg)], capsys, tmp_path / "o.ply", "voxel")
+    _run_bad(["map", str(small_scene), "--config", str(cfg)], capsys, tmp_path / "o.ply", "c.toml: [fuse]: ")
     cfg.write_bytes(b"\xff\xfe masks = 1\n")  # not UTF-8: an input error naming the file, not an internal error
     _run_bad(["map", str(small_scene), "--config", str(cfg)], capsys, tmp_path / "o.ply", "c.toml: cannot read config")
