@@ -267,6 +267,21 @@ def save_map(
 # --------------------------------------------------------------------------------------------
 
 
+def _read_json_object(path: Path) -> dict:
+    """The JSON object in ``path``; ``InputError`` naming the file when it is unreadable or not an object."""
+    from samv3d.errors import InputError
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: invalid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise InputError(f"{path}: expected a JSON object, got {type(doc).__name__}")
+    return doc
+
+
 def _load_dir(d: Path) -> InstanceMap:
     from samv3d.errors import InputError
 
@@ -275,10 +290,7 @@ def _load_dir(d: Path) -> InstanceMap:
     for p in (mj, npz):
         if not p.is_file():
             raise InputError(f"{d}: not a samv3d map folder ({p.name} is missing)")
-    try:
-        doc = json.loads(mj.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{mj}: invalid JSON ({e})") from e
+    doc = _read_json_object(mj)
     ver = doc.get("schema_version")
     if ver != SCHEMA_VERSION:
         raise InputError(f"{mj}: schema_version {ver!r} is not supported (expected {SCHEMA_VERSION})")
@@ -295,28 +307,42 @@ def _load_dir(d: Path) -> InstanceMap:
     cameras = None
     cj = d / "cameras.json"
     if cj.is_file():
-        cameras = Cameras.from_json(json.loads(cj.read_text()))
+        try:
+            cameras = Cameras.from_json(_read_json_object(cj))
+        except (KeyError, TypeError, ValueError) as e:
+            if isinstance(e, InputError):
+                raise
+            raise InputError(f"{cj}: not a samv3d cameras file ({type(e).__name__}: {e})") from None
     xyz, rgb, inst, score, off = a["xyz"], a["rgb"], a["instance"], a["score"], a["offsets"]
-    recs = {int(o["id"]): o for o in doc.get("objects", [])}
     objects = []
-    for i, oid in enumerate(a["object_ids"].tolist()):
-        if oid not in recs:
-            raise InputError(f"{mj}: object {oid} of scene.npz has no record")
-        r = recs[oid]
-        s, e = int(off[i]), int(off[i + 1])
-        objects.append(
-            ObjectInstance(
-                id=int(oid), points=xyz[s:e], colors=rgb[s:e],
-                centroid=np.array(r["centroid"], np.float64),
-                aabb=(np.array(r["aabb"]["min"], np.float64), np.array(r["aabb"]["max"], np.float64)),
-                obb=OrientedBox.from_json(r["obb"]), n_points=int(r["n_points"]),
-                frames={int(x["frame"]): int(x["pixels"]) for x in r.get("frames", [])},
-                score=float(r["score"]), source_id=r.get("source_id"), offset=s, meta=dict(r.get("meta", {})),
+    try:
+        recs = {int(o["id"]): o for o in doc.get("objects", [])}
+        for i, oid in enumerate(a["object_ids"].tolist()):
+            if oid not in recs:
+                raise InputError(f"{mj}: object {oid} of scene.npz has no record")
+            r = recs[oid]
+            s, e = int(off[i]), int(off[i + 1])
+            objects.append(
+                ObjectInstance(
+                    id=int(oid), points=xyz[s:e], colors=rgb[s:e],
+                    centroid=np.array(r["centroid"], np.float64),
+                    aabb=(np.array(r["aabb"]["min"], np.float64), np.array(r["aabb"]["max"], np.float64)),
+                    obb=OrientedBox.from_json(r["obb"]), n_points=int(r["n_points"]),
+                    frames={int(x["frame"]): int(x["pixels"]) for x in r.get("frames", [])},
+                    score=float(r["score"]), source_id=r.get("source_id"), offset=s, meta=dict(r.get("meta", {})),
+                )
             )
-        )
+        voxel_size = float(doc["voxel_size"])
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as e:
+        raise InputError(f"{mj}: malformed object record ({type(e).__name__}: {e})") from None
     attrs = {k[5:]: v for k, v in a.items() if k.startswith("attr_")}
-    return InstanceMap(xyz, rgb, inst.astype(np.int32), score, off.astype(np.int64), objects,
-                       float(doc["voxel_size"]), cameras, doc.get("frame_names", []), attrs, doc.get("meta", {}))
+    try:
+        return InstanceMap(xyz, rgb, inst.astype(np.int32), score, off.astype(np.int64), objects,
+                           voxel_size, cameras, doc.get("frame_names", []), attrs, doc.get("meta", {}))
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{d}: map.json and scene.npz do not fit together ({e})") from None
 
 
 def _load_ply_only(path: Path) -> InstanceMap:

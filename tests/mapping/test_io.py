@@ -133,6 +133,29 @@ def test_extra_files_hook_and_errors(tmp_path):
     (tmp_path / "bad.ply").write_bytes(b"not a ply")
     with pytest.raises(InputError, match="not a PLY"):
         load_map(tmp_path / "bad.ply")
+    # a damaged bundle: InputErrors naming the file, never an internal error
+    import shutil
+
+    good = tmp_path / "only.map"
+    for name, text, expect in (
+        ("map.json", b"\xff\xfe", r"map.json: cannot read"),
+        ("map.json", b"[1]", r"map.json: expected a JSON object"),
+        ("cameras.json", b'{"x": ', r"cameras.json: invalid JSON"),
+        ("cameras.json", b'{"frames": 3}', r"cameras.json: not a samv3d cameras file"),
+    ):
+        bad = tmp_path / f"bad_{name}.map"
+        shutil.copytree(good, bad, dirs_exist_ok=True)
+        assert (bad / name).is_file()
+        (bad / name).write_bytes(text)
+        with pytest.raises(InputError, match=expect):
+            load_map(bad)
+    doc = json.loads((good / "map.json").read_text())
+    del doc["objects"][0]["centroid"]
+    bad = tmp_path / "bad_record.map"
+    shutil.copytree(good, bad)
+    (bad / "map.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match=r"map.json: malformed object record \(KeyError: 'centroid'\)"):
+        load_map(bad)
     (tmp_path / "only.map" / "scene.npz").write_bytes(b"truncated")
     with pytest.raises(InputError, match=r"only.map/scene.npz: cannot read \(not an .npz archive"):
         load_map(tmp_path / "only.map")
