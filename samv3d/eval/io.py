@@ -223,7 +223,7 @@ def read_predictions(path: str | Path, frame_names: Sequence[str] | None = None)
         if p.suffix == ".json":
             try:
                 payload = json.loads(p.read_text())
-            except (OSError, json.JSONDecodeError) as e:
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
                 raise InputError(f"{p}: cannot read JSON ({e})") from e
             tr, names, meta = tracks_from_json(payload, str(p), None if frame_names is None else len(frame_names))
             return Predictions(tr, p, "tracks.json", names, meta)

@@ -125,6 +125,9 @@ def test_samv3d_eval_command(tmp_path, capsys):
     assert main(["eval", str(pred), "--gt", str(scene)]) == 2
     assert "frame_names do not match" in capsys.readouterr().err
     assert main(["eval", str(tmp_path / "nope"), "--gt", str(scene)]) == 2
+    (tmp_path / "binary.json").write_bytes(b"\xff\xfe")  # not UTF-8: an input error, not an internal one
+    assert main(["eval", str(tmp_path / "binary.json"), "--gt", str(scene)]) == 2
+    assert "binary.json: cannot read JSON" in capsys.readouterr().err
 
 
 def test_eval_benchmark_command(tmp_path, capsys):
