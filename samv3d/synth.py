@@ -949,8 +949,8 @@ def load_gt(scene_dir: str | Path) -> dict:
     if not fn.is_file():
         raise InputError(f"{fn}: no ground truth (not written by samv3d synth)")
     try:
-        doc = json.loads(fn.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        doc = json.loads(fn.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise InputError(f"{fn}: cannot read ground truth ({e})") from e
     meshes = {}
     for o in doc.get("objects", []):
