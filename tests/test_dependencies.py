@@ -1,0 +1,75 @@
+"""The dependency rules of the brief, checked on the source: one-way imports and a light
+``import samv3d`` / ``samv3d --help``."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+MODEL_CODE = ("torch", "samv3d.models", "samv3d.segment.prompted", "samv3d.segment.every_object",
+              "samv3d.segment.proposals")
+
+
+def _imports(path: Path) -> list[str]:
+    """Every module a file imports (top level or inside functions), absolute names."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    pkg = ".".join(path.relative_to(REPO).with_suffix("").parts[:-1])
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative import: resolve against the file's package
+                base = pkg.split(".")[: len(pkg.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.append(mod)
+            out += [f"{mod}.{a.name}" for a in node.names]
+    return out
+
+
+def _hits(files, banned) -> list[str]:
+    return [f"{f.relative_to(REPO)}: {m}" for f in files for m in _imports(f)
+            if any(m == b or m.startswith(b + ".") for b in banned)]
+
+
+def _py(*folders: str) -> list[Path]:
+    return sorted(p for d in folders for p in (REPO / d).rglob("*.py"))
+
+
+def test_mapping_and_viz_never_import_model_code():
+    assert _hits(_py("mapping", "viz"), MODEL_CODE + ("samv3d.cli", "samv3d.pipeline")) == []
+
+
+def test_models_know_nothing_of_mapping_viz_or_file_io():
+    files = _py("samv3d/models")
+    # the golden-case runner (python -m samv3d.models.parity) writes its outputs atomically: the
+    # one file IO models may do besides reading checkpoints
+    allowed = {"samv3d/models/parity.py": ("samv3d.io.atomic",)}
+    banned = ("mapping", "viz", "samv3d.io", "samv3d.cli", "samv3d.pipeline", "samv3d.segment", "cv2", "PIL", "open3d")
+    hits = [h for h in _hits(files, banned)
+            if not any(h.startswith(f + ": " + a) for f, al in allowed.items() for a in al)]
+    assert hits == []
+
+
+def test_nothing_imports_cli_or_pipeline():
+    files = [f for f in _py("samv3d", "mapping", "viz") if "cli" not in f.relative_to(REPO).parts[:2]
+             and f.name != "__main__.py"]
+    assert _hits(files, ("samv3d.cli", "samv3d.pipeline")) == []
+
+
+@pytest.mark.parametrize("code", [
+    "import samv3d",
+    "from samv3d.cli import build_parser; build_parser().format_help()",
+])
+def test_light_imports(code):
+    probe = f"{code}\nimport sys\nprint(sorted(m for m in ('torch', 'open3d', 'trimesh', 'cv2', 'scipy') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=REPO)
+    assert out.stdout.strip() == "[]", out.stdout
