@@ -69,6 +69,14 @@ class LiftConfig:
         boxes seen at grazing angles, whose faces recede steeply).
     mask_depth_jump : float
         Relative depth jump for ``mask_depth_edge_px``.
+    mask_silhouette_jump : float
+        Mask bleeding past a silhouette, by regions: cut each mask along the frame's depth
+        discontinuities (4-neighbours whose depth differs by more than this, relative); the
+        parts cut off from the mask's largest part that lie behind it (median depth farther by
+        more than this) are background seen past the object's outline or through a hole; their
+        pixels keep their points but cast no vote (counted as ``mask_depth_edge``). Unlike
+        ``mask_depth_edge_px`` it does not touch steep but continuous surfaces (a box face at a
+        grazing angle). 0 disables.
     boundary_erosion_px : int
         Mask-boundary erosion radius in pixels: pixels within this Chebyshev distance of a
         boundary between two different labels (object/object or object/background) carry no
@@ -93,6 +101,7 @@ class LiftConfig:
     flying_pixel_jump: float = 0.05
     mask_depth_edge_px: int = 0
     mask_depth_jump: float = 0.05
+    mask_silhouette_jump: float = 0.0
     boundary_erosion_px: int = 0
     boundary_mode: str = "abstain"
     boundary_soft_px: float = 0.0
@@ -113,6 +122,8 @@ class LiftConfig:
             raise ValueError(f"LiftConfig.mask_depth_edge_px must be a non-negative integer, got {self.mask_depth_edge_px}")
         if not 0.0 < self.mask_depth_jump < 1.0:
             raise ValueError(f"LiftConfig.mask_depth_jump must be in (0, 1), got {self.mask_depth_jump}")
+        if not (0.0 <= self.mask_silhouette_jump < 1.0):
+            raise ValueError(f"LiftConfig.mask_silhouette_jump must be in [0, 1), got {self.mask_silhouette_jump}")
         if self.boundary_mode not in ("abstain", "drop"):
             raise ValueError(f"LiftConfig.boundary_mode must be 'abstain' or 'drop', got {self.boundary_mode!r}")
         if not (self.boundary_soft_px >= 0 and math.isfinite(self.boundary_soft_px)):

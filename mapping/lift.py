@@ -314,6 +314,73 @@ def _mask_depth_edges(d, valid, mpix, mk, W, r, jump):
     return out
 
 
+def _depth_edges(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+    """(H, W) bool: both sides of every depth discontinuity (a 4-neighbour whose depth differs
+    by more than ``jump`` relative to the nearer one) and invalid pixels."""
+    e = ~valid
+    dd = np.where(valid, d, np.nan).astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        for a, b in ((dd[:, 1:], dd[:, :-1]), (dd[1:, :], dd[:-1, :])):
+            j = np.abs(a - b) > jump * np.fmin(a, b)
+            if a.shape[1] != dd.shape[1]:
+                e[:, 1:] |= j
+                e[:, :-1] |= j
+            else:
+                e[1:, :] |= j
+                e[:-1, :] |= j
+    return e
+
+
+def _behind_silhouette(d, valid, mpix, mk, W, jump):
+    """(P,) bool over the (pixel, mask) pairs: the pixel lies in a part of its mask that is cut
+    off from the mask's largest part by depth discontinuities and lies behind it (median depth
+    more than ``jump`` relative farther): a mask bled past the object's silhouette onto the
+    background (or into a hole of the object). Parts in front (a handle) are kept."""
+    import cv2
+
+    out = np.zeros(len(mpix), dtype=bool)
+    H = d.shape[0]
+    edge = _depth_edges(d, valid, jump)
+    order = np.argsort(mk, kind="stable")
+    ks = mk[order]
+    starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+    ends = np.r_[starts[1:], len(ks)]
+    df = d.reshape(-1)
+    ef = edge.reshape(-1)
+    for s0, e0 in zip(starts, ends):
+        sel = order[s0:e0]
+        fl = mpix[sel]
+        core = ~ef[fl]
+        if core.sum() < 2:
+            continue
+        vv, uu = fl // W, fl % W
+        y0, x0 = int(vv.min()), int(uu.min())
+        win = np.zeros((int(vv.max()) - y0 + 1, int(uu.max()) - x0 + 1), np.uint8)
+        win[vv[core] - y0, uu[core] - x0] = 1
+        n, lab = cv2.connectedComponents(win, connectivity=4)
+        if n <= 2:
+            continue
+        comp = lab[vv - y0, uu - x0]  # 0 for edge pixels
+        cnt = np.bincount(comp[core], minlength=n)
+        main = int(np.argmax(cnt[1:])) + 1
+        z = df[fl]
+        zmain = float(np.median(z[comp == main]))
+        med = np.zeros(n)
+        oc = np.argsort(comp, kind="stable")
+        cs = comp[oc]
+        b = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+        for i0, i1 in zip(b, np.r_[b[1:], len(cs)]):
+            c = int(cs[i0])
+            if c > 0:
+                med[c] = np.median(z[oc[i0:i1]])
+        far = med > zmain * (1.0 + jump)
+        far[0] = False
+        if far.any():
+            # the far side of the cut itself (edge pixels behind the main part) goes with it
+            out[sel] = far[comp] | ((comp == 0) & (z > zmain * (1.0 + jump)))
+    return out
+
+
 def _boundary_weight(code_map: np.ndarray, soft_px: float) -> np.ndarray:
     """(H, W) float32 evidence weight ``clip((dist + 0.5) / soft_px, 0.05, 1)`` where ``dist`` is
     the Euclidean pixel distance to the nearest label change (both sides of an edge are at 0)."""
@@ -492,6 +559,16 @@ def _lift_one(
                 flag = flag.reshape(H, W)
                 report["mask_depth_edge"] = int((keep & flag).sum())
                 labelled_full = ~flag
+        if cfg.mask_silhouette_jump > 0 and len(mpix):
+            bad = _behind_silhouette(d, valid, mpix, mk, W, float(cfg.mask_silhouette_jump))
+            if bad.any():
+                flag = np.zeros(H * W, dtype=bool)
+                flag[mpix[bad]] = True
+                flag = flag.reshape(H, W)
+                if labelled_full is not None:
+                    flag &= labelled_full
+                report["mask_depth_edge"] += int((keep & flag).sum())
+                labelled_full = ~flag if labelled_full is None else labelled_full & ~flag
         if cfg.boundary_erosion_px > 0 or cfg.boundary_soft_px > 0:
             # exclusive code map, best score on top (as Tracks.label_map), local codes 1..n
             code = np.zeros(H * W, dtype=np.uint16 if len(masks) < 65535 else np.int32)

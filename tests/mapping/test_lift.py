@@ -202,3 +202,27 @@ def test_mask_bleeding_past_a_silhouette_abstains():
     assert len(pts) == H * W  # geometry kept
     off = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=0))
     assert off.report["mask_depth_edge"] == 0 and off.labelled.all()
+
+
+def test_mask_parts_behind_a_silhouette_abstain():
+    depth = np.full((1, H, W), 3.0, np.float32)
+    depth[0, :, :10] = 1.0  # near object in columns 0..9, background behind
+    depth[0, :, 20:] = np.linspace(1.0, 2.0, W - 20)[None, :]  # a steep but continuous ramp
+    m = np.zeros((H, W), bool)
+    m[4:12, 2:16] = True  # object mask bleeding 6 columns onto the far background
+    ramp = np.zeros((H, W), bool)
+    ramp[14:20, 20:32] = True  # a mask on the ramp: one connected surface, nothing cut off
+    tr = Tracks.from_masks(np.stack([m[None], ramp[None]]))
+    g = _geometry(depth)
+    pts = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_silhouette_jump=0.05))
+    idx = pts.pixel_index(0)
+    # columns 10..15 lie behind the object's silhouette: kept as geometry, no vote
+    assert not pts.labelled[idx[4:12, 10:16]].any()
+    assert pts.labelled[idx[4:12, 2:10]].all() and pts.labelled[idx[14:20, 20:32]].all()
+    assert pts.report["mask_depth_edge"] == 8 * 6 and len(pts) == H * W
+    # the same bleed onto a *nearer* surface (in front of the object) is kept
+    depth2 = depth.copy()
+    depth2[0, :, 10:20] = 0.5
+    p2 = lift(_geometry(depth2), tr, config=LiftConfig(flying_pixel_jump=0, mask_silhouette_jump=0.05))
+    assert p2.report["mask_depth_edge"] == 0 and p2.labelled.all()
+    assert lift(g, tr, config=LiftConfig(flying_pixel_jump=0)).report["mask_depth_edge"] == 0

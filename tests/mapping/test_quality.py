@@ -118,18 +118,20 @@ def test_missing_masks_do_not_erase_objects():
 
 def test_degraded_masks():
     # +-3 px boundary jitter, 10 % object-views dropped, 5 % of pixels flipped to a neighbour.
-    # Measured, seeds 0-5 (mean / worst object), FuseConfig defaults -> smooth_iterations=1:
-    #   160x120, 5 views: mean 0.64-0.75 -> 0.66-0.77, worst 0.44-0.69 -> 0.48-0.72
+    # Measured, seeds 0-5 (mean / worst object), defaults -> LiftConfig(mask_silhouette_jump=0.05)
+    # + FuseConfig(smooth_iterations=1) (both leave the ground-truth-mask IoU unchanged or higher):
+    #   160x120, 5 views: mean 0.64-0.75 -> 0.68-0.78, worst 0.44-0.69 -> 0.50-0.73
     #   320x240, 8 views: mean 0.81-0.86 -> 0.82-0.87, worst 0.65-0.77 -> 0.67-0.77
     # The bar (every object >= 0.8) is NOT met at either size; this pins what is achieved
-    # and that the 3D majority hole filling helps.
+    # and that the two noise filters help.
     s = _scene(0, size=(320, 240), views=8)
     sc = s.scene
     tr = Tracks.from_label_maps(degrade(sc.labels, 0))
-    m = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=VS, smooth_iterations=1))
+    m = fuse(sc.geometry, tr, sc.frames, LiftConfig(mask_silhouette_jump=0.05),
+             FuseConfig(voxel_size=VS, smooth_iterations=1))
     base = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
     iou, iou0 = best_ious(s, m), best_ious(s, base)
     v, v0 = np.array(list(iou.values())), np.array(list(iou0.values()))
-    assert v.mean() >= 0.84 and v.min() >= 0.71, iou
-    assert v.mean() > v0.mean() + 0.005 and v.min() >= v0.min(), (iou, iou0)
-    assert m.meta["fuse"]["smoothed"]["filled"] > 0
+    assert v.mean() >= 0.845 and v.min() >= 0.705, iou
+    assert v.mean() > v0.mean() + 0.01 and v.min() >= v0.min(), (iou, iou0)
+    assert m.meta["fuse"]["smoothed"]["filled"] > 0 and m.meta["lift"]["mask_depth_edge"] > 0
