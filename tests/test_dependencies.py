@@ -73,3 +73,14 @@ def test_light_imports(code):
     probe = f"{code}\nimport sys\nprint(sorted(m for m in ('torch', 'open3d', 'trimesh', 'cv2', 'scipy') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=REPO)
     assert out.stdout.strip() == "[]", out.stdout
+
+
+def test_every_torch_load_is_weights_only():
+    bad = []
+    for f in _py("samv3d", "mapping", "viz", "benchmarks"):
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Call) and ast.unparse(node.func) == "torch.load":
+                kw = {k.arg: k.value for k in node.keywords}
+                if not (isinstance(kw.get("weights_only"), ast.Constant) and kw["weights_only"].value is True):
+                    bad.append(f"{f.relative_to(REPO)}:{node.lineno}")
+    assert bad == []
