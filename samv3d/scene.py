@@ -37,6 +37,8 @@ __all__ = [
     "check_shape",
     "orthonormalize_pose",
     "invert_pose",
+    "look_at",
+    "intrinsics_from_fov",
 ]
 
 
@@ -69,6 +71,51 @@ def invert_pose(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, t)
     out[..., 3, 3] = 1.0
     return out
+
+
+def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """(4, 4) float64 OpenCV camera-from-world of a camera at ``eye`` looking at ``target``.
+
+    Conventions: camera x right, y down, z forward (towards ``target``); ``up`` (3,) is the world
+    direction that appears up in the image (camera ``-y``); it must not be parallel to the viewing
+    direction (``ValueError``; ``viz.camera.look_at`` picks a perpendicular one instead).
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    target = np.asarray(target, dtype=np.float64)
+    up = np.asarray(up, dtype=np.float64)
+    check_shape("eye", eye, (3,))
+    check_shape("target", target, (3,))
+    check_shape("up", up, (3,))
+    z = target - eye
+    n = np.linalg.norm(z)
+    if not np.isfinite(n) or n < 1e-12:
+        raise ValueError(f"look_at: eye and target coincide (or are not finite): {eye.tolist()}, {target.tolist()}")
+    z = z / n
+    x = np.cross(z, up)  # right = forward x up, so that y = forward x right points down
+    nx = np.linalg.norm(x)
+    if not np.isfinite(nx) or nx < 1e-9:
+        raise ValueError("look_at: viewing direction is parallel to up (or up is zero)")
+    x = x / nx
+    R = np.stack([x, np.cross(z, x), z])  # rows = camera axes in world coordinates
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ eye
+    return T
+
+
+def intrinsics_from_fov(size: Sequence[int], fov_deg: float = 60.0) -> np.ndarray:
+    """(3, 3) float64 ``K`` of a centred square-pixel pinhole with horizontal field of view ``fov_deg``.
+
+    Conventions: ``size`` is (H, W); integer pixel centres, so the principal point is
+    ``((W - 1) / 2, (H - 1) / 2)`` and ``fx = fy = (W / 2) / tan(fov / 2)``.
+    """
+    H, W = (int(s) for s in size)
+    if H <= 0 or W <= 0:
+        raise ValueError(f"size must be positive (H, W), got {tuple(size)}")
+    if not 1.0 <= fov_deg <= 170.0:
+        raise ValueError(f"fov_deg must be in [1, 170], got {fov_deg}")
+    f = 0.5 * W / np.tan(np.radians(fov_deg) / 2)
+    return np.array([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
 
 
 def orthonormalize_pose(T: np.ndarray, tol: float = 1e-2, what: str = "pose") -> np.ndarray:

@@ -26,7 +26,8 @@ from typing import Sequence
 
 import numpy as np
 
-from samv3d.scene import Cameras, Frames, Geometry, Scene, check_shape, invert_pose
+from samv3d.scene import Cameras, Frames, Geometry, Scene, check_shape, invert_pose, look_at
+from samv3d.scene import intrinsics_from_fov as intrinsics_from_fov_hw
 
 __all__ = [
     "SynthObject",
@@ -57,45 +58,13 @@ _GAP = 0.015  # minimum clearance between non-touching objects (metres)
 
 
 def intrinsics_from_fov(width: int, height: int, hfov_deg: float) -> np.ndarray:
-    """3x3 pinhole ``K`` with horizontal field of view ``hfov_deg``, square pixels, centred.
+    """3x3 pinhole ``K`` with horizontal field of view ``hfov_deg``, square pixels, centred
+    (:func:`samv3d.scene.intrinsics_from_fov` with the size given as width, height).
 
     Conventions: integer pixel centres, so the principal point is ``((W-1)/2, (H-1)/2)`` and the
     image spans ``[-0.5, W-0.5]``; ``fx = (W/2) / tan(hfov/2)``.
     """
-    if width <= 0 or height <= 0:
-        raise ValueError(f"image size must be positive, got {width}x{height}")
-    if not 1.0 <= hfov_deg <= 170.0:
-        raise ValueError(f"hfov_deg must be in [1, 170], got {hfov_deg}")
-    f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-    return np.array([[f, 0.0, (width - 1) / 2.0], [0.0, f, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
-
-
-def look_at(eye: Sequence[float], target: Sequence[float], up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
-    """OpenCV camera-from-world 4x4 of a camera at ``eye`` looking at ``target``.
-
-    Conventions: camera x right, y down, z forward (towards ``target``); ``up`` is the world's up
-    direction (it must not be parallel to the viewing direction).
-    """
-    eye = np.asarray(eye, dtype=np.float64)
-    target = np.asarray(target, dtype=np.float64)
-    up = np.asarray(up, dtype=np.float64)
-    check_shape("eye", eye, (3,))
-    check_shape("target", target, (3,))
-    f = target - eye
-    n = np.linalg.norm(f)
-    if n < 1e-12:
-        raise ValueError("look_at: eye and target coincide")
-    f = f / n
-    r = np.cross(f, up)
-    if np.linalg.norm(r) < 1e-9:
-        raise ValueError("look_at: viewing direction is parallel to up")
-    r = r / np.linalg.norm(r)
-    d = np.cross(f, r)
-    R = np.stack([r, d, f])  # rows = camera axes in world coords -> cam_from_world rotation
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ eye
-    return T
+    return intrinsics_from_fov_hw((height, width), hfov_deg)
 
 
 # --------------------------------------------------------------------------------------------

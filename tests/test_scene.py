@@ -253,6 +253,26 @@ def test_poses():
     np.testing.assert_allclose(orthonormalize_pose(L, tol=1e-9), L, atol=1e-12)
 
 
+def test_look_at_and_intrinsics_from_fov_share_one_implementation():
+    import samv3d.scene as scene
+    import samv3d.synth as synth
+    import viz.camera as vcam
+
+    assert synth.look_at is scene.look_at and vcam.intrinsics_from_fov is scene.intrinsics_from_fov
+    K = scene.intrinsics_from_fov((120, 160), 90.0)  # (H, W)
+    np.testing.assert_allclose(K, [[80.0, 0, 79.5], [0, 80.0, 59.5], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_array_equal(synth.intrinsics_from_fov(160, 120, 90.0), K)  # synth's (W, H) order
+    T = scene.look_at([0.0, -2.0, 1.0], [0.0, 0.0, 0.0])
+    uv, z = Cameras(K, T, (120, 160)).project(np.zeros((1, 3)), 0)
+    np.testing.assert_allclose(uv, [[79.5, 59.5]], atol=1e-9)  # target at the principal point
+    assert z[0] == pytest.approx(np.sqrt(5.0))
+    with pytest.raises(ValueError, match="parallel"):
+        scene.look_at([0, 0, 1], [0, 0, 0])
+    np.testing.assert_allclose(vcam.look_at([0, 0, 1], [0, 0, 0])[:3, 2], [0, 0, -1])  # viz picks another up
+    with pytest.raises(ValueError, match=r"eye must have shape \(3\)"):
+        scene.look_at([0, 0], [0, 0, 0])
+
+
 def test_geometry_and_frames_validation():
     cams = _cams(2, H=6, W=8)
     with pytest.raises(ValueError, match="sizes must all be"):

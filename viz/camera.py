@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from samv3d.scene import Cameras, check_shape
+from samv3d.scene import Cameras, check_shape, intrinsics_from_fov
+from samv3d.scene import look_at as _look_at
 
 __all__ = [
     "look_at",
@@ -49,8 +50,8 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
     -------
     (4, 4) float64 OpenCV camera-from-world (z forward towards ``target``, y down).
 
-    Conventions: OpenCV camera-from-world; ``up`` must not be parallel to the view direction
-    (a nearly parallel ``up`` is replaced by a perpendicular one).
+    Conventions: OpenCV camera-from-world (:func:`samv3d.scene.look_at`), except that a nearly
+    parallel ``up`` is replaced by a perpendicular one instead of raising (top-down views).
     """
     eye = np.asarray(eye, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
@@ -62,28 +63,7 @@ def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
         # looking straight along up: pick any perpendicular direction as "up"
         alt = np.eye(3)[int(np.argmin(np.abs(z)))]
         up = _unit(alt - np.dot(alt, z) * z, "up")
-    x = _unit(np.cross(z, up), "right")  # right = forward x up  (y down = -up)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])  # rows: camera axes in world
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = -R @ eye
-    return T
-
-
-def intrinsics_from_fov(size: tuple[int, int], fov_deg: float = 60.0) -> np.ndarray:
-    """3x3 ``K`` of a square-pixel pinhole with horizontal field of view ``fov_deg``.
-
-    Conventions: size (H, W); integer pixel centres, so the principal point is
-    ``((W - 1) / 2, (H - 1) / 2)``.
-    """
-    H, W = (int(s) for s in size)
-    if H <= 0 or W <= 0:
-        raise ValueError(f"size must be positive (H, W), got {size}")
-    if not 1.0 <= fov_deg <= 170.0:
-        raise ValueError(f"fov_deg must be in [1, 170], got {fov_deg}")
-    f = 0.5 * W / np.tan(np.radians(fov_deg) / 2)
-    return np.array([[f, 0.0, (W - 1) / 2], [0.0, f, (H - 1) / 2], [0.0, 0.0, 1.0]])
+    return _look_at(eye, target, up)
 
 
 def estimate_up(cameras: Cameras | None) -> np.ndarray:
