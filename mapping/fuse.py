@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -113,6 +114,128 @@ def auto_voxel_size(geometry: Geometry, max_frames: int = 8, stride: int = 4) ->
 # --------------------------------------------------------------------------------------------
 # streaming accumulator
 # --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _FrameVotes:
+    """One frame's votes reduced to its (voxel, label) pairs (see :func:`_reduce_frame`)."""
+
+    n_points: int
+    frame: int
+    counts: np.ndarray | None  # (track, frame, pixels) rows
+    present_k: np.ndarray  # track indices with a mask in the frame
+    inst_code: np.ndarray  # (P,) k + 1 per pair (0 for background pairs)
+    is_inst: np.ndarray  # (P,) bool
+    gk: np.ndarray  # (V,) sorted packed voxel keys of the frame's voxels
+    pair_vox: np.ndarray  # (P,) index into gk
+    masked_v: np.ndarray  # (V,) masked points per voxel
+    Sv: np.ndarray  # (9, V) per voxel: weight, x y z, r g b, conf, points
+    Sp: np.ndarray  # (9, P) per pair: weight, x y z, r g b, points, views
+
+
+def _reduce_frame(pts: LiftedPoints, voxel_size: float, use_confidence: bool, background_weight: float):
+    """The per-frame half of :meth:`VoxelVotes.add` for one frame whose points lie in at most one
+    mask each (label maps, NMS'd masks); ``None`` for other batches (the general path).
+
+    The same rows as the general path (one per point: its mask's code or the frame's
+    background code), reduced with one sort of the raster-order runs of packed
+    ``(voxel, label)`` keys and float64 ``bincount`` sums over the resulting compact pair ids
+    (no per-column ``reduceat`` over all points, no float32 partial sums). Pure (no accumulator
+    state), so fusion runs it in its own thread between lifting and accumulating.
+    """
+    M = len(pts)
+    K = len(pts.track_ids)
+    mt = pts.mask_track
+    if M == 0 or K >= BG_FLAG:
+        return None
+    nm = np.diff(pts.mask_ptr)
+    if len(mt) and int(nm.max()) > 1:
+        return None
+    frame = int(pts.frame[0])
+    if int(pts.frame.min()) != frame or int(pts.frame.max()) != frame:
+        return None
+    has = nm > 0
+    if len(mt):
+        c = np.bincount(mt, minlength=K)
+        present_k = np.flatnonzero(c)
+        counts = np.stack([present_k, np.full(len(present_k), frame), c[present_k]], axis=1).astype(np.int64)
+    else:
+        present_k = np.zeros(0, np.int64)
+        counts = None
+    # vote weight per point (float32 products as in the general path)
+    cw = pts.conf * pts.weight if use_confidence else np.ones(M, np.float32) * pts.weight
+    w = np.where(pts.labelled, np.float32(background_weight), np.float32(0.0))
+    w *= cw
+    # local label code: 0 = background / abstain, 1.. = the frame's masks (compact)
+    lut = np.zeros(K + 1, np.int64)
+    lut[present_k + 1] = np.arange(1, len(present_k) + 1)
+    lcode = np.zeros(M, np.int64)
+    if len(mt):
+        w[has] = cw[has] * pts.mask_score
+        lcode[has] = lut[mt + 1]
+    cb = _bits(len(present_k))
+    # voxel coordinates: floor(p / voxel_size) in float32, as the general path
+    vs32 = np.float32(voxel_size)
+    xyz = pts.xyz
+    g = []
+    lo = np.zeros(3, np.int64)
+    ext = []
+    tmp = np.empty(M, np.float32)
+    for i in range(3):  # per axis: contiguous 1-D passes (numpy is slow on (M, 3) reductions)
+        np.divide(xyz[:, i], vs32, out=tmp)
+        np.floor(tmp, out=tmp)
+        gi = tmp.astype(np.int64)
+        lo[i] = gi.min()
+        gi -= lo[i]
+        ext.append(int(gi.max()))
+        g.append(gi)
+    bx, by, bz = (_bits(e) for e in ext)
+    if bx + by + bz + cb > 63:  # pragma: no cover
+        raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
+    key = g[0]
+    key <<= by + bz + cb
+    g[1] <<= bz + cb
+    key |= g[1]
+    g[2] <<= cb
+    key |= g[2]
+    key |= lcode
+    del g
+    # runs of equal keys in raster order (neighbouring pixels share voxels), one sort of runs
+    rs = np.flatnonzero(key[1:] != key[:-1])
+    rs += 1
+    rs = np.concatenate([[0], rs])
+    kr = key[rs]
+    o = np.argsort(kr, kind="stable")
+    ks = kr[o]
+    newp = np.empty(len(ks), bool)
+    newp[0] = True
+    np.not_equal(ks[1:], ks[:-1], out=newp[1:])
+    kp = ks[newp]  # sorted unique (voxel, label) keys of this frame
+    P = len(kp)
+    pid_run = np.empty(len(rs), np.int64)
+    pid_run[o] = np.cumsum(newp) - 1
+    pid = np.repeat(pid_run, np.diff(np.append(rs, M)))
+    # per-pair sums (float64): weight, x y z, r g b, conf, points
+    Sp = np.empty((9, P), np.float64)
+    Sp[0] = np.bincount(pid, weights=w, minlength=P)
+    for i in range(3):
+        Sp[1 + i] = np.bincount(pid, weights=xyz[:, i], minlength=P)
+        Sp[4 + i] = np.bincount(pid, weights=pts.rgb[:, i], minlength=P)
+    Sp[7] = np.bincount(pid, weights=pts.conf, minlength=P)
+    Sp[8] = np.bincount(pid, minlength=P)
+    kv = kp >> cb
+    lc = kp & ((1 << cb) - 1)
+    vs_ = np.flatnonzero(np.r_[True, kv[1:] != kv[:-1]])
+    Sv = np.add.reduceat(Sp, vs_, axis=1)  # per voxel
+    pair_vox = np.repeat(np.arange(len(vs_)), np.diff(np.r_[vs_, P]))
+    is_inst = lc > 0
+    masked_v = np.bincount(pair_vox[is_inst], weights=Sp[8, is_inst], minlength=len(vs_))
+    inst_code = np.r_[0, present_k + 1]  # local code -> k + 1
+    vl = kv[vs_]
+    gk = pack_keys(np.stack([vl >> (by + bz), (vl >> bz) & ((1 << by) - 1), vl & ((1 << bz) - 1)], axis=1) + lo)
+    Sp[7] = Sp[8]
+    Sp[8] = 1.0  # rows: weight, x y z, r g b, points, views
+    return _FrameVotes(M, frame, counts, present_k, inst_code[lc], is_inst, gk, pair_vox, masked_v, Sv, Sp)
 
 
 class VoxelVotes:
@@ -209,11 +332,12 @@ class VoxelVotes:
         K = len(pts.track_ids)
         if K >= BG_FLAG:
             raise ValueError(f"more than {BG_FLAG - 1} tracks are not supported")
-        if len(pts.mask_track) == 0 or int(nm.max()) <= 1:
-            f0, f1 = int(pts.frame.min()), int(pts.frame.max())
-            if f0 == f1:  # one frame, at most one mask per point (label maps, NMS'd masks)
-                self._add_frame(pts, nm > 0, K, f0)
-                return
+        r = _reduce_frame(pts, self.voxel_size, self.use_confidence, self.background_weight)
+        if r is not None:  # one frame, at most one mask per point (label maps, NMS'd masks)
+            self.n_frames -= 1
+            self.n_points -= M
+            self._add_frame(r)
+            return
         code_of_track = np.arange(1, K + 1, dtype=np.int64)
         # per-track pixel counts in this batch (labelled points only)
         if len(pts.mask_track):
@@ -333,107 +457,24 @@ class VoxelVotes:
         if self._buffered > max(1_000_000, len(self._tab_k)):  # amortised: table at most doubles
             self._consolidate()
 
-    def _add_frame(self, pts: LiftedPoints, has: np.ndarray, K: int, frame: int) -> None:
-        """:meth:`add` for one frame whose points lie in at most one mask each.
-
-        The same rows as the general path (one per point: its mask's code or the frame's
-        background code), reduced with one sort of the raster-order runs of packed
-        ``(voxel, label)`` keys and float64 ``bincount`` sums over the resulting compact pair ids
-        (no per-column ``reduceat`` over all points, no float32 partial sums).
-        """
-        M = len(pts)
-        mt = pts.mask_track
-        if len(mt):
-            c = np.bincount(mt, minlength=K)
-            k = np.flatnonzero(c)
-            self.track_frame_counts.append(np.stack([k, np.full(len(k), frame), c[k]], axis=1).astype(np.int64))
-            present_k = k
-        else:
-            present_k = np.zeros(0, np.int64)
-        sid = self._signature(present_k)
-        # vote weight per point (float32 products as in the general path)
-        cw = pts.conf * pts.weight if self.use_confidence else np.ones(M, np.float32) * pts.weight
-        w = np.where(pts.labelled, np.float32(self.background_weight), np.float32(0.0))
-        w *= cw
-        # local label code: 0 = background / abstain, 1.. = the frame's masks (compact)
-        lut = np.zeros(K + 1, np.int64)
-        lut[present_k + 1] = np.arange(1, len(present_k) + 1)
-        lcode = np.zeros(M, np.int64)
-        if len(mt):
-            w[has] = cw[has] * pts.mask_score
-            lcode[has] = lut[mt + 1]
-        cb = _bits(len(present_k))
-        # voxel coordinates: floor(p / voxel_size) in float32, as the general path
-        vs32 = np.float32(self.voxel_size)
-        xyz = pts.xyz
-        g = []
-        lo = np.zeros(3, np.int64)
-        ext = []
-        tmp = np.empty(M, np.float32)
-        for i in range(3):  # per axis: contiguous 1-D passes (numpy is slow on (M, 3) reductions)
-            np.divide(xyz[:, i], vs32, out=tmp)
-            np.floor(tmp, out=tmp)
-            gi = tmp.astype(np.int64)
-            lo[i] = gi.min()
-            gi -= lo[i]
-            ext.append(int(gi.max()))
-            g.append(gi)
-        bx, by, bz = (_bits(e) for e in ext)
-        if bx + by + bz + cb > 63:  # pragma: no cover
-            raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
-        key = g[0]
-        key <<= by + bz + cb
-        g[1] <<= bz + cb
-        key |= g[1]
-        g[2] <<= cb
-        key |= g[2]
-        key |= lcode
-        del g
-        # runs of equal keys in raster order (neighbouring pixels share voxels), one sort of runs
-        rs = np.flatnonzero(key[1:] != key[:-1])
-        rs += 1
-        rs = np.concatenate([[0], rs])
-        kr = key[rs]
-        o = np.argsort(kr, kind="stable")
-        ks = kr[o]
-        newp = np.empty(len(ks), bool)
-        newp[0] = True
-        np.not_equal(ks[1:], ks[:-1], out=newp[1:])
-        kp = ks[newp]  # sorted unique (voxel, label) keys of this frame
-        P = len(kp)
-        pid_run = np.empty(len(rs), np.int64)
-        pid_run[o] = np.cumsum(newp) - 1
-        pid = np.repeat(pid_run, np.diff(np.append(rs, M)))
-        # per-pair sums (float64): weight, x y z, r g b, conf, points
-        Sp = np.empty((9, P), np.float64)
-        Sp[0] = np.bincount(pid, weights=w, minlength=P)
-        for i in range(3):
-            Sp[1 + i] = np.bincount(pid, weights=xyz[:, i], minlength=P)
-            Sp[4 + i] = np.bincount(pid, weights=pts.rgb[:, i], minlength=P)
-        Sp[7] = np.bincount(pid, weights=pts.conf, minlength=P)
-        Sp[8] = np.bincount(pid, minlength=P)
-        kv = kp >> cb
-        lc = kp & ((1 << cb) - 1)
-        vs_ = np.flatnonzero(np.r_[True, kv[1:] != kv[:-1]])
-        Sv = np.add.reduceat(Sp, vs_, axis=1)  # per voxel
-        pair_vox = np.repeat(np.arange(len(vs_)), np.diff(np.r_[vs_, P]))
-        is_inst = lc > 0
-        masked_v = np.bincount(pair_vox[is_inst], weights=Sp[8, is_inst], minlength=len(vs_))
-        inst_code = np.r_[0, present_k + 1]  # local code -> k + 1
-        pcode = np.where(is_inst, inst_code[lc], BG_FLAG | sid)
-        vl = kv[vs_]
-        gk = pack_keys(np.stack([vl >> (by + bz), (vl >> bz) & ((1 << by) - 1), vl & ((1 << bz) - 1)], axis=1) + lo)
-        ids = self._voxel_ids(gk)
+    def _add_frame(self, r: "_FrameVotes") -> None:
+        """Accumulate one frame reduced by :func:`_reduce_frame`."""
+        self.n_frames += 1
+        self.n_points += r.n_points
+        if r.counts is not None:
+            self.track_frame_counts.append(r.counts)
+        sid = self._signature(r.present_k)
+        pcode = np.where(r.is_inst, r.inst_code, BG_FLAG | sid)
+        Sv = r.Sv
+        ids = self._voxel_ids(r.gk)
         self.sum_xyz[ids] += Sv[1:4].T
         self.sum_rgb[ids] += Sv[4:7].T
         self.sum_conf[ids] += Sv[7]
-        self.masked[ids] += np.rint(masked_v).astype(np.int32)
+        self.masked[ids] += np.rint(r.masked_v).astype(np.int32)
         self.count[ids] += np.rint(Sv[8]).astype(np.int32)
-        self._vk.append((ids[pair_vox] << _CODE_BITS) | pcode)
-        Sp[7] = Sp[8]
-        Sp[8] = 1.0
-        self._vw.append(Sp)  # rows: weight, x y z, r g b, points, views
-        self._buffered += P
+        self._vk.append((ids[r.pair_vox] << _CODE_BITS) | pcode)
+        self._vw.append(r.Sp)
+        self._buffered += r.Sp.shape[1]
         if self._buffered > max(1_000_000, len(self._tab_k)):  # amortised: table at most doubles
             self._consolidate()
 
@@ -808,10 +849,17 @@ def fuse_points(
     acc = VoxelVotes(voxel_size, cfg.use_confidence, cfg.background_weight)
     lrep: dict[str, int] = dict(lift_report or {})
     ids_seen = None
-    for b in _prefetch(batches):
+    def reduced(it):  # per-frame reduction in its own thread (pure numpy, releases the GIL)
+        for b in it:
+            yield b, _reduce_frame(b, acc.voxel_size, acc.use_confidence, acc.background_weight)
+
+    for b, r in _prefetch(reduced(_prefetch(batches))):
         if ids_seen is None:
             ids_seen = b.track_ids
-        acc.add(b)
+        if r is not None:
+            acc._add_frame(r)
+        else:
+            acc.add(b)
         for k, v in b.report.items():
             lrep[k] = lrep.get(k, 0) + int(v)
     t_stream = time.perf_counter() - t0
