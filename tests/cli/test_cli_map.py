@@ -105,11 +105,26 @@ def test_config_file_and_flags(small_scene, tmp_path):
     assert samv3d.load_map(out2).voxel_size == pytest.approx(0.03)
 
 
-def test_repair_flag_runs(small_scene, tmp_path):
+def test_repair_flag_fixes_an_injected_swap(small_scene, tmp_path):
+    import cv2
+
+    from samv3d.io.images import write_labels_png
+
+    scene = _copy(small_scene, tmp_path / "swapped")
+    f = scene / "labels" / "000001.png"
+    lab = cv2.imread(str(f), cv2.IMREAD_UNCHANGED).astype(np.int32)
+    ids = [i for i in np.unique(lab) if i > 0][:2]
+    assert len(ids) == 2
+    swapped = lab.copy()
+    swapped[lab == ids[0]], swapped[lab == ids[1]] = ids[1], ids[0]  # two objects' ids swapped in one view
+    write_labels_png(f, swapped)
     out = tmp_path / "r" / "scene.ply"
-    assert main(["map", str(small_scene), "-o", str(out), "--masks", "labels", "--repair", "--no-mesh", "--no-render", "-q"]) == 0
-    cons = json.loads((out.with_suffix(".map") / "consistency.json").read_text())
-    assert "before_repair" in cons["summary"] or cons["summary"]["counts"]["ok"] == cons["summary"]["n_checked"]
+    assert main(["map", str(scene), "-o", str(out), "--masks", "labels", "--repair", "--no-mesh", "--no-render", "-q"]) == 0
+    summary = json.loads((out.with_suffix(".map") / "consistency.json").read_text())["summary"]
+    before = summary["before_repair"]
+    assert before["counts"]["swap"] >= 1 and summary["counts"]["swap"] == 0
+    assert summary["counts"]["ok"] > before["counts"]["ok"]
+    assert any(r[1] == 1 and r[2] == "swap" for r in summary["repair"]["reprojected"])  # frame 1 re-assigned
 
 
 # ----------------------------------------------------------------------------------------------
