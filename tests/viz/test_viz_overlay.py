@@ -47,7 +47,7 @@ def test_contact_sheet_and_side_by_side_layout():
     sheet = contact_sheet([img] * 5, names=[f"f{i}" for i in range(5)], thumb_width=40, gap=2)
     th = 30 + add_title(np.zeros((30, 40, 3), np.uint8), "x").shape[0] - 30  # thumb height with title
     assert sheet.shape == (2 * th + 2, 3 * 40 + 2 * 2, 3)
-    assert sheet[:, -40:].max() == 0 or sheet[th + 2 :, -40:].max() == 0  # 6th cell is empty
+    assert sheet[:th, -40:].max() > 0 and sheet[th + 2 :, -40:].max() == 0  # 3rd cell drawn, 6th cell empty
     sbs = side_by_side(img, lab, np.zeros_like(lab), titles=("SAM-V", "baseline"))
     assert sbs.shape[1] == 2 * 80 + 4
     h = sbs.shape[0] - 60
