@@ -277,6 +277,11 @@ def run(args) -> int:
             skipped[name] = str(e).splitlines()[0] if str(e) else "missing weights"
             log.warning("compare: skipping %s: %s", name, skipped[name])
             continue
+        except InputError as e:
+            if "unknown key" in str(e) and len(methods) > 1 and set(seg_opts.extra) - set(opts.segment.get(name) or {}):
+                raise InputError(f"{e} ([segment] keys go to every method: move the keys only some methods know "
+                                 "into [segment.<method>] tables)") from None
+            raise
         t_seg = time.perf_counter() - t0
         if tracks.n_frames != len(scene.frames):
             raise InputError(f"{name}: masks cover {tracks.n_frames} frames but the scene has {len(scene.frames)}")

@@ -104,6 +104,10 @@ def test_compare_config(scene_dir, tmp_path, capsys):
     assert main(args + ["--voxel-size", "0.02"]) == 0  # the flag wins over [fuse]
     assert json.loads((out / "comparison.json").read_text())["geometry"]["voxel_size"] == 0.02
     capsys.readouterr()
+    cfg.write_text("[segment]\nmax_objects = 2\n")  # a geometric-only key shared with labels is fine ...
+    assert main(args) == 0
+    assert main(args[:3] + ["geometric,pointsam"] + args[4:]) == 2  # ... but pointsam refuses it: say where it goes
+    assert "[segment.<method>]" in capsys.readouterr().err
     cfg.write_text("[lift]\nno_such_knob = 1\n")
     assert main(args) == 2
     err = capsys.readouterr().err
