@@ -72,8 +72,14 @@ class OrientedBox:
         return Rotation.from_matrix(self.R).as_quat()
 
     def contains(self, points: np.ndarray) -> np.ndarray:
-        """(M,) bool: points inside the box (inclusive)."""
-        p = (np.asarray(points, dtype=np.float64) - self.center) @ self.R
+        """(M,) bool: world points ``(M, 3)`` inside the box (inclusive).
+
+        Conventions: world coordinates, the map's units; box-frame coordinates are
+        ``R^T (p - center)``.
+        """
+        P = np.asarray(points, dtype=np.float64)
+        check_shape("points", P, (None, 3))
+        p = (P - self.center) @ self.R
         return np.all(np.abs(p) <= self.extent / 2 + 1e-12, axis=1)
 
     def to_open3d(self):

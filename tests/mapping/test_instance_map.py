@@ -57,6 +57,10 @@ def test_oriented_box_of_rotated_cuboid():
     assert np.linalg.det(box.R) == pytest.approx(1.0)
     np.testing.assert_allclose(box.center, [1, 2, 3], atol=5e-3)
     assert box.contains(Q).all()
+    far = box.center + box.R[:, 0] * (box.extent[0] / 2 + 0.05)  # just outside along the first box axis
+    assert box.contains(np.stack([box.center, far])).tolist() == [True, False]
+    with pytest.raises(ValueError, match="points must have shape"):
+        box.contains(box.center)
     q = box.quaternion_xyzw()
     np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), box.R, atol=1e-9)
     assert box.corners().shape == (8, 3)
