@@ -560,7 +560,14 @@ def _reduce(k: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if w.ndim == 2:
         if len(st) == len(ks):  # already unique: a permutation, no sums
             return ks, np.take(w, o, axis=1)
-        return ks[st], np.add.reduceat(np.take(w, o, axis=1), st, axis=1)
+        # sums per unique key with bincount over the inverse index: no (C, R) gather; the rows
+        # of a key are added in their input order, as reduceat over the stable sort would
+        inv = np.empty(len(k), np.int64)
+        inv[o] = np.repeat(np.arange(len(st)), np.diff(np.append(st, len(ks))))
+        out = np.empty((w.shape[0], len(st)), np.float64)
+        for i in range(w.shape[0]):
+            out[i] = np.bincount(inv, weights=w[i], minlength=len(st))
+        return ks[st], out
     return ks[st], np.add.reduceat(w[o].astype(np.float64), st)
 
 
