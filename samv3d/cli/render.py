@@ -65,7 +65,7 @@ def _load_meshes(map_path):
             if f.stem.isdigit():
                 out[int(f.stem)] = trimesh.load(str(f), process=False, force="mesh")
     if not out:
-        raise InputError(f"{d}: no object meshes (<id>.ply) for --backend mesh; build them with `samv3d map --meshes`")
+        raise InputError(f"{d}: no object meshes (<id>.ply) for --backend mesh; build them with `samv3d map --mesh`")
     return out
 
 
