@@ -227,3 +227,33 @@ def test_majority_filter_fills_holes_with_voted_labels_only():
     edge = [(centre(i, 0, 0), [0]) for i in range(1, 4)] + [(centre(0, 0, 0), [0]), (centre(0, 0, 0), [])] * 1
     e = fused([batch(edge + [(centre(0, 0, 0), [])])], CFG.replace(smooth_iterations=1))
     assert label_at(e, centre(0, 0, 0)) == -1
+
+
+def test_one_frame_fast_path_matches_general_path():
+    # per-frame batches take the one-frame reduction (run sort + float64 bincount); the same points
+    # as one two-frame batch take the general path (reduceat of float32 runs): the same vote
+    # table and voxel sums (to float32 rounding of the general path's partial sums)
+    rng = np.random.default_rng(5)
+    frames = []
+    for f in range(2):
+        pts = [(tuple(rng.uniform(0, 0.6, 3)), [int(k)] if k < 3 else [], float(rng.uniform(1, 3)),
+                tuple(int(c) for c in rng.integers(0, 256, 3))) for k in rng.integers(0, 4, 300)]
+        frames.append(batch(pts, frame=f))
+    fast, slow = VoxelVotes(VS, True, 0.5), VoxelVotes(VS, True, 0.5)
+    for b in frames:
+        fast.add(b)
+    slow.add(LiftedPoints.concatenate(frames))
+    vf, cf, Wf = fast.votes()
+    vs_, cs, Ws = slow.votes()
+    kf = np.lexsort((cf, fast.vkey[vf]))
+    ks = np.lexsort((cs, slow.vkey[vs_]))
+    np.testing.assert_array_equal(fast.vkey[vf][kf], slow.vkey[vs_][ks])
+    np.testing.assert_array_equal(cf[kf], cs[ks])
+    np.testing.assert_allclose(Wf[:8, kf], Ws[:8, ks], rtol=1e-6, atol=1e-6)
+    # row 8 counts batches: 2 frames fed one by one vs one two-frame batch
+    assert Wf[8].max() == 2 and Ws[8].max() == 1
+    of, os_ = np.argsort(fast.vkey[: fast.n]), np.argsort(slow.vkey[: slow.n])
+    np.testing.assert_allclose(fast.centroids[of], slow.centroids[os_], rtol=1e-6)
+    np.testing.assert_array_equal(fast.count[: fast.n][of], slow.count[: slow.n][os_])
+    np.testing.assert_array_equal(fast.masked[: fast.n][of], slow.masked[: slow.n][os_])
+    np.testing.assert_allclose(fast.sum_conf[: fast.n][of], slow.sum_conf[: slow.n][os_], rtol=1e-6)
