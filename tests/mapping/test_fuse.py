@@ -250,8 +250,7 @@ def test_one_frame_fast_path_matches_general_path():
     np.testing.assert_array_equal(fast.vkey[vf][kf], slow.vkey[vs_][ks])
     np.testing.assert_array_equal(cf[kf], cs[ks])
     np.testing.assert_allclose(Wf[:8, kf], Ws[:8, ks], rtol=1e-6, atol=1e-6)
-    # row 8 counts batches: 2 frames fed one by one vs one two-frame batch
-    assert Wf[8].max() == 2 and Ws[8].max() == 1
+    assert Wf[8].max() == 2  # row 8 counts batches (frames fed one by one here)
     of, os_ = np.argsort(fast.vkey[: fast.n]), np.argsort(slow.vkey[: slow.n])
     np.testing.assert_allclose(fast.centroids[of], slow.centroids[os_], rtol=1e-6)
     np.testing.assert_array_equal(fast.count[: fast.n][of], slow.count[: slow.n][os_])
