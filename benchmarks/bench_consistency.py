@@ -11,7 +11,7 @@ from mapping.consistency import check_consistency, repair_tracks
 from mapping.instance_map import voxel_iou
 tot=right=fp=clean_n=0; worst=[]
 for seed in range(1,9):
-    synth = make_scene(views=6, objects=5, seed=seed, size=(160, 120))
+    synth = make_scene(views=6, objects=5, seed=seed, size=(120, 160))
     tracks = Tracks.from_label_maps(synth.labels); cfg = FuseConfig(voxel_size=VOXEL)
     clean = fuse(synth.scene.geometry, tracks, synth.scene.frames, fuse_config=cfg)
     rc = check_consistency(clean, synth.scene.geometry, tracks); fp += len(rc.flagged()); clean_n += rc.summary['n_checked']

@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     from samv3d.synth import make_scene
 
     H, W = a.frame_hw
-    frames = make_scene(views=a.frames, objects=5, seed=0, size=(W, H)).scene.frames
+    frames = make_scene(views=a.frames, objects=5, seed=0, size=(H, W)).scene.frames
     seg = EveryObjectSegmenter(samv, sam, **kw)
     print(f"{desc} on {dev}; N={a.frames} frames {W}x{H}, grid {kw['points_per_side']}^2, "
           f"NMS {a.nms}, skip_covered {a.skip_covered}, torch threads {torch.get_num_threads()}")

@@ -104,7 +104,7 @@ def prepare_300x640(tmp: Path, n_frames: int = 300) -> None:
     """Write the streamed case's inputs (depth, confidence, RGB, labels, cameras) to ``tmp``."""
     from samv3d.synth import make_scene
 
-    base = make_scene(views=12, objects=8, seed=1, size=(640, 480), shadows=False)
+    base = make_scene(views=12, objects=8, seed=1, size=(480, 640), shadows=False)
     g0 = base.scene.geometry
     H, W = g0.size
     depth = np.lib.format.open_memmap(tmp / "depth.npy", "w+", np.float32, (n_frames, H, W))

@@ -26,7 +26,7 @@ def main() -> None:
     from samv3d.scene import Tracks
     from samv3d.synth import make_scene
 
-    s = make_scene(views=a.views, objects=a.objects, seed=0, size=(W, H))
+    s = make_scene(views=a.views, objects=a.objects, seed=0, size=(H, W))
     imap = fuse(s.scene.geometry, Tracks.from_label_maps(s.labels), s.scene.frames, fuse_config=FuseConfig(voxel_size=a.voxel))
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()

@@ -11,6 +11,9 @@ with integer coordinates at pixel *centres* (the ray of pixel ``(u, v)`` goes th
 ``K^-1 [u, v, 1]``; Open3D's own ``create_rays_pinhole`` uses ``u + 0.5`` and is therefore not
 used); ``K`` in pixels; OpenCV camera-from-world extrinsics; depth is z along the optical axis in
 metres, 0 where a ray hits nothing. Instance ids are ``1..K`` (0 = table, floor, background).
+Image sizes are (H, W) everywhere in this module, as in :mod:`samv3d.scene` (``make_scene(size=
+(480, 640))`` renders 640 pixels wide, 480 high); ``intrinsics_from_fov`` and ``look_at`` are
+:mod:`samv3d.scene`'s.
 
 Determinism: everything is drawn from one ``numpy.random.Generator(seed)``; the same arguments
 give bit-identical images, depth and labels.
@@ -26,8 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
-from samv3d.scene import Cameras, Frames, Geometry, Scene, check_shape, invert_pose, look_at
-from samv3d.scene import intrinsics_from_fov as intrinsics_from_fov_hw
+from samv3d.scene import Cameras, Frames, Geometry, Scene, check_shape, intrinsics_from_fov, invert_pose, look_at
 
 __all__ = [
     "SynthObject",
@@ -50,21 +52,6 @@ THIN_SHAPES = ("plate", "rod")
 
 _CONTACT_MARGIN = 2e-4  # metres left between touching objects (they touch within ~0.5 mm)
 _GAP = 0.015  # minimum clearance between non-touching objects (metres)
-
-
-# --------------------------------------------------------------------------------------------
-# cameras
-# --------------------------------------------------------------------------------------------
-
-
-def intrinsics_from_fov(width: int, height: int, hfov_deg: float) -> np.ndarray:
-    """3x3 pinhole ``K`` with horizontal field of view ``hfov_deg``, square pixels, centred
-    (:func:`samv3d.scene.intrinsics_from_fov` with the size given as width, height).
-
-    Conventions: integer pixel centres, so the principal point is ``((W-1)/2, (H-1)/2)`` and the
-    image spans ``[-0.5, W-0.5]``; ``fx = (W/2) / tan(hfov/2)``.
-    """
-    return intrinsics_from_fov_hw((height, width), hfov_deg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -289,7 +276,7 @@ class SynthScene:
             H, W = (int(x) for x in self.cameras.sizes[frame])
             rs = o3d.t.geometry.RaycastingScene()
             rs.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(self.meshes[obj.id]))
-            origin, dirs = camera_rays(self.cameras.K[frame], self.cameras.cam_from_world[frame], W, H)
+            origin, dirs = camera_rays(self.cameras.K[frame], self.cameras.cam_from_world[frame], (H, W))
             rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1).astype(np.float32)
             t = rs.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))["t_hit"].numpy()
             cache[key] = np.isfinite(t).reshape(H, W)
@@ -355,11 +342,12 @@ class SynthScene:
     def render(self, K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int]) -> dict:
         """Render a new view of the same scene: ``{"rgb", "depth", "labels"}`` (no noise).
 
-        ``size`` is (W, H). Conventions as in :func:`make_scene`.
+        ``size`` is (H, W), as everywhere in samv3d; the outputs are (H, W, 3) / (H, W).
+        Conventions as in :func:`make_scene`.
         """
+        H, W = _check_size(size)
         r = _Renderer(self.meshes, self.objects, self.table, self.params.get("shadows", True))
-        W, H = size
-        return r.render(np.asarray(K, np.float64), np.asarray(cam_from_world, np.float64), int(W), int(H))
+        return r.render(np.asarray(K, np.float64), np.asarray(cam_from_world, np.float64), (H, W))
 
 
 # --------------------------------------------------------------------------------------------
@@ -367,18 +355,31 @@ class SynthScene:
 # --------------------------------------------------------------------------------------------
 
 
-def camera_rays(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-    """World-space rays of every pixel: origin (3,) and (H, W, 3) directions.
+def _check_size(size) -> tuple[int, int]:
+    """``size`` as two positive ints (H, W), or ``ValueError``."""
+    try:
+        H, W = (int(x) for x in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"size must be (H, W), got {size!r}") from None
+    if H < 1 or W < 1:
+        raise ValueError(f"size must be positive (H, W), got {size!r}")
+    return H, W
+
+
+def camera_rays(K: np.ndarray, cam_from_world: np.ndarray, size: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """World-space rays of every pixel of an image of ``size`` (H, W): origin (3,) and (H, W, 3)
+    directions.
 
     Directions are ``R_wc K^-1 [u, v, 1]`` (not normalised: their camera-frame z is 1), so a
-    ray parameter ``t`` is the z-depth of the hit. Conventions: integer (u, v) are pixel
-    centres (unlike Open3D's ``create_rays_pinhole``, which shoots through ``u + 0.5``);
-    OpenCV camera-from-world.
+    ray parameter ``t`` is the z-depth of the hit. Conventions: ``size`` is (H, W); integer
+    (u, v) are pixel centres (unlike Open3D's ``create_rays_pinhole``, which shoots through
+    ``u + 0.5``); OpenCV camera-from-world.
     """
+    H, W = _check_size(size)
     K = np.asarray(K, dtype=np.float64)
     check_shape("K", K, (3, 3))
     check_shape("cam_from_world", np.asarray(cam_from_world), (4, 4))
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     pix = np.stack([u, v, np.ones_like(u)], axis=-1)
     d_cam = pix @ np.linalg.inv(K).T  # z component exactly 1
     Twc = invert_pose(cam_from_world)
@@ -430,9 +431,11 @@ class _Renderer:
         self.corner_normals = np.concatenate(Ns).astype(np.float32)  # (T_total, 3, 3)
         self.light = (np.array([0.35, 0.25, 1.0]) / np.linalg.norm([0.35, 0.25, 1.0])).astype(np.float32)
 
-    def render(self, K: np.ndarray, cam_from_world: np.ndarray, W: int, H: int) -> dict:
+    def render(self, K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int]) -> dict:
+        """``{"rgb", "depth", "labels"}`` of one view; ``size`` is (H, W)."""
         o3d = self.o3d
-        origin, dirs = camera_rays(K, cam_from_world, W, H)
+        H, W = size
+        origin, dirs = camera_rays(K, cam_from_world, (H, W))
         rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], axis=-1).astype(np.float32)
         ans = self.rs.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
         t = ans["t_hit"].numpy().astype(np.float64)
@@ -533,7 +536,7 @@ def make_scene(
     views: int = 8,
     objects: int = 6,
     seed: int = 0,
-    size: tuple[int, int] = (640, 480),
+    size: tuple[int, int] = (480, 640),
     depth_noise: float = 0.0,
     color_noise: float = 0.0,
     touching: bool = False,
@@ -561,8 +564,9 @@ def make_scene(
         >= 1.5 cm) except for pairs placed in contact with ``touching``.
     seed : int
         Seed of the ``numpy.random.Generator`` that draws everything.
-    size : (W, H)
-        Image size in pixels.
+    size : (H, W)
+        Image size in pixels, height first as everywhere in samv3d (the default (480, 640) is
+        640 wide, 480 high; the CLI's ``--size 640x480`` is the same size written WxH).
     depth_noise : float
         Std (metres) of Gaussian noise added to valid depth pixels (``depth_clean`` keeps the
         exact render); with ``depth_noise_model="quadratic"`` it is the std at 1 m and grows
@@ -603,12 +607,9 @@ def make_scene(
     """
     import open3d as o3d
 
-    try:
-        W, H = (int(x) for x in size)
-    except (TypeError, ValueError):
-        raise ValueError(f"size must be (W, H), got {size!r}") from None
+    H, W = _check_size(size)
     if W < 8 or H < 8:
-        raise ValueError(f"size must be at least 8x8, got {W}x{H}")
+        raise ValueError(f"size (H, W) must be at least (8, 8), got {(H, W)}")
     if views < 1:
         raise ValueError(f"views must be >= 1, got {views}")
     if objects < 0:
@@ -630,7 +631,7 @@ def make_scene(
     if not (0.0 < elevation[0] <= elevation[1] < 90.0):
         raise ValueError(f"elevation must satisfy 0 < lo <= hi < 90 degrees, got {elevation}")
     params = dict(
-        views=views, objects=objects, seed=seed, size=[W, H], depth_noise=depth_noise, color_noise=color_noise,
+        views=views, objects=objects, seed=seed, size=[H, W], depth_noise=depth_noise, color_noise=color_noise,
         touching=touching, thin=thin, occlusion=occlusion, stacked=stacked, depth_dropout=depth_dropout,
         depth_noise_model=depth_noise_model, fov=fov,
         elevation=list(elevation), floor=floor, shadows=shadows, shapes=list(shapes),
@@ -761,7 +762,7 @@ def make_scene(
     }
 
     # --- cameras on a ring
-    K = intrinsics_from_fov(W, H, fov)
+    K = intrinsics_from_fov((H, W), fov)
     vfov = 2 * math.atan((H / 2.0) / K[1, 1])
     hfov = math.radians(fov)
     allv = np.concatenate([np.asarray(m.vertices) for m in meshes.values()]) if meshes else np.zeros((1, 3))
@@ -809,7 +810,7 @@ def make_scene(
         it = tqdm(it, desc="render", unit="view")
     rgbs, depths, labels = [], [], []
     for k in it:
-        out = renderer.render(cams.K[k], cams.cam_from_world[k], W, H)
+        out = renderer.render(cams.K[k], cams.cam_from_world[k], (H, W))
         rgbs.append(out["rgb"])
         depths.append(out["depth"])
         labels.append(out["labels"])

@@ -43,7 +43,7 @@ def synth_small():
     """
     from samv3d.synth import make_scene
 
-    return make_scene(views=4, objects=5, seed=0, size=(160, 120))
+    return make_scene(views=4, objects=5, seed=0, size=(120, 160))
 
 
 @pytest.fixture(scope="session")
@@ -51,7 +51,7 @@ def synth_hard():
     """A 4-view 160x120 scene with touching and thin objects and low (occluding) cameras."""
     from samv3d.synth import make_scene
 
-    return make_scene(views=4, objects=6, seed=1, size=(160, 120), touching=True, thin=True, occlusion=True)
+    return make_scene(views=4, objects=6, seed=1, size=(120, 160), touching=True, thin=True, occlusion=True)
 
 
 @pytest.fixture(scope="session")

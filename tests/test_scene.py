@@ -259,9 +259,9 @@ def test_look_at_and_intrinsics_from_fov_share_one_implementation():
     import viz.camera as vcam
 
     assert synth.look_at is scene.look_at and vcam.intrinsics_from_fov is scene.intrinsics_from_fov
+    assert synth.intrinsics_from_fov is scene.intrinsics_from_fov  # (H, W) everywhere
     K = scene.intrinsics_from_fov((120, 160), 90.0)  # (H, W)
     np.testing.assert_allclose(K, [[80.0, 0, 79.5], [0, 80.0, 59.5], [0, 0, 1]], atol=1e-12)
-    np.testing.assert_array_equal(synth.intrinsics_from_fov(160, 120, 90.0), K)  # synth's (W, H) order
     T = scene.look_at([0.0, -2.0, 1.0], [0.0, 0.0, 0.0])
     uv, z = Cameras(K, T, (120, 160)).project(np.zeros((1, 3)), 0)
     np.testing.assert_allclose(uv, [[79.5, 59.5]], atol=1e-9)  # target at the principal point

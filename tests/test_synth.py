@@ -19,7 +19,7 @@ from samv3d.synth import (
     write_synth,
 )
 
-SMALL = dict(size=(160, 120))
+SMALL = dict(size=(120, 160))  # (H, W): 160 wide, 120 high
 
 
 def _mesh_scene(mesh):
@@ -64,11 +64,11 @@ def test_look_at_is_opencv_rigid_and_points_at_target():
 
 
 def test_intrinsics_from_fov_uses_pixel_centres():
-    K = intrinsics_from_fov(160, 120, 90.0)
+    K = intrinsics_from_fov((120, 160), 90.0)  # (H, W)
     assert K[0, 0] == pytest.approx(80.0) and K[1, 1] == pytest.approx(80.0)
     assert (K[0, 2], K[1, 2]) == (79.5, 59.5)
     with pytest.raises(ValueError):
-        intrinsics_from_fov(160, 120, 0.0)
+        intrinsics_from_fov((120, 160), 0.0)
 
 
 def test_sample_surface_is_deterministic_and_on_mesh():
@@ -237,7 +237,7 @@ def test_occlusion_mode_occludes_objects():
     i = int(np.nanargmax(low.max(axis=1))) + 1
     f = int(np.nanargmax(low[i - 1]))
     rs = _mesh_scene(low_s.meshes[i])
-    origin, dirs = camera_rays(low_s.cameras.K[f], low_s.cameras.cam_from_world[f], 160, 120)
+    origin, dirs = camera_rays(low_s.cameras.K[f], low_s.cameras.cam_from_world[f], (120, 160))
     rays = np.concatenate([np.broadcast_to(origin, dirs.shape), dirs], -1).reshape(-1, 6).astype(np.float32)
     alone = np.isfinite(rs.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()).reshape(120, 160)
     np.testing.assert_array_equal(low_s.amodal_mask(i, f), alone)
@@ -285,7 +285,8 @@ def test_gt_points(synth_small):
 
 def test_render_new_view_matches_original(synth_small):
     s = synth_small
-    out = s.render(s.cameras.K[2], s.cameras.cam_from_world[2], (160, 120))
+    out = s.render(s.cameras.K[2], s.cameras.cam_from_world[2], (120, 160))  # (H, W)
+    assert out["rgb"].shape == (120, 160, 3) and out["depth"].shape == (120, 160) and out["labels"].shape == (120, 160)
     np.testing.assert_array_equal(out["labels"], s.labels[2])
     np.testing.assert_array_equal(out["depth"], s.depth_clean[2])
     rgb = np.clip(np.round(out["rgb"] * 255), 0, 255).astype(np.uint8)
@@ -299,6 +300,30 @@ def test_bad_arguments():
         make_scene(views=1, shapes=["teapot"], **SMALL)
     with pytest.raises(ValueError, match="size"):
         make_scene(views=1, size=(4, 4))
+    with pytest.raises(ValueError, match=r"size \(H, W\) must be at least \(8, 8\), got \(64, 4\)"):
+        make_scene(views=1, size=(64, 4))  # (H, W): 4 pixels wide
+    with pytest.raises(ValueError, match=r"size must be \(H, W\)"):
+        make_scene(views=1, size=(120, 160, 3))
+
+
+def test_sizes_are_height_first():
+    """``make_scene``, ``SynthScene.render`` and ``camera_rays`` take (H, W), as samv3d.scene does."""
+    s = make_scene(views=1, objects=2, seed=3, size=(40, 96), shadows=False)  # 96 wide, 40 high
+    assert s.scene.frames.images[0].shape == (40, 96, 3) and s.depth_clean.shape == (1, 40, 96)
+    assert s.cameras.sizes.tolist() == [[40, 96]] and s.params["size"] == [40, 96]
+    K = s.cameras.K[0]
+    assert (K[0, 2], K[1, 2]) == (47.5, 19.5)  # principal point ((W - 1) / 2, (H - 1) / 2)
+    origin, dirs = camera_rays(K, s.cameras.cam_from_world[0], (40, 96))
+    assert dirs.shape == (40, 96, 3)
+    np.testing.assert_allclose(dirs[19, 47] @ s.cameras.cam_from_world[0][:3, :3].T, [-0.5 / K[0, 0], -0.5 / K[1, 1], 1.0])
+    out = s.render(K, s.cameras.cam_from_world[0], (40, 96))
+    assert out["labels"].shape == (40, 96)
+    np.testing.assert_array_equal(out["labels"], s.labels[0])
+    # the former W-first call forms fail loudly instead of rendering a transposed image
+    with pytest.raises(TypeError):
+        camera_rays(K, s.cameras.cam_from_world[0], 96, 40)
+    with pytest.raises(TypeError):
+        intrinsics_from_fov(96, 40, 60.0)
 
 
 # --------------------------------------------------------------------------------------------

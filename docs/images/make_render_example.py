@@ -19,7 +19,7 @@ from viz.views import render_orbit, render_topdown
 
 
 def main() -> None:
-    s = make_scene(views=4, objects=6, seed=3, size=(320, 240))
+    s = make_scene(views=4, objects=6, seed=3, size=(240, 320))
     sc = s.scene
     m = fuse(sc.geometry, sc.label_tracks(), sc.frames, fuse_config=FuseConfig(voxel_size=0.005))
     photo = sc.frames.images[0]

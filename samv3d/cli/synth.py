@@ -62,7 +62,7 @@ def run(args) -> int:
         views=args.views,
         objects=args.objects,
         seed=args.seed,
-        size=(args.size[1], args.size[0]),  # make_scene takes (W, H)
+        size=args.size,  # image_size parses WxH into (H, W), make_scene's order
         depth_noise=args.depth_noise,
         color_noise=args.color_noise,
         touching=args.touching,

@@ -29,7 +29,7 @@ def easy():
     scene for the weight-free region grower: it leaks into a same-coloured table)."""
     from samv3d.synth import make_scene
 
-    return make_scene(views=4, objects=5, seed=4, size=(160, 120))
+    return make_scene(views=4, objects=5, seed=4, size=(120, 160))
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def easy_scenes(request, easy, easy_run):
         return easy, easy_run
     from samv3d.synth import make_scene
 
-    s = make_scene(views=4, objects=5, seed=request.param, size=(160, 120))
+    s = make_scene(views=4, objects=5, seed=request.param, size=(120, 160))
     groups = prompts_from_labels(s.scene)
     return s, (groups, PointSamBaseline().run(s.scene, s.scene.geometry, groups))
 

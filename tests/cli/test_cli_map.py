@@ -47,7 +47,7 @@ def _matched_ious(m, gt: dict[int, np.ndarray]) -> dict[int, float]:
 def small_scene(tmp_path_factory):
     from samv3d.synth import make_scene, write_synth
 
-    s = make_scene(views=4, objects=3, seed=5, size=(160, 120))
+    s = make_scene(views=4, objects=3, seed=5, size=(120, 160))
     return write_synth(s, tmp_path_factory.mktemp("map") / "scene", progress=False)
 
 

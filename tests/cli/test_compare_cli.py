@@ -15,7 +15,7 @@ from samv3d.cli import main
 def scene_dir(tmp_path_factory):
     from samv3d.synth import make_scene, write_synth
 
-    s = make_scene(views=4, objects=5, seed=4, size=(160, 120))
+    s = make_scene(views=4, objects=5, seed=4, size=(120, 160))
     return write_synth(s, tmp_path_factory.mktemp("compare") / "scene")
 
 

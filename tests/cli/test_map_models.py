@@ -60,7 +60,7 @@ def scene_dirs(tmp_path_factory):
     from samv3d.synth import make_scene, write_synth
 
     root = tmp_path_factory.mktemp("mapmodels")
-    s = make_scene(views=3, objects=3, seed=0, size=(64, 48))
+    s = make_scene(views=3, objects=3, seed=0, size=(48, 64))
     rgbd = write_synth(s, root / "scene", progress=False)
     rgb = root / "photos"
     rgb.mkdir()

@@ -49,7 +49,7 @@ def _inject(synth, tracks: Tracks, rng):
 def case(request):
     from samv3d.synth import make_scene
 
-    synth = make_scene(views=6, objects=5, seed=request.param, size=(160, 120))
+    synth = make_scene(views=6, objects=5, seed=request.param, size=(120, 160))
     tracks = Tracks.from_label_maps(synth.labels)
     cfg = FuseConfig(voxel_size=VOXEL)
     clean = fuse(synth.scene.geometry, tracks, synth.scene.frames, fuse_config=cfg)

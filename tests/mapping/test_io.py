@@ -165,7 +165,7 @@ def test_cli_map_end_to_end(tmp_path):
     from samv3d.cli import main
     from samv3d.synth import make_scene, write_synth
 
-    s = make_scene(views=3, objects=3, seed=2, size=(64, 48))
+    s = make_scene(views=3, objects=3, seed=2, size=(48, 64))
     write_synth(s, tmp_path / "scene", progress=False)
     out = tmp_path / "out" / "scene.ply"
     assert main(["map", str(tmp_path / "scene"), "-o", str(out), "--masks", "labels", "--voxel-size", "0.02", "-q"]) == 0

@@ -37,7 +37,7 @@ def _distance_to_mesh(points, vertices, faces):
 def exported(tmp_path_factory):
     from samv3d.synth import make_scene
 
-    synth = make_scene(views=6, objects=4, seed=2, size=(160, 120))
+    synth = make_scene(views=6, objects=4, seed=2, size=(120, 160))
     imap = _gt_map(synth)
     out = tmp_path_factory.mktemp("meshes") / "scene.map"
     t0 = time.perf_counter()

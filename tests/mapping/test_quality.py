@@ -20,7 +20,7 @@ from samv3d.scene import Tracks
 VS = 0.01
 
 
-def _scene(seed, size=(160, 120), views=5):
+def _scene(seed, size=(120, 160), views=5):  # size (H, W)
     from samv3d.synth import make_scene
 
     return make_scene(views=views, objects=5, seed=seed, size=size, touching=seed % 2 == 1)
@@ -104,7 +104,7 @@ def test_missing_masks_do_not_erase_objects():
     # 10 % of the object-views dropped: a view that did not segment an object says nothing about it
     # measured: every object >= 0.90 (seeds 0-2, 8 views) vs 0.73-0.87 worst when every background
     # vote counts against every object
-    s = _scene(0, size=(160, 120), views=8)
+    s = _scene(0, size=(120, 160), views=8)
     sc = s.scene
     deg = degrade(sc.labels, 0, jitter=0, drop=0.1, flip=0.0)
     tr = Tracks.from_label_maps(deg)
@@ -124,7 +124,7 @@ def test_degraded_masks():
     #   320x240, 8 views: mean 0.81-0.86 -> 0.82-0.87, worst 0.65-0.77 -> 0.67-0.77
     # The bar (every object >= 0.8) is NOT met at either size; this pins what is achieved
     # and that the two noise filters help.
-    s = _scene(0, size=(320, 240), views=8)
+    s = _scene(0, size=(240, 320), views=8)
     sc = s.scene
     tr = Tracks.from_label_maps(degrade(sc.labels, 0))
     m = fuse(sc.geometry, tr, sc.frames, LiftConfig(mask_silhouette_jump=0.05),

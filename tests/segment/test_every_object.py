@@ -242,7 +242,7 @@ def test_golden_everything_mode_through_our_decode_path(tiny_models):
 def synth_tiny():
     from samv3d.synth import make_scene
 
-    return make_scene(views=3, objects=3, seed=0, size=(64, 48))
+    return make_scene(views=3, objects=3, seed=0, size=(48, 64))
 
 
 def test_end_to_end_tiny_models_on_synthetic_scene_through_fuse(tiny_models, synth_tiny):

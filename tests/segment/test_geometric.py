@@ -38,7 +38,7 @@ def test_remove_planes_keeps_object_tops():
 def scene():
     from samv3d.synth import make_scene
 
-    return make_scene(views=5, objects=4, seed=3, size=(160, 120))
+    return make_scene(views=5, objects=4, seed=3, size=(120, 160))
 
 
 def test_geometric_masks_match_ground_truth(scene):
