@@ -3,11 +3,14 @@
 Three paths draw the same picture conventions (pinhole camera model, integer pixel centres,
 palette colours, black background):
 
-- :func:`render_points` (default): a z-buffered point splatter in numpy. Points are projected,
-  sorted by depth, and each one covers a k x k square of pixels (k fixed, or from the map's voxel
-  size: ``k = ceil(f * voxel / z)``); the nearest point wins each pixel. Flat mode is unlit and
-  unblended, so an instance render decodes back to ids (:func:`viz.colors.ids_from_colors`);
-  ``mode="shaded"`` adds Lambert shading from depth-image normals and dark silhouette edges.
+- :func:`render_points` (default): a z-buffered point splatter in numpy. Points are projected
+  and each one covers a square of pixels (k x k for a fixed size, or its voxel's projected square
+  ``f * voxel / z`` at sub-pixel accuracy); the nearest point wins each pixel. With voxel
+  footprints, pinholes are closed (:func:`fill_pinholes`) and the halo rim that footprints add
+  at silhouettes is taken back (:func:`trim_edges`), so silhouettes match the ground truth.
+  Flat mode is unlit and unblended, so an instance render decodes back to ids
+  (:func:`viz.colors.ids_from_colors`); ``mode="shaded"`` adds Lambert shading from
+  depth-image normals and dark silhouette edges.
 - :func:`render_meshes`: ray casting with Open3D's ``RaycastingScene`` (CPU, no GL). Rays are
   built here through the pixel centres, so it agrees with the splatter to the pixel.
 - :func:`render_points_open3d`: Open3D's ``OffscreenRenderer`` (Filament; Vulkan on Open3D 0.20),
@@ -39,6 +42,7 @@ __all__ = [
     "RendererUnavailable",
     "splat",
     "fill_pinholes",
+    "trim_edges",
     "render_points",
     "render_meshes",
     "render_points_open3d",
@@ -47,11 +51,22 @@ __all__ = [
     "render_instance_map",
     "render_views",
     "COLOR_MODES",
+    "SEE_THROUGH_VOXELS",
+    "EDGE_VOXELS",
 ]
 
 log = logging.getLogger("samv3d.viz")
 
 COLOR_MODES = ("instance", "rgb", "consistency", "confidence")
+
+
+#: Depth margin, in voxels, beyond which a drawn pixel is a farther surface showing through a
+#: pinhole of a nearer one (:func:`fill_pinholes` ``tol``). Measured on synthetic scenes: 1-4 are
+#: within 0.01 IoU of each other; 2 is the middle.
+SEE_THROUGH_VOXELS = 2.0
+#: Depth jump, in voxels, that separates two surfaces for :func:`trim_edges` (2 and 4 measured
+#: alike; 4 keeps steep same-object slopes out of the test).
+EDGE_VOXELS = 4.0
 
 
 class RendererUnavailable(RuntimeError):
@@ -255,41 +270,125 @@ def splat(
     return out
 
 
-def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6) -> np.ndarray:
+def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6, tol: float | None = None) -> np.ndarray:
     """Close one-pixel gaps in a splat index image.
 
     An empty pixel with at least ``min_neighbours`` of its 8 neighbours drawn takes the nearest
     (smallest ``z``) of those neighbours' points. Straight silhouette edges have at most 5 drawn
     neighbours outside them, so silhouettes do not grow.
 
+    With ``tol`` (a depth), a *drawn* pixel is a gap too when at least ``min_neighbours`` of its
+    neighbours are nearer than it by more than ``tol``: a farther surface seen through a pinhole
+    of a nearer one (the nearer surface closes over it, as an empty pinhole would be closed).
+
     Parameters
     ----------
     index : (H, W) int64 point index per pixel, -1 = empty (from :func:`splat`)
     z : (M,) point depths
+    min_neighbours : how many of the 8 neighbours must be drawn (nearer, with ``tol``)
+    tol : depth margin for the see-through test; None = fill empty pixels only
 
     Returns
     -------
-    (H, W) int64 index image.
+    (H, W) int64 index image (a new array when anything changed).
     """
     import cv2
 
+    index = np.asarray(index)
+    if index.ndim != 2:
+        raise ValueError(f"index must have shape (H, W), got {index.shape}")
     H, W = index.shape
     empty = index < 0
-    if not empty.any() or empty.all():
+    if empty.all():
         return index
-    drawn = (~empty).astype(np.uint8)
-    # neighbours drawn, per pixel (3x3 box sum minus the centre)
-    count = cv2.boxFilter(drawn, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT) - drawn
-    vy, vx = np.nonzero(empty & (count >= min_neighbours))
+    zz = np.asarray(z, dtype=np.float64)
+    if tol is None:
+        if not empty.any():
+            return index
+        drawn = (~empty).astype(np.uint8)
+        # neighbours drawn, per pixel (3x3 box sum minus the centre)
+        count = cv2.boxFilter(drawn, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT) - drawn
+        vy, vx = np.nonzero(empty & (count >= min_neighbours))
+    else:
+        D = np.where(empty, np.inf, zz[np.maximum(index, 0)]).astype(np.float32)
+        Dp = np.pad(D, 1, constant_values=np.inf)
+        count = np.zeros((H, W), np.uint8)
+        thr = D - np.float32(tol)  # inf - tol = inf: every drawn neighbour is nearer than an empty pixel
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if not (dy == 1 and dx == 1):
+                    count += Dp[dy : dy + H, dx : dx + W] < thr
+        vy, vx = np.nonzero(count >= min_neighbours)
     if len(vy) == 0:
         return index
     pad = np.pad(index, 1, constant_values=-1)
-    zz = np.asarray(z, dtype=np.float64)
     nb = np.stack([pad[vy + dy, vx + dx] for dy in (0, 1, 2) for dx in (0, 1, 2) if not (dy == 1 and dx == 1)], axis=1)
     nz = np.where(nb >= 0, zz[np.maximum(nb, 0)], np.inf)
     best = nb[np.arange(len(nb)), np.argmin(nz, axis=1)]
     out = index.copy()
     out[vy, vx] = best
+    return out
+
+
+def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> np.ndarray:
+    """Take back the one-pixel rim that footprint splats add at depth edges.
+
+    A splat wider than a pixel covers pixels around the one its point lands in (its *halo*).
+    Inside a surface the halos close the gaps between points; at a silhouette they stick out by
+    up to half a footprint, over the background or over a farther object. Here a halo pixel whose
+    4-neighbour lies farther than it by more than ``tol`` (or is empty), and so does the pixel
+    beyond that one (so a one-pixel hole in a surface is no edge and does not grow), is handed to
+    the nearest such farther neighbour's point (or emptied): each surface shrinks by one halo pixel against
+    whatever lies behind it, never against a nearer surface, and never loses a pixel a point of
+    it lands in (so 1-pixel splats and thin objects keep every point).
+
+    Parameters
+    ----------
+    index : (H, W) int64 point index per pixel, -1 = empty (from :func:`splat`)
+    uv : (M, 2) float pixel coordinates of the points (x, y)
+    z : (M,) point depths
+    tol : depth jump that separates two surfaces (e.g. a few voxels)
+
+    Returns
+    -------
+    (H, W) int64 index image. Conventions: a point at ``u`` lands in column ``floor(u + 0.5)``;
+    all pixels are decided from the input image at once (one pixel of erosion, not a cascade).
+    """
+    index = np.asarray(index)
+    if index.ndim != 2:
+        raise ValueError(f"index must have shape (H, W), got {index.shape}")
+    check_shape("uv", uv, (len(z), 2))
+    H, W = index.shape
+    hit = index >= 0
+    if not hit.any():
+        return index
+    q = np.maximum(index, 0)
+    zz = np.asarray(z, dtype=np.float64)
+    D = np.where(hit, zz[q], np.inf).astype(np.float32)
+    Dp = np.pad(D, 2, constant_values=np.inf)
+    Ip = np.pad(index, 2, constant_values=-1)
+    thr = D + np.float32(tol)
+    edge = np.zeros((H, W), dtype=bool)
+    best = np.full((H, W), np.inf, dtype=np.float32)
+    take = np.full((H, W), -1, dtype=np.int64)
+    for ey, ex in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+        nd = Dp[2 + ey : 2 + ey + H, 2 + ex : 2 + ex + W]
+        # the pixel beyond must lie behind too: a one-pixel hole in a surface is not an edge
+        nd2 = Dp[2 + 2 * ey : 2 + 2 * ey + H, 2 + 2 * ex : 2 + 2 * ex + W]
+        far = (nd > thr) & (nd2 > thr)
+        edge |= far
+        b = far & (nd < best)
+        best[b] = nd[b]
+        take[b] = Ip[2 + ey : 2 + ey + H, 2 + ex : 2 + ex + W][b]
+    ey, ex = np.nonzero(hit & edge)
+    if len(ey) == 0:
+        return index
+    p = q[ey, ex]
+    with np.errstate(invalid="ignore"):
+        halo = (np.floor(uv[p, 0] + 0.5) != ex) | (np.floor(uv[p, 1] + 0.5) != ey)
+    ey, ex = ey[halo], ex[halo]
+    out = index.copy()
+    out[ey, ex] = take[ey, ex]
     return out
 
 
@@ -383,6 +482,7 @@ def render_points(
     max_splat: int = 15,
     splat_scale: float = 1.0,
     fill_holes: bool = True,
+    edge_trim: bool = True,
 ) -> Render:
     """Render a point cloud from one camera with the numpy z-buffered splatter.
 
@@ -398,7 +498,14 @@ def render_points(
         point cover its voxel's projected square, side ``splat_scale * f * voxel / z`` pixels at
         sub-pixel accuracy (clipped to ``max_splat``, see :func:`splat`); with neither, 3 px
     mode : "flat" (unlit, decodable) or "shaded" (Lambert from depth-image normals + edges)
-    fill_holes : close one-pixel gaps between splats (:func:`fill_pinholes`)
+    fill_holes : close one-pixel gaps between splats (:func:`fill_pinholes`); with voxel
+        footprints also pinholes through which a surface more than :data:`SEE_THROUGH_VOXELS`
+        voxels farther shows
+    edge_trim : with voxel footprints, take back the one-pixel halo rim that footprints add
+        where a surface meets anything more than :data:`EDGE_VOXELS` voxels behind it
+        (:func:`trim_edges`), so silhouettes match the surface's own instead of growing by up to
+        half a footprint per side (measured: min per-object IoU against ground-truth labels
+        0.75 -> 0.82, median 0.92 -> 0.95, on 5 synthetic scenes at 160x120..320x240)
 
     Returns
     -------
@@ -424,7 +531,14 @@ def render_points(
     uv, z = _project(cam, xyz)
     k, fp = _splat_sizes(cam, z, point_size, voxel_size, splat_scale)
     index = splat(uv, z, (H, W), k=k, footprint=fp, near=near, max_splat=max_splat)
-    if fill_holes:
+    if fp is not None:
+        # voxel footprints: close pinholes (empty, or showing a farther surface through a nearer
+        # one), then take back the halo rim the footprints add at silhouettes
+        if fill_holes:
+            index = fill_pinholes(index, z, tol=SEE_THROUGH_VOXELS * voxel_size)
+        if edge_trim:
+            index = trim_edges(index, uv, z, EDGE_VOXELS * voxel_size)
+    elif fill_holes:
         index = fill_pinholes(index, z)
     hit = index >= 0
     hi = index[hit]
@@ -744,6 +858,7 @@ def render_instance_map(
     consistency: dict | None = None,
     timeout: float = 120.0,
     splat_scale: float = 1.0,
+    edge_trim: bool = True,
 ) -> Render:
     """Render an instance map (``mapping.instance_map.InstanceMap`` or anything with ``xyz``,
     ``rgb``, ``instance``, ``score``, ``objects``, ``voxel_size``, ``cameras``) from one camera.
@@ -757,6 +872,8 @@ def render_instance_map(
     mode : "flat" (default; instance renders decode back to ids) or "shaded"
     point_size : fixed splat size in pixels (default: each point covers its voxel's projected
         square, ``imap.voxel_size``; ``splat_scale`` enlarges it)
+    edge_trim : points backend with voxel footprints: trim the footprints' halo at silhouettes
+        (see :func:`render_points`)
     backend : "points" (numpy splatter), "mesh" (RaycastingScene over ``meshes``, a dict
         id -> mesh; unassigned points are not drawn) or "open3d" (OffscreenRenderer subprocess)
 
@@ -775,7 +892,7 @@ def render_instance_map(
         return render_points(
             imap.xyz, camera, frame, colors=cols, ids=inst, size=size, point_size=point_size,
             voxel_size=None if point_size else getattr(imap, "voxel_size", None), mode=mode,
-            splat_scale=splat_scale,
+            splat_scale=splat_scale, edge_trim=edge_trim,
         )
     if backend == "mesh":
         if not meshes:

@@ -197,3 +197,86 @@ def test_mesh_raycast_orthographic_topdown():
     # the box covers 0.2 m x 0.2 m = 20 x 20 px at 100 px/m (101 px for 1 m: 100 px/m)
     assert abs(int((r.ids == 2).sum()) - 20 * 20) <= 2 * 21
     assert (r.ids[1:-1, 1:-1] > 0).all()  # the table fills the frame (its edges lie exactly on border pixel centres)
+
+
+def test_fill_pinholes_with_tol_closes_see_through_pixels():
+    # a near surface (z = 1) with one pixel showing a far point (z = 5) and one empty pixel
+    idx = np.full((7, 7), 0, np.int64)
+    idx[2, 2] = 1  # far point seen through a pinhole
+    idx[4, 4] = -1
+    idx[:, 6] = 1  # a far column along the right edge: an edge, not a pinhole
+    z = np.array([1.0, 5.0])
+    out = fill_pinholes(idx, z, tol=0.5)
+    assert out[2, 2] == 0 and out[4, 4] == 0
+    assert np.all(out[:, 6] == 1)
+    # without tol only the empty pixel is a gap
+    out = fill_pinholes(idx, z)
+    assert out[2, 2] == 1 and out[4, 4] == 0
+
+
+def test_trim_edges_takes_back_the_halo_rim_only():
+    from viz.render import trim_edges
+
+    H, W = 12, 14
+    # a far wall point covering everything (index 0, z 5) and a near 5 x 5 square of 1-px points
+    # (z 1) whose halo makes it 7 x 7; one lone near point with a 3 x 3 halo over background
+    idx = np.full((H, W), 0, np.int64)
+    uv = [[-10.0, -10.0]]
+    z = [5.0]
+    for y in range(3, 8):
+        for x in range(3, 8):
+            uv.append([x, y])
+            z.append(1.0)
+    idx[2:9, 2:9] = 1 + 5 * 2 + 2  # halo pixels: the nearest point (centre of the square)
+    for k, (x, y) in enumerate(uv[1:], start=1):
+        idx[int(y), int(x)] = k
+    idx[0:3, 11:14] = -1
+    uv.append([12.4, 0.6])  # lands in pixel (1, 12)
+    z.append(1.0)
+    lone = len(z) - 1
+    idx[0:3, 11:14] = lone
+    uv, z = np.array(uv), np.array(z)
+    out = trim_edges(idx, uv, z, tol=0.5)
+    near = (out >= 1) & (out <= 25)
+    # the halo ring goes back to the wall; every pixel a point lands in stays
+    assert set(map(tuple, np.argwhere(near))) == {(y, x) for y in range(3, 8) for x in range(3, 8)}
+    assert np.all(out[2, 2:9] == 0) and np.all(out[8, 2:9] == 0)
+    # the lone splat keeps its own pixel; its halo over the image border (empty) and the wall
+    # (farther) goes
+    assert out[1, 12] == lone and (out == lone).sum() == 1
+    # one-pixel holes are no edges: a surface around a hole keeps its halo there
+    idx2 = np.full((9, 9), 1, np.int64)
+    idx2[4, 4] = -1
+    out2 = trim_edges(idx2, np.array([[0.0, 0.0], [4.0, 3.0]]), np.array([5.0, 1.0]), tol=0.5)
+    assert (out2 == 1)[1:-1, 1:-1].sum() == 7 * 7 - 1
+
+
+def test_voxel_render_silhouette_does_not_grow_over_a_far_wall():
+    # a near 0.5 m square (5 cm voxels, ~1.4 px footprints at 2 m) in front of a far wall: the
+    # near region matches the square's projected extent, without holes; untrimmed footprints
+    # stick out by a pixel
+    cam = _camera()
+    f = cam.K[0, 0, 0]
+    c = cam.centers[0]
+    g = np.arange(-0.25, 0.2501, 0.05)
+    X, Y = np.meshgrid(g, g)
+    near = np.c_[X.ravel() + c[0], Y.ravel() + c[1], np.full(X.size, 2.0 + c[2])]
+    gw = np.arange(-3.5, 3.5001, 0.05)
+    Xw, Yw = np.meshgrid(gw, gw)
+    wall = np.c_[Xw.ravel() + c[0], Yw.ravel() + c[1], np.full(Xw.size, 4.0 + c[2])]
+    xyz = np.concatenate([near, wall])
+    ids = np.r_[np.full(len(near), 3), np.full(len(wall), 1)]
+    r = render_points(xyz, cam, 0, ids=ids, voxel_size=0.05)
+    r0 = render_points(xyz, cam, 0, ids=ids, voxel_size=0.05, edge_trim=False)
+    np.testing.assert_array_equal(ids_from_colors(r.rgb), r.ids)
+    # 0.5 m between the outer point centres: 0.5 * f / 2 px, plus the pixel each lands in
+    expect = 0.5 * f / 2.0 + 1
+    m = r.ids == 3
+    rows, cols = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    assert abs(len(cols) - expect) <= 1.0 and abs(len(rows) - expect) <= 1.0, (len(rows), len(cols), expect)
+    assert m[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1].all()  # no holes
+    assert (r.ids[~m] == 1).all()  # the wall shows everywhere else, no gaps
+    m0 = r0.ids == 3
+    assert m0.sum() > m.sum() and (m0 | m).sum() == m0.sum()  # only the rim went
+    w0 = len(np.flatnonzero(m0.any(axis=0)))
+    assert w0 >= len(cols) + 1

@@ -42,18 +42,22 @@ def _gt_voxel_map(synth, voxel):
 def test_point_render_of_ideal_map_matches_gt_labels(synth_small):
     m = _gt_voxel_map(synth_small, 0.005)
     cams = synth_small.cameras
-    all_ious = []
+    all_ious, untrimmed = [], []
     for f in range(len(cams)):
         gt = synth_small.labels[f]
         r = render_instance_map(m, cams, f)
         np.testing.assert_array_equal(ids_from_colors(r.rgb), r.ids)
         for i, v in _ious(r.ids, gt, synth_small.visible_ids(f)).items():
             area = int((gt == i).sum())
-            # objects that show at least 200 px clear the bar; smaller, occluded slivers lose up
-            # to half a voxel of silhouette per side and only have to stay recognisable
-            assert v >= (0.85 if area >= 200 else 0.65), (f, i, area, v)
+            # every object clears the bar except the 135 px cone half hidden behind object 1 in
+            # view 0 (0.838 measured; 0.738 without edge trimming): at 160x120 a 5 mm voxel is
+            # ~1.2 px, and one pixel of its 45 px outline off is already 0.03 of IoU
+            assert v >= (0.85 if area >= 200 else 0.8), (f, i, area, v)
             all_ious.append(v)
-    assert np.median(all_ious) >= 0.9
+        untrimmed += list(_ious(render_instance_map(m, cams, f, edge_trim=False).ids, gt, synth_small.visible_ids(f)).values())
+    assert np.median(all_ious) >= 0.935  # 0.944 measured
+    # the halo trim is what lifts the small and occluded objects (0.738 -> 0.838 at the minimum)
+    assert min(all_ious) >= min(untrimmed) + 0.05
 
 
 @pytest.fixture(scope="module")
@@ -78,13 +82,12 @@ def test_point_render_of_fused_map_matches_gt_labels(synth_small, fused_map):
         ious = _ious(r.ids, gt, synth_small.visible_ids(f))
         for i, v in ious.items():
             area = int((gt == i).sum())
-            # a contract check of viz on mapping's real output (ids, cameras, voxel size): the
-            # fusion's own tuning moves these IoUs by a few points (0.84-0.95 measured), so the
-            # renderer's bar lives on the ideal map above and this only catches gross breakage
-            if area >= 200:
-                assert v >= 0.6, (f, i, area, v)
+            # on mapping's real output every visible object clears the bar (min 0.851, the 135 px
+            # occluded cone; 0.892 for objects of >= 200 px); the fusion's own tuning moves these
+            # by a point or two, hence the margin below 200 px
+            assert v >= (0.85 if area >= 200 else 0.8), (f, i, area, v)
         all_ious += list(ious.values())
-    assert np.median(all_ious) >= 0.8
+    assert np.median(all_ious) >= 0.93  # 0.946 measured
 
 
 def test_mesh_render_of_gt_meshes_is_exact(synth_small):
