@@ -23,6 +23,27 @@ def _golden_dir() -> Path:
 GOLDEN = _golden_dir()
 
 
+def _golden_case(golden_dir: Path, name: str) -> dict:
+    import torch
+
+    path = golden_dir / name
+    if not path.is_file():
+        pytest.skip(f"{path} not found")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+@pytest.fixture(scope="module")
+def sam_case(golden_dir):
+    """The official tiny SAM golden case (``sam_tiny.pt``), loaded once per test module."""
+    return _golden_case(golden_dir, "sam_tiny.pt")
+
+
+@pytest.fixture(scope="module")
+def samv_case(golden_dir):
+    """The official tiny SAM-V golden case (``samv_tiny.pt``), loaded once per test module."""
+    return _golden_case(golden_dir, "samv_tiny.pt")
+
+
 @pytest.fixture(scope="session")
 def golden_dir() -> Path:
     if not GOLDEN.is_dir():

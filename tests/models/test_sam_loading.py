@@ -9,14 +9,6 @@ from samv3d.errors import InputError, MissingWeightsError
 from samv3d.models.sam import load_sam
 
 
-@pytest.fixture(scope="module")
-def sam_case(golden_dir):
-    path = golden_dir / "sam_tiny.pt"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
 @pytest.fixture()
 def ckpt(tmp_path, sam_case):
     p = tmp_path / "sam_tiny.pth"

@@ -11,14 +11,6 @@ from samv3d.models.sam.parity import compare, flatten, manifest, run
 
 
 @pytest.fixture(scope="module")
-def sam_case(golden_dir):
-    path = golden_dir / "sam_tiny.pt"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-@pytest.fixture(scope="module")
 def sam_outputs(sam_case):
     return run(sam_case)
 

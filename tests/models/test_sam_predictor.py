@@ -10,14 +10,6 @@ from samv3d.models.sam import SamPredictor, build_sam_from_config
 
 
 @pytest.fixture(scope="module")
-def sam_case(golden_dir):
-    path = golden_dir / "sam_tiny.pt"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-@pytest.fixture(scope="module")
 def predictor(sam_case):
     sam = build_sam_from_config(sam_case["config"])
     sam.load_state_dict(sam_case["state_dict"])

@@ -12,14 +12,6 @@ from samv3d.models.samv_parity import build_case_model, manifest, run
 
 
 @pytest.fixture(scope="module")
-def samv_case(golden_dir):
-    path = golden_dir / "samv_tiny.pt"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-@pytest.fixture(scope="module")
 def slim_path(golden_dir):
     path = golden_dir / "samv_tiny_slim_checkpoint.pth"
     if not path.is_file():

@@ -17,14 +17,6 @@ from samv3d.segment.prompted import SamVPredictor, frames_to_model_input
 
 
 @pytest.fixture(scope="module")
-def samv_case(golden_dir):
-    path = golden_dir / "samv_tiny.pt"
-    if not path.is_file():
-        pytest.skip(f"{path} not found")
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
-@pytest.fixture(scope="module")
 def golden_predictor(samv_case):
     model = build_case_model(samv_case)
     sam_pre = samv_case["inputs"]["sam_pre"][0]
