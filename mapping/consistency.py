@@ -180,6 +180,22 @@ def object_track_index(imap, tracks: Tracks) -> dict[int, int]:
     return out
 
 
+def _nearest_labels(points: np.ndarray, tree, labels: np.ndarray, radius: float) -> np.ndarray:
+    """(H, W) int32 label of the nearest tree point within ``radius`` of each (H, W, 3) point
+    (0 where the point is NaN, nothing is that near, or the nearest label is negative)."""
+    H, W = points.shape[:2]
+    flat = points.reshape(-1, 3)
+    ok = np.isfinite(flat[:, 0])
+    out = np.zeros(H * W, np.int32)
+    if ok.any() and len(labels):
+        dist, idx = tree.query(flat[ok], k=1, distance_upper_bound=radius, workers=-1)
+        hit = np.isfinite(dist)
+        lab = np.zeros(int(ok.sum()), np.int32)
+        lab[hit] = np.maximum(labels[idx[hit]], 0)
+        out[np.nonzero(ok)[0]] = lab
+    return out.reshape(H, W)
+
+
 def projection_labels(imap, geometry: Geometry, frame: int, match_voxels: float = 1.5, tree=None) -> tuple[np.ndarray, np.ndarray]:
     """Render the fused map into ``frame`` with the frame's depth as z-buffer.
 
@@ -192,40 +208,11 @@ def projection_labels(imap, geometry: Geometry, frame: int, match_voxels: float 
     """
     from scipy.spatial import cKDTree
 
-    H, W = geometry.size
     pw = geometry.cameras.unproject_depth(geometry.depth[frame], frame)
-    flat = pw.reshape(-1, 3)
-    ok = np.isfinite(flat[:, 0])
-    labels = np.zeros(H * W, np.int32)
     if tree is None:
         tree = cKDTree(np.asarray(imap.xyz, dtype=np.float64))
-    if ok.any() and len(imap.xyz):
-        dist, idx = tree.query(flat[ok], k=1, distance_upper_bound=match_voxels * float(imap.voxel_size), workers=-1)
-        hit = np.isfinite(dist)
-        lab = np.zeros(ok.sum(), np.int32)
-        inst = np.asarray(imap.instance)
-        lab[hit] = np.maximum(inst[idx[hit]], 0)
-        labels[np.nonzero(ok)[0]] = lab
-    return labels.reshape(H, W), pw
-
-
-def _object_projection(imap, geometry: Geometry, frame: int, radius: float, tree, labels_of_tree) -> np.ndarray:
-    """(H, W) int32: the nearest *labelled* map point's id within ``radius`` of each lifted pixel.
-
-    Conventions: pixels are lifted through ``geometry`` (z-depth, OpenCV camera-from-world);
-    ``radius`` in world units; 0 where the depth is invalid or no labelled point is near.
-    """
-    H, W = geometry.size
-    flat = geometry.cameras.unproject_depth(geometry.depth[frame], frame).reshape(-1, 3)
-    ok = np.isfinite(flat[:, 0])
-    out = np.zeros(H * W, np.int32)
-    if ok.any() and len(labels_of_tree):
-        d, i = tree.query(flat[ok], k=1, distance_upper_bound=radius, workers=-1)
-        hit = np.isfinite(d)
-        lab = np.zeros(int(ok.sum()), np.int32)
-        lab[hit] = labels_of_tree[i[hit]]
-        out[np.nonzero(ok)[0]] = lab
-    return out.reshape(H, W)
+    labels = _nearest_labels(pw, tree, np.asarray(imap.instance), match_voxels * float(imap.voxel_size))
+    return labels, pw
 
 
 class _MaskSupport:
@@ -539,7 +526,7 @@ def repair_tracks(
     def obj_proj(f: int) -> np.ndarray:
         if f not in obj_proj_cache:
             obj_proj_cache[f] = (
-                _object_projection(imap, geometry, f, cfg.match_voxels * vs, lab_tree, lab_ids)
+                _nearest_labels(proj(f)[1], lab_tree, lab_ids, cfg.match_voxels * vs)
                 if lab_tree is not None
                 else np.zeros(tuple(tracks.frame_sizes[f]), np.int32)
             )
