@@ -453,22 +453,12 @@ def _write_masks(tracks: Tracks, names: list[str]) -> Callable[[Path], None]:
 
 
 def _write_json(doc: dict) -> Callable[[Path], None]:
+    from samv3d.io.samv3d_layout import json_default
+
     def writer(path: Path) -> None:
-        path.write_text(json.dumps(doc, indent=1, default=_json_default))
+        path.write_text(json.dumps(doc, indent=1, default=json_default))
 
     return writer
-
-
-def _json_default(x):
-    import numpy as np
-
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
 def _copy_tree(src: Path) -> Callable[[Path], None]:

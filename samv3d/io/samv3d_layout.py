@@ -205,7 +205,8 @@ def load_samv3d(
 # --------------------------------------------------------------------------------------------
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` hook: numpy scalars/arrays and paths as plain JSON values."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -220,7 +221,7 @@ def _jsonable(meta: dict) -> dict:
     out: dict[str, Any] = {}
     for k, v in meta.items():
         try:
-            out[str(k)] = json.loads(json.dumps(v, default=_json_default))
+            out[str(k)] = json.loads(json.dumps(v, default=json_default))
         except (TypeError, ValueError):
             log.debug("save_scene: meta[%r] is not JSON-serialisable, not saved", k)
     return out
