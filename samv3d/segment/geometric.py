@@ -327,7 +327,8 @@ def segment_geometric(
     for f in frames:
         pw = geometry.cameras.unproject_depth(geometry.depth[f], f).reshape(-1, 3)
         ok = np.isfinite(pw[:, 0])
-        fi = np.floor((pw[ok] - lo) / vs).astype(np.int64)
+        pv = pw[ok]
+        fi = np.floor((pv - lo) / vs).astype(np.int64)
         inb = np.all((fi >= 0) & (fi < (1 << 20)), axis=1)
         k = pack_keys(np.where(inb[:, None], fi, 0))
         pos = np.minimum(np.searchsorted(keys_sorted, k), len(keys_sorted) - 1)
@@ -338,7 +339,7 @@ def segment_geometric(
         if planes:
             cand = np.nonzero(hit)[0][(obj[hit] == 0) & (rescue_obj[vid] > 0)]
             if len(cand):
-                dist = np.abs(pw[ok][cand] @ plane_n.T + plane_d).min(axis=1)
+                dist = np.abs(pv[cand] @ plane_n.T + plane_d).min(axis=1)
                 off = dist > config.plane_rescue * pd
                 obj[cand[off]] = rescue_obj[keys_sorted_idx[pos[cand[off]]]]
         labels = np.zeros(H * W, np.int64)
