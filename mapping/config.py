@@ -178,14 +178,23 @@ class FuseConfig:
         >= ``part_share`` keeps its own points there as a separate map point at the centroid of
         its points; the voxel's remaining points become one unassigned point when they are at
         least ``part_share`` of the voxel's points. ``None``: one point per voxel (the winner's
-        points, or all points when unassigned). Measured on synthetic table-top scenes with
-        ground-truth masks at 320x240: 0.15 raises the worst object's IoU from 0.855-0.972 to
-        0.894-0.973 (contact voxels, where a grazing table view puts many more points than the
-        object), at no cost with degraded masks, but it changes the 3D-consistency verdicts
-        pinned in ``tests/mapping/test_consistency.py``; the default stays 0.3.
+        points, or all points when unassigned). Lowering it to 0.15 lets one-view mask leaks
+        onto the table become object points (the consistency sweep then misses 2 of 32 leaks);
+        contact voxels are handled by ``part_offset_voxels`` instead.
     part_min_views : int
         A minority part also needs votes from at least this many frames (a mask leaking into
         the background in one view must not create object points there).
+    part_offset_voxels : float or None
+        A minority instance also keeps its own point in a voxel, whatever its number of views,
+        when its share is ``>= part_offset_share`` and its points lie off the surface that owns
+        the voxel by at least this many voxel sizes (distance of its centroid from the plane
+        fitted through the owner's centroids in the voxel's 3x3x3 neighbourhood; not applied at
+        edges and corners, where no plane fits). A torus or bowl resting on a table has its
+        lowest centimetre in voxels full of table points, seen by one view each at grazing
+        angles; a mask leaking onto the table puts its points *on* the table's plane, so it
+        stays excluded. ``None`` disables.
+    part_offset_share : float
+        Minimum vote share for a part admitted by ``part_offset_voxels``.
     merge_overlap : float or None
         Merge two instances when their 3D support overlap ``|A & B| / min(|A|, |B|)`` is >= this
         (support = voxels where the instance has >= ``support_share`` of the votes). ``None``
@@ -233,6 +242,8 @@ class FuseConfig:
     vote_threshold: float = 0.5
     part_share: float | None = 0.3
     part_min_views: int = 2
+    part_offset_voxels: float | None = 0.3
+    part_offset_share: float = 0.1
     merge_overlap: float | None = 0.8
     support_share: float = 0.3
     split_gap_voxels: int = 2

@@ -578,8 +578,12 @@ def repair_tracks(
                 m = seed
                 if frames is not None and seed.any():
                     m = _grabcut_refine(frames.images[f], seed)
-                    # keep what GrabCut added only where the other views do not contradict it
-                    add = m & ~seed
+                if seed.any():
+                    # keep what GrabCut added, and the seed pixels whose nearest map point is not
+                    # the object's (the table around an object resting on it lies within the
+                    # match radius of the object's lowest points), only where the other views
+                    # do not contradict it
+                    add = m & ~(seed & (proj(f)[0] == o["id"]))
                     if add.any():
                         _, pw = proj(f)
                         vv, uu = np.nonzero(add)

@@ -21,9 +21,10 @@ number of frames):
    over the observed voxels (``smooth_iterations``) fills holes where most neighbours hold one
    object and the voxel has votes for it.
 5. **Parts**: a voxel can hold two surfaces (an object resting on the table). Minority
-   instances with share ``>= part_share`` seen in ``>= part_min_views`` frames keep their points
-   as their own map point; the voxel's remaining points form an unassigned point when they are
-   substantial. The map therefore has one point per (voxel, surface part), at the centroid of
+   instances with share ``>= part_share`` seen in ``>= part_min_views`` frames, or with share
+   ``>= part_offset_share`` whose points lie ``>= part_offset_voxels`` off the plane of the
+   surface that owns the voxel, keep their points as their own map point; the voxel's remaining
+   points form an unassigned point when they are substantial. The map therefore has one point per (voxel, surface part), at the centroid of
    that part's points.
 6. **Split** each instance into 3D-connected parts; the largest keeps the id, the rest become
    unassigned (reported). Instances under ``min_object_voxels`` dissolve.
@@ -668,6 +669,57 @@ def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
     return out
 
 
+def _surface_offsets(acc: "VoxelVotes", iv, iP, lab, win_row, vsum, cand) -> np.ndarray:
+    """Distance of each candidate minority part from the surface that owns its voxel.
+
+    ``cand``: instance rows (indices into ``iv`` / ``iP``). A voxel's *owner* is its winning
+    instance's points, or, when no instance wins, its points outside every instance row (the
+    background). The owner's surface near voxel ``v`` is the plane fitted (PCA) through the
+    owner centroids of ``v`` and of the 26 neighbours that have the same owner; the result is
+    the distance of the candidate's centroid from that plane (geometry units), ``nan`` where
+    the fit is not planar (fewer than 5 centroids, an edge or corner: smallest eigenvalue
+    above a quarter of the middle one). A mask leaking onto a surface puts its points *on*
+    that surface (distance ~0); an object resting on the table puts its lowest points above
+    the table's plane.
+
+    Conventions: world coordinates; ``iv`` sorted voxel ids of instance rows, ``iP`` their
+    (9, R) payload (weight, sum x y z, sum r g b, points, views), ``vsum`` (7, V) per-voxel
+    sums (x y z r g b points).
+    """
+    n_vox = vsum.shape[1]
+    if len(cand) == 0:
+        return np.zeros(0)
+    # owner centroid of every voxel
+    inst_xyz = np.zeros((3, n_vox))
+    for j in range(3):
+        inst_xyz[j] = np.bincount(iv, weights=iP[1 + j], minlength=n_vox)
+    inst_n = np.bincount(iv, weights=iP[7], minlength=n_vox)
+    own_xyz = vsum[0:3] - inst_xyz
+    own_n = vsum[6] - inst_n
+    won = win_row >= 0
+    wr = win_row[won]
+    own_xyz[:, won] = iP[1:4, wr]
+    own_n[won] = iP[7, wr]
+    has = own_n > 0.5
+    cen = np.where(has, own_xyz / np.maximum(own_n, 1.0), np.nan).T  # (V, 3)
+    v = iv[cand]
+    nb = np.concatenate([v[:, None], _neighbour_ids(acc, v)], axis=1)  # (C, 27)
+    ok = nb >= 0
+    nbc = np.maximum(nb, 0)
+    ok &= has[nbc] & (lab[nbc] == lab[v][:, None])
+    P = np.where(ok[..., None], cen[nbc], 0.0)  # (C, 27, 3)
+    cnt = ok.sum(1)
+    mean = P.sum(1) / np.maximum(cnt, 1)[:, None]
+    D = np.where(ok[..., None], P - mean[:, None], 0.0)
+    cov = np.einsum("cki,ckj->cij", D, D) / np.maximum(cnt, 1)[:, None, None]
+    evals, evecs = np.linalg.eigh(cov)
+    normal = evecs[:, :, 0]
+    c_part = (iP[1:4, cand] / np.maximum(iP[7, cand], 1.0)).T
+    d = np.abs(np.einsum("ci,ci->c", c_part - mean, normal))
+    planar = (cnt >= 5) & (evals[:, 0] <= 0.25 * evals[:, 1])
+    return np.where(planar, d, np.nan)
+
+
 def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
     """3D majority hole filling over the observed-voxel graph (26-neighbourhood).
 
@@ -955,13 +1007,21 @@ def fuse_points(
     is_win = np.zeros(len(iv), dtype=bool)
     is_win[win_row[win_row >= 0]] = True
     part = is_win.copy()
+    vsum = np.concatenate([acc.sum_xyz[:n_vox_].T, acc.sum_rgb[:n_vox_].T.astype(np.float64),
+                           acc.count[:n_vox_][None].astype(np.float64)])
     if cfg.part_share is not None and len(iv):
         part |= (row_share >= cfg.part_share) & (iP[7] > 0) & (iP[8] >= cfg.part_min_views) & ~is_win
+    if cfg.part_offset_voxels is not None and len(iv):
+        # minority parts that lie off the surface owning the voxel (an object's lowest points
+        # above the table it rests on) need neither part_share nor part_min_views
+        cand = np.flatnonzero(~part & (row_share >= cfg.part_offset_share) & (iP[7] > 0))
+        d = _surface_offsets(acc, iv, iP, lab_code, win_row, vsum, cand)
+        off = cand[d >= cfg.part_offset_voxels * float(voxel_size)]
+        part[off] = True
+        frep["offset_parts"] = int(len(off))
     pr = np.flatnonzero(part)
     p_vox, p_grp = iv[pr], ic[pr] - 1
     p_sum = iP[1:8, pr]  # x y z r g b n
-    vsum = np.concatenate([acc.sum_xyz[:n_vox_].T, acc.sum_rgb[:n_vox_].T.astype(np.float64),
-                           acc.count[:n_vox_][None].astype(np.float64)])
     used = np.zeros((7, n_vox_))
     for j in range(7):
         np.add.at(used[j], p_vox, p_sum[j])

@@ -256,3 +256,33 @@ def test_one_frame_fast_path_matches_general_path():
     np.testing.assert_array_equal(fast.count[: fast.n][of], slow.count[: slow.n][os_])
     np.testing.assert_array_equal(fast.masked[: fast.n][of], slow.masked[: slow.n][os_])
     np.testing.assert_allclose(fast.sum_conf[: fast.n][of], slow.sum_conf[: slow.n][os_], rtol=1e-6)
+
+
+def test_one_view_minority_off_the_owning_surface_keeps_its_points():
+    # a 5x5-voxel table patch (16 background points per voxel on the plane z = 0.02) seen in one
+    # frame; in the centre voxel 3 points of object 1 lie 0.5 voxel above the plane (an object's
+    # lowest points resting on the table) and 3 points of object 2 lie on the plane (a mask
+    # leaking onto the table). Both are one-view minorities (share 3 / 19 ~ 0.16).
+    g = (np.arange(4) + 0.5) / 4 * VS
+    pts = []
+    for i in range(5):
+        for j in range(5):
+            pts += [((i * VS + x, j * VS + y, 0.02), []) for x in g for y in g]
+    c = 2.5 * VS
+    pts += [((c - 0.02 + 0.02 * t, c, 0.07), [0]) for t in range(3)]
+    pts += [((c, c - 0.02 + 0.02 * t, 0.02), [1]) for t in range(3)]
+    m = fused([batch(pts)])
+    assert m.ids.tolist() == [1]
+    o = m.object(1)
+    assert o.n_points == 1 and o.points[0] == pytest.approx([c, c, 0.07], abs=1e-6)
+    assert m.meta["fuse"]["offset_parts"] == 1
+    # the voxel keeps its table point as well, at the centroid of the 16 + 3 other points
+    near = np.linalg.norm(m.xyz[:, :2] - [c, c], axis=1) < 0.5 * VS
+    assert sorted(m.instance[near].tolist()) == [-1, 1]
+    assert m.xyz[near & (m.instance == -1)][0, 2] == pytest.approx(0.02, abs=1e-6)
+    # disabled, or with the object on the plane, neither minority keeps a point
+    assert fused([batch(pts)], CFG.replace(part_offset_voxels=None)).n_objects == 0
+    low = [((p[0], p[1], 0.02), k) if k == [0] else (p, k) for p, k in pts]
+    assert fused([batch(low)]).n_objects == 0
+    # 0.5 voxel above the plane passes a 0.3-voxel gap, not a 0.6-voxel one
+    assert fused([batch(pts)], CFG.replace(part_offset_voxels=0.6)).n_objects == 0

@@ -67,9 +67,12 @@ def degrade(labels, seed, jitter=3, drop=0.1, flip=0.05):
     return out
 
 
-@pytest.mark.parametrize("seed", [0, 3])
-def test_ground_truth_masks_and_depth(seed):
-    s = _scene(seed)
+@pytest.mark.parametrize("seed, size, views", [(0, (120, 160), 5), (3, (120, 160), 5), (2, (240, 320), 8), (5, (240, 320), 8)])
+def test_ground_truth_masks_and_depth(seed, size, views):
+    # measured, seeds 0-5: worst object 0.960-0.976 at 160x120 / 5 views and 0.960-0.996 at
+    # 320x240 / 8 views (0.855-0.972 before off-surface parts: a torus's lowest voxels are full
+    # of table points and seen by one view each)
+    s = _scene(seed, size=size, views=views)
     sc = s.scene
     m = fuse(sc.geometry, sc.label_tracks(), sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
     iou = best_ious(s, m)
