@@ -669,53 +669,48 @@ def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
     return out
 
 
-def _surface_offsets(acc: "VoxelVotes", iv, iP, lab, win_row, vsum, cand) -> np.ndarray:
-    """Distance of each candidate minority part from the surface that owns its voxel.
-
-    ``cand``: instance rows (indices into ``iv`` / ``iP``). A voxel's *owner* is its winning
-    instance's points, or, when no instance wins, its points outside every instance row (the
-    background). The owner's surface near voxel ``v`` is the plane fitted (PCA) through the
-    owner centroids of ``v`` and of the 26 neighbours that have the same owner; the result is
-    the distance of the candidate's centroid from that plane (geometry units), ``nan`` where
-    the fit is not planar (fewer than 5 centroids, an edge or corner: smallest eigenvalue
-    above a quarter of the middle one). A mask leaking onto a surface puts its points *on*
-    that surface (distance ~0); an object resting on the table puts its lowest points above
-    the table's plane.
-
-    Conventions: world coordinates; ``iv`` sorted voxel ids of instance rows, ``iP`` their
-    (9, R) payload (weight, sum x y z, sum r g b, points, views), ``vsum`` (7, V) per-voxel
-    sums (x y z r g b points).
-    """
+def _owner_centroids(iv, iP, win_row, vsum):
+    """Per voxel: centroid (V, 3) and point count of its points outside every instance row (the
+    background part), and of its *owner* (the winning instance's points, else the background
+    part). ``iP``: (9, R) instance-row payload (weight, sum x y z, sum r g b, points, views);
+    ``vsum``: (7, V) per-voxel sums (x y z r g b points)."""
     n_vox = vsum.shape[1]
-    if len(cand) == 0:
-        return np.zeros(0)
-    # owner centroid of every voxel
-    inst_xyz = np.zeros((3, n_vox))
-    for j in range(3):
-        inst_xyz[j] = np.bincount(iv, weights=iP[1 + j], minlength=n_vox)
-    inst_n = np.bincount(iv, weights=iP[7], minlength=n_vox)
-    own_xyz = vsum[0:3] - inst_xyz
-    own_n = vsum[6] - inst_n
+    inst_xyz = np.stack([np.bincount(iv, weights=iP[1 + j], minlength=n_vox) for j in range(3)])
+    bg_xyz = vsum[0:3] - inst_xyz
+    bg_n = vsum[6] - np.bincount(iv, weights=iP[7], minlength=n_vox)
+    own_xyz, own_n = bg_xyz.copy(), bg_n.copy()
     won = win_row >= 0
-    wr = win_row[won]
-    own_xyz[:, won] = iP[1:4, wr]
-    own_n[won] = iP[7, wr]
-    has = own_n > 0.5
-    cen = np.where(has, own_xyz / np.maximum(own_n, 1.0), np.nan).T  # (V, 3)
-    v = iv[cand]
-    nb = np.concatenate([v[:, None], _neighbour_ids(acc, v)], axis=1)  # (C, 27)
+    own_xyz[:, won] = iP[1:4, win_row[won]]
+    own_n[won] = iP[7, win_row[won]]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bg_c = np.where(bg_n > 0.5, bg_xyz / bg_n, np.nan).T
+        own_c = np.where(own_n > 0.5, own_xyz / own_n, np.nan).T
+    return bg_c, bg_n, own_c, own_n
+
+
+def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.ndarray, want: np.ndarray,
+                   query: np.ndarray) -> np.ndarray:
+    """Distance of points ``query`` (C, 3) from a local surface plane near voxels ``vox`` (C,).
+
+    The plane is fitted (PCA) through the centroids ``cen`` (V, 3; NaN = none) of voxel ``vox``
+    itself and of its 26 neighbours labelled ``want`` (C,) in ``lab``; the result is ``nan`` where
+    no plane fits (fewer than 5 centroids, or an edge or corner: the smallest eigenvalue above a
+    quarter of the middle one). Conventions: world coordinates, geometry units.
+    """
+    if len(vox) == 0:
+        return np.zeros(0)
+    nb = np.concatenate([vox[:, None], _neighbour_ids(acc, vox)], axis=1)  # (C, 27)
     ok = nb >= 0
     nbc = np.maximum(nb, 0)
-    ok &= has[nbc] & (lab[nbc] == lab[v][:, None])
+    ok &= np.isfinite(cen[nbc, 0])
+    ok[:, 1:] &= lab[nbc[:, 1:]] == want[:, None]
     P = np.where(ok[..., None], cen[nbc], 0.0)  # (C, 27, 3)
     cnt = ok.sum(1)
     mean = P.sum(1) / np.maximum(cnt, 1)[:, None]
     D = np.where(ok[..., None], P - mean[:, None], 0.0)
     cov = np.einsum("cki,ckj->cij", D, D) / np.maximum(cnt, 1)[:, None, None]
     evals, evecs = np.linalg.eigh(cov)
-    normal = evecs[:, :, 0]
-    c_part = (iP[1:4, cand] / np.maximum(iP[7, cand], 1.0)).T
-    d = np.abs(np.einsum("ci,ci->c", c_part - mean, normal))
+    d = np.abs(np.einsum("ci,ci->c", query - mean, evecs[:, :, 0]))
     planar = (cnt >= 5) & (evals[:, 0] <= 0.25 * evals[:, 1])
     return np.where(planar, d, np.nan)
 
@@ -1000,6 +995,9 @@ def fuse_points(
         win_w[on] = iw[r_on]
         den_v[on] = iw[r_on] / np.maximum(row_share[r_on], 1e-12)
 
+    vsum = np.concatenate([acc.sum_xyz[:n_vox].T, acc.sum_rgb[:n_vox].T.astype(np.float64),
+                           acc.count[:n_vox][None].astype(np.float64)])
+
     # output points ("parts"): the winner of each voxel, minority instances whose share passes
     # cfg.part_share (an object touching another surface inside one voxel keeps its points), and
     # the rest of the voxel's points as an unassigned point when it is substantial
@@ -1007,15 +1005,15 @@ def fuse_points(
     is_win = np.zeros(len(iv), dtype=bool)
     is_win[win_row[win_row >= 0]] = True
     part = is_win.copy()
-    vsum = np.concatenate([acc.sum_xyz[:n_vox_].T, acc.sum_rgb[:n_vox_].T.astype(np.float64),
-                           acc.count[:n_vox_][None].astype(np.float64)])
     if cfg.part_share is not None and len(iv):
         part |= (row_share >= cfg.part_share) & (iP[7] > 0) & (iP[8] >= cfg.part_min_views) & ~is_win
     if cfg.part_offset_voxels is not None and len(iv):
         # minority parts that lie off the surface owning the voxel (an object's lowest points
         # above the table it rests on) need neither part_share nor part_min_views
         cand = np.flatnonzero(~part & (row_share >= cfg.part_offset_share) & (iP[7] > 0))
-        d = _surface_offsets(acc, iv, iP, lab_code, win_row, vsum, cand)
+        _, _, own_c, _ = _owner_centroids(iv, iP, win_row, vsum)
+        cv = iv[cand]
+        d = _plane_offsets(acc, own_c, lab_code, cv, lab_code[cv], (iP[1:4, cand] / iP[7, cand]).T)
         off = cand[d >= cfg.part_offset_voxels * float(voxel_size)]
         part[off] = True
         frep["offset_parts"] = int(len(off))
