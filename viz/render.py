@@ -6,8 +6,9 @@ palette colours, black background):
 - :func:`render_points` (default): a z-buffered point splatter in numpy. Points are projected
   and each one covers a square of pixels (k x k for a fixed size, or its voxel's projected square
   ``f * voxel / z`` at sub-pixel accuracy); the nearest point wins each pixel. With voxel
-  footprints, pinholes are closed (:func:`fill_pinholes`) and the halo rim that footprints add
-  at silhouettes is taken back (:func:`trim_edges`), so silhouettes match the ground truth.
+  footprints, pinholes and small enclosed holes are closed (:func:`fill_pinholes`,
+  :func:`close_holes`) and the halo rim that footprints add at silhouettes is taken back
+  (:func:`trim_edges`), so silhouettes match the ground truth at any resolution.
   Flat mode is unlit and unblended, so an instance render decodes back to ids
   (:func:`viz.colors.ids_from_colors`); ``mode="shaded"`` adds Lambert shading from
   depth-image normals and dark silhouette edges.
@@ -42,6 +43,7 @@ __all__ = [
     "RendererUnavailable",
     "splat",
     "fill_pinholes",
+    "close_holes",
     "trim_edges",
     "render_points",
     "render_meshes",
@@ -330,6 +332,81 @@ def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6, tol
     return out
 
 
+def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> np.ndarray:
+    """Close holes of up to ``max_area`` pixels in a splat index image.
+
+    A hole is a 4-connected region of pixels that are empty or show a surface more than ``tol``
+    farther than some pixel within ``r = ceil(sqrt(max_area) / 2)`` of them, does not touch the
+    image border, and is enclosed by nearer surface: at least 90 % of the pixel pairs across its
+    outline have the outside pixel nearer by more than ``tol`` (an empty pixel counts as
+    infinitely far). Its pixels take the point of the nearest pixel outside it. Where splats of
+    several pixels leave gaps between irregularly spaced voxel centroids (larger than the
+    single pixels :func:`fill_pinholes` closes), the surface closes over them; the band of
+    background around a silhouette is not enclosed (its outside is background too), nor is a
+    real opening larger than ``max_area``.
+
+    Parameters
+    ----------
+    index : (H, W) int64 point index per pixel, -1 = empty (from :func:`splat`)
+    z : (M,) point depths
+    tol : depth margin (e.g. a few voxels)
+    max_area : largest hole, in pixels
+
+    Returns
+    -------
+    (H, W) int64 index image (a new array when anything changed).
+    """
+    import cv2
+
+    index = np.asarray(index)
+    if index.ndim != 2:
+        raise ValueError(f"index must have shape (H, W), got {index.shape}")
+    H, W = index.shape
+    hit = index >= 0
+    if not hit.any() or max_area < 1:
+        return index
+    zz = np.asarray(z, dtype=np.float64)
+    D = np.where(hit, zz[np.maximum(index, 0)], np.inf).astype(np.float32)
+    r = int(np.ceil(0.5 * np.sqrt(max_area)))
+    Dn = cv2.erode(np.where(hit, D, np.float32(3e38)), np.ones((2 * r + 1, 2 * r + 1), np.uint8),
+                   borderType=cv2.BORDER_CONSTANT, borderValue=3e38)
+    cand = ~hit | (D > Dn + np.float32(tol))
+    if not cand.any():
+        return index
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=4)
+    x, y, w, h, area = (stats[:, i] for i in range(5))
+    ok = (area <= max_area) & (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
+    ok[0] = False
+    if not ok.any():
+        return index
+    # pixel pairs across each component's outline: is the outside nearer by more than tol?
+    near = np.zeros(n, np.int64)
+    tot = np.zeros(n, np.int64)
+    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):
+        for p, q in ((a, b), (b, a)):
+            lp, lq = lab[p], lab[q]
+            cross = (lp > 0) & ~cand[q]
+            c = lp[cross]
+            tot += np.bincount(c, minlength=n)
+            nr = D[q][cross] < D[p][cross] - np.float32(tol)
+            near += np.bincount(c[nr], minlength=n)
+    ok &= near >= 0.9 * np.maximum(tot, 1)
+    ok &= tot > 0
+    if not ok.any():
+        return index
+    fill = ok[lab]
+    # nearest pixel outside the holes (distance transform labels index the zero pixels)
+    _, nl = cv2.distanceTransformWithLabels(fill.astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+    zy, zx = np.nonzero(~fill)
+    src = np.zeros(int(nl.max()) + 1, np.int64)
+    src[nl[zy, zx]] = index[zy, zx]
+    out = index.copy()
+    fy, fx = np.nonzero(fill)
+    out[fy, fx] = src[nl[fy, fx]]
+    return out
+
+
 def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> np.ndarray:
     """Take back the one-pixel rim that footprint splats add at depth edges.
 
@@ -500,12 +577,15 @@ def render_points(
     mode : "flat" (unlit, decodable) or "shaded" (Lambert from depth-image normals + edges)
     fill_holes : close one-pixel gaps between splats (:func:`fill_pinholes`); with voxel
         footprints also pinholes through which a surface more than :data:`SEE_THROUGH_VOXELS`
-        voxels farther shows
-    edge_trim : with voxel footprints, take back the one-pixel halo rim that footprints add
-        where a surface meets anything more than :data:`EDGE_VOXELS` voxels behind it
-        (:func:`trim_edges`), so silhouettes match the surface's own instead of growing by up to
-        half a footprint per side (measured: min per-object IoU against ground-truth labels
-        0.75 -> 0.82, median 0.92 -> 0.95, on 5 synthetic scenes at 160x120..320x240)
+        voxels farther shows, and enclosed holes up to twice the footprint wide
+        (:func:`close_holes`)
+    edge_trim : with voxel footprints, take back the halo rim that footprints add where a
+        surface meets anything more than :data:`EDGE_VOXELS` voxels behind it
+        (:func:`trim_edges`, one pass per pixel of halo: ``round(s / 2 - 0.5)`` for the median
+        footprint side ``s``), so silhouettes match the surface's own instead of growing by up
+        to half a footprint per side. Measured, min / median per-object IoU against
+        ground-truth labels, 5 synthetic scenes x 4 views: 0.82 / 0.94 at 160x120, 0.91 / 0.97
+        at 320x240, 0.90 / 0.96 at 640x480 (0.83 / 0.95 with one pass and no hole closing)
 
     Returns
     -------
@@ -534,10 +614,19 @@ def render_points(
     if fp is not None:
         # voxel footprints: close pinholes (empty, or showing a farther surface through a nearer
         # one), then take back the halo rim the footprints add at silhouettes
+        s_px = np.minimum(np.broadcast_to(fp, z.shape)[index[index >= 0]], max_splat)
+        side50, side90 = np.percentile(s_px, [50, 90]) if len(s_px) else (1.0, 1.0)
         if fill_holes:
             index = fill_pinholes(index, z, tol=SEE_THROUGH_VOXELS * voxel_size)
+            # gaps wider than a pixel between irregularly spaced voxel centroids (footprints of
+            # several pixels, high resolutions)
+            index = close_holes(index, z, SEE_THROUGH_VOXELS * voxel_size, int(np.ceil(2 * side90) ** 2))
         if edge_trim:
-            index = trim_edges(index, uv, z, EDGE_VOXELS * voxel_size)
+            # one pass per pixel of halo: a footprint of side s reaches (s - 1) / 2 pixels past
+            # the pixel its point lands in (measured best at 160x120..1280x960: 1, 1, 2, 4 passes
+            # for median sides of 1.1, 2.3, 4.6, 9.2 px)
+            for _ in range(max(1, int(round(side50 / 2 - 0.5)))):
+                index = trim_edges(index, uv, z, EDGE_VOXELS * voxel_size)
     elif fill_holes:
         index = fill_pinholes(index, z)
     hit = index >= 0

@@ -280,3 +280,31 @@ def test_voxel_render_silhouette_does_not_grow_over_a_far_wall():
     assert m0.sum() > m.sum() and (m0 | m).sum() == m0.sum()  # only the rim went
     w0 = len(np.flatnonzero(m0.any(axis=0)))
     assert w0 >= len(cols) + 1
+
+
+def test_close_holes_fills_enclosed_gaps_only():
+    from viz.render import close_holes
+
+    H, W = 20, 24
+    idx = np.full((H, W), 1, np.int64)  # a far wall (point 1, z 5)
+    idx[2:17, 2:14] = 0  # a near surface (point 0, z 1)
+    idx[5:8, 5:8] = 1  # a 3x3 pinhole showing the wall
+    idx[10:12, 5:7] = -1  # a 2x2 empty gap
+    idx[4:14, 11:13] = 1  # a 10x2 slot: larger than max_area
+    z = np.array([1.0, 5.0])
+    out = close_holes(idx, z, tol=0.5, max_area=9)
+    assert (out[5:8, 5:8] == 0).all() and (out[10:12, 5:7] == 0).all()
+    assert (out[4:14, 11:13] == 1).all()  # a real opening stays open
+    # the wall around the near surface is not enclosed by it: silhouettes do not grow
+    assert (out[:2] == 1).all() and (out[:, 14:] == 1).all() and (out[17:] == 1).all()
+    assert ((out == 0).sum() - (idx == 0).sum()) == 9 + 4
+    # a gap touching the image border is not a hole
+    idx2 = np.zeros((8, 8), np.int64)
+    idx2[0:2, 3:5] = -1
+    assert (close_holes(idx2, z, tol=0.5, max_area=9)[0:2, 3:5] == -1).all()
+    # a gap whose outline is only partly nearer (a notch between two surfaces) stays
+    idx3 = np.zeros((8, 8), np.int64)
+    idx3[:, 4:] = 1
+    idx3[3:5, 3:5] = -1
+    out3 = close_holes(idx3, z, tol=0.5, max_area=9)
+    assert (out3[3:5, 3:5] == -1).all()

@@ -124,4 +124,25 @@ def test_mesh_backend_on_the_maps_own_meshes_via_cli(synth_small, tmp_path):
         ids = ids_from_colors(np.asarray(Image.open(out / "frames" / f"{name}.png")))
         gt = synth_small.labels[f]
         for i, v in _ious(ids, gt, synth_small.visible_ids(f)).items():
-            assert v >= (0.85 if (gt == i).sum() >= 200 else 0.65), (f, i, v)
+            # 0.874 measured at the minimum (the 135 px occluded cone), 0.874-0.899 over seeds 0-2
+            assert v >= 0.85, (f, i, v)
+
+
+@pytest.mark.parametrize("size", [(240, 320), (480, 640)])
+def test_point_render_bar_at_camera_resolutions(size):
+    """Every visible object >= 0.85 at common camera resolutions, ideal and fused maps (5 mm
+    voxels: 2-5 px footprints, so pinholes wider than a pixel and halos of 1-2 px must be
+    handled). Measured over seeds 0-4 x 4 views: min 0.914 / 0.898 (median 0.97 / 0.96); seed 3
+    holds the worst torus at 640x480 (0.83 before hole closing and per-pixel-of-halo trimming)."""
+    from mapping.config import FuseConfig
+    from mapping.fuse import fuse
+    from samv3d.synth import make_scene
+
+    s = make_scene(views=4, objects=5, seed=3, size=size)
+    sc = s.scene
+    maps = {"ideal": _gt_voxel_map(s, 0.005),
+            "fused": fuse(sc.geometry, sc.label_tracks(), sc.frames, fuse_config=FuseConfig(voxel_size=0.005))}
+    for name, m in maps.items():
+        for f in range(len(s.cameras)):
+            ious = _ious(render_instance_map(m, s.cameras, f).ids, s.labels[f], s.visible_ids(f))
+            assert min(ious.values()) >= 0.85, (name, f, ious)
