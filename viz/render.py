@@ -544,6 +544,22 @@ def shade(rgb: np.ndarray, depth: np.ndarray, cam, smooth: int = 5, ambient: flo
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
 
 
+def _clean_footprints(index, uv, z, sides, voxel_size: float, fill_holes: bool = True, edge_trim: bool = True):
+    """Post-process an index image drawn with voxel footprints (``sides``: the footprint sides
+    of the drawn pixels, in pixels): close pinholes and enclosed holes up to twice the footprint
+    wide, then trim one halo pixel per pass at silhouettes, one pass per pixel of halo
+    (``round(s / 2 - 0.5)`` for the median side ``s``; measured best at 160x120..1280x960: 1, 1,
+    2, 4 passes for median sides of 1.1, 2.3, 4.6, 9.2 px)."""
+    side50, side90 = np.percentile(sides, [50, 90]) if len(sides) else (1.0, 1.0)
+    if fill_holes:
+        index = fill_pinholes(index, z, tol=SEE_THROUGH_VOXELS * voxel_size)
+        index = close_holes(index, z, SEE_THROUGH_VOXELS * voxel_size, int(np.ceil(2 * side90) ** 2))
+    if edge_trim:
+        for _ in range(max(1, int(round(side50 / 2 - 0.5)))):
+            index = trim_edges(index, uv, z, EDGE_VOXELS * voxel_size)
+    return index
+
+
 def render_points(
     xyz: np.ndarray,
     camera: Cameras | OrthoCamera,
@@ -615,18 +631,7 @@ def render_points(
         # voxel footprints: close pinholes (empty, or showing a farther surface through a nearer
         # one), then take back the halo rim the footprints add at silhouettes
         s_px = np.minimum(np.broadcast_to(fp, z.shape)[index[index >= 0]], max_splat)
-        side50, side90 = np.percentile(s_px, [50, 90]) if len(s_px) else (1.0, 1.0)
-        if fill_holes:
-            index = fill_pinholes(index, z, tol=SEE_THROUGH_VOXELS * voxel_size)
-            # gaps wider than a pixel between irregularly spaced voxel centroids (footprints of
-            # several pixels, high resolutions)
-            index = close_holes(index, z, SEE_THROUGH_VOXELS * voxel_size, int(np.ceil(2 * side90) ** 2))
-        if edge_trim:
-            # one pass per pixel of halo: a footprint of side s reaches (s - 1) / 2 pixels past
-            # the pixel its point lands in (measured best at 160x120..1280x960: 1, 1, 2, 4 passes
-            # for median sides of 1.1, 2.3, 4.6, 9.2 px)
-            for _ in range(max(1, int(round(side50 / 2 - 0.5)))):
-                index = trim_edges(index, uv, z, EDGE_VOXELS * voxel_size)
+        index = _clean_footprints(index, uv, z, s_px, float(voxel_size), fill_holes, edge_trim)
     elif fill_holes:
         index = fill_pinholes(index, z)
     hit = index >= 0
@@ -777,6 +782,38 @@ def render_meshes(
 # ------------------------------------------------------------------------------------------------
 
 
+def _clean_open3d(rgb: np.ndarray, depth: np.ndarray, cam, xyz: np.ndarray, voxel_size: float, splat_scale: float):
+    """The splatter's footprint clean-up (:func:`_clean_footprints`) on an Open3D render, in
+    image space: every drawn pixel is its own "point" at its rendered depth, and a pixel counts
+    as a landing pixel (never trimmed) where a map point projects into it at that depth."""
+    H, W = depth.shape
+    drawn = depth > 0
+    if not drawn.any():
+        return rgb, depth
+    uv, z = _project(cam, np.asarray(xyz, dtype=np.float64))
+    with np.errstate(invalid="ignore"):
+        cx, cy = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+        ok = np.isfinite(z) & (z > 0) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
+    pix = cy[ok].astype(np.int64) * W + cx[ok].astype(np.int64)
+    dflat = depth.reshape(-1)
+    land = np.zeros(H * W, dtype=bool)
+    land[pix[np.abs(z[ok] - dflat[pix]) < 0.5 * voxel_size]] = True
+    index = np.where(drawn.reshape(-1), np.arange(H * W), -1).reshape(H, W)
+    gy, gx = np.divmod(np.arange(H * W), W)
+    puv = np.where(land[:, None], np.stack([gx, gy], axis=1), -10.0).astype(np.float64)
+    f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
+    sides = splat_scale * f * voxel_size / dflat[drawn.reshape(-1)]
+    index = _clean_footprints(index, puv, dflat.astype(np.float64), sides, voxel_size)
+    hit = index >= 0
+    src = index[hit]
+    out_rgb = np.empty_like(rgb)
+    out_rgb[...] = np.asarray(BACKGROUND, np.uint8)
+    out_rgb[hit] = rgb.reshape(-1, 3)[src]
+    out_d = np.zeros_like(depth)
+    out_d[hit] = dflat[src]
+    return out_rgb, out_d
+
+
 def render_points_open3d(
     xyz: np.ndarray,
     camera: Cameras,
@@ -798,7 +835,8 @@ def render_points_open3d(
     limit is then ``timeout + 5 s`` per extra view.
 
     With ``voxel_size``, each point is drawn ``ceil(splat_scale * f * voxel / z)`` pixels wide (points
-    grouped by that size, one Open3D geometry per group) instead of ``point_size``.
+    grouped by that size, one Open3D geometry per group) instead of ``point_size``, and the
+    render gets the splatter's footprint clean-up (hole closing, halo trimming) in image space.
 
     Returns :class:`Render` (or a list) whose ``ids`` are decoded from the flat palette colours (so
     pass ``ids`` and no ``colors`` to get an id image) and whose ``depth`` is Open3D's z-depth.
@@ -851,9 +889,12 @@ def render_points_open3d(
         with np.load(out) as z:
             raw = [(z[f"rgb_{i}"].copy(), z[f"depth_{i}"].astype(np.float32)) for i in range(len(frames))]
     renders = []
-    for rgb, depth in raw:
+    for (rgb, depth), cam in zip(raw, cams):
         bg = np.all(rgb == np.asarray(BACKGROUND, np.uint8), axis=-1)
         depth = np.where(np.isfinite(depth) & ~bg, depth, 0).astype(np.float32)
+        if voxel_size:
+            rgb, depth = _clean_open3d(rgb, depth, cam, xyz, float(voxel_size), float(splat_scale))
+            bg = depth <= 0
         id_img = ids_from_colors(rgb) if ids is not None else np.where(bg, 0, -1).astype(np.int32)
         renders.append(Render(rgb, id_img, depth))
     return renders[0] if single else renders

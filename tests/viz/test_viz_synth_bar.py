@@ -146,3 +146,21 @@ def test_point_render_bar_at_camera_resolutions(size):
         for f in range(len(s.cameras)):
             ious = _ious(render_instance_map(m, s.cameras, f).ids, s.labels[f], s.visible_ids(f))
             assert min(ious.values()) >= 0.85, (name, f, ious)
+
+
+def test_open3d_render_of_ideal_map_matches_gt_labels(synth_small):
+    """The optional Open3D path (skipped where its renderer cannot start) gets the splatter's
+    footprint clean-up in image space. Measured (seeds 0-1 x 4 views): min 0.896 / 0.862 / 0.902
+    at 160x120 / 320x240 / 640x480 (0.71 at 320x240 without it)."""
+    from viz.render import RendererUnavailable
+
+    m = _gt_voxel_map(synth_small, 0.005)
+    cams = synth_small.cameras
+    try:
+        rs = render_instance_map(m, cams, list(range(len(cams))), backend="open3d", timeout=90)
+    except RendererUnavailable as e:
+        pytest.skip(str(e))
+    for f, r in enumerate(rs):
+        np.testing.assert_array_equal(ids_from_colors(r.rgb), r.ids)
+        ious = _ious(r.ids, synth_small.labels[f], synth_small.visible_ids(f))
+        assert min(ious.values()) >= 0.85, (f, ious)
