@@ -55,6 +55,7 @@ __all__ = [
     "COLOR_MODES",
     "SEE_THROUGH_VOXELS",
     "EDGE_VOXELS",
+    "MIN_FOOTPRINT_PX",
 ]
 
 log = logging.getLogger("samv3d.viz")
@@ -66,6 +67,11 @@ COLOR_MODES = ("instance", "rgb", "consistency", "confidence")
 #: pinhole of a nearer one (:func:`fill_pinholes` ``tol``). Measured on synthetic scenes: 1-4 are
 #: within 0.01 IoU of each other; 2 is the middle.
 SEE_THROUGH_VOXELS = 2.0
+#: Smallest voxel footprint side, in pixels: neighbouring voxel centroids project up to ~1.5 px
+#: apart, so smaller footprints leave gaps (the halo trimming takes the extra back at
+#: silhouettes). Measured, min per-object IoU vs ground-truth labels at 160x120 (footprints
+#: ~1.1 px): 0.82 with none, 0.88 with 1.6, 0.84 with 2.0; no change at 320x240 and 640x480.
+MIN_FOOTPRINT_PX = 1.6
 #: Depth jump, in voxels, that separates two surfaces for :func:`trim_edges` (2 and 4 measured
 #: alike; 4 keeps steep same-object slopes out of the test).
 EDGE_VOXELS = 4.0
@@ -148,7 +154,7 @@ def _splat_sizes(cam, z: np.ndarray, point_size: int | None, voxel_size: float |
         return None, float(splat_scale * cam.scale * voxel_size)
     f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
     with np.errstate(divide="ignore"):
-        return None, splat_scale * f * voxel_size / np.maximum(z, 1e-9)
+        return None, np.maximum(splat_scale * f * voxel_size / np.maximum(z, 1e-9), MIN_FOOTPRINT_PX)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -231,7 +237,8 @@ def splat(
     zbits = 62 - ibits
     zs = z[sel]
     zmin, zmax = float(zs.min()), float(zs.max())
-    zq = ((zs - zmin) * ((2.0**zbits - 1) / max(zmax - zmin, 1e-300))).astype(np.int64)
+    scale = (2.0**zbits - 1) / (zmax - zmin) if zmax > zmin else 0.0  # all equal: ties by index
+    zq = ((zs - zmin) * scale).astype(np.int64)
     key = (zq << ibits) | sel.astype(np.int64)
     empty = np.iinfo(np.int64).max
     x0 = x0[sel].astype(np.int64)
@@ -407,7 +414,7 @@ def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> 
     return out
 
 
-def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> np.ndarray:
+def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float, land_tol: float | None = None) -> np.ndarray:
     """Take back the one-pixel rim that footprint splats add at depth edges.
 
     A splat wider than a pixel covers pixels around the one its point lands in (its *halo*).
@@ -416,8 +423,9 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> 
     4-neighbour lies farther than it by more than ``tol`` (or is empty), and so does the pixel
     beyond that one (so a one-pixel hole in a surface is no edge and does not grow), is handed to
     the nearest such farther neighbour's point (or emptied): each surface shrinks by one halo pixel against
-    whatever lies behind it, never against a nearer surface, and never loses a pixel a point of
-    it lands in (so 1-pixel splats and thin objects keep every point).
+    whatever lies behind it, never against a nearer surface, and never loses a pixel that a point
+    of it (within ``land_tol`` of the drawn depth) lands in (so 1-pixel splats, points denser than
+    pixels and thin objects keep every point).
 
     Parameters
     ----------
@@ -425,6 +433,8 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> 
     uv : (M, 2) float pixel coordinates of the points (x, y)
     z : (M,) point depths
     tol : depth jump that separates two surfaces (e.g. a few voxels)
+    land_tol : a point lands on the drawn surface of its pixel when within this depth of it
+        (default: at the same depth, 1e-6 relative)
 
     Returns
     -------
@@ -460,9 +470,18 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> 
     ey, ex = np.nonzero(hit & edge)
     if len(ey) == 0:
         return index
-    p = q[ey, ex]
+    # landing pixels: the drawn point lands there, or another point at the drawn depth (ties,
+    # points denser than pixels) does
+    uv = np.asarray(uv, dtype=np.float64)
     with np.errstate(invalid="ignore"):
-        halo = (np.floor(uv[p, 0] + 0.5) != ex) | (np.floor(uv[p, 1] + 0.5) != ey)
+        cx, cy = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+        ok = np.isfinite(zz) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
+    pix = cy[ok].astype(np.int64) * W + cx[ok].astype(np.int64)
+    Dd = np.where(hit, zz[q], np.inf).reshape(-1)
+    lt = 1e-6 * np.abs(zz[ok]) if land_tol is None else float(land_tol)
+    land = np.zeros(H * W, dtype=bool)
+    land[pix[np.abs(zz[ok] - Dd[pix]) <= lt]] = True
+    halo = ~land.reshape(H, W)[ey, ex]
     ey, ex = ey[halo], ex[halo]
     out = index.copy()
     out[ey, ex] = take[ey, ex]
@@ -589,7 +608,8 @@ def render_points(
         see ``Cameras.rescaled``)
     point_size : splat side in pixels (constant k x k squares); else ``voxel_size`` makes each
         point cover its voxel's projected square, side ``splat_scale * f * voxel / z`` pixels at
-        sub-pixel accuracy (clipped to ``max_splat``, see :func:`splat`); with neither, 3 px
+        sub-pixel accuracy (at least :data:`MIN_FOOTPRINT_PX`, at most ``max_splat``, see
+        :func:`splat`); with neither, 3 px
     mode : "flat" (unlit, decodable) or "shaded" (Lambert from depth-image normals + edges)
     fill_holes : close one-pixel gaps between splats (:func:`fill_pinholes`); with voxel
         footprints also pinholes through which a surface more than :data:`SEE_THROUGH_VOXELS`

@@ -49,10 +49,10 @@ def test_point_render_of_ideal_map_matches_gt_labels(synth_small):
         np.testing.assert_array_equal(ids_from_colors(r.rgb), r.ids)
         for i, v in _ious(r.ids, gt, synth_small.visible_ids(f)).items():
             area = int((gt == i).sum())
-            # every object clears the bar except the 135 px cone half hidden behind object 1 in
-            # view 0 (0.838 measured; 0.738 without edge trimming): at 160x120 a 5 mm voxel is
-            # ~1.2 px, and one pixel of its 45 px outline off is already 0.03 of IoU
-            assert v >= (0.85 if area >= 200 else 0.8), (f, i, area, v)
+            # every object clears the bar, the 135 px cone half hidden behind object 1 in view 0
+            # included (at 160x120 a 5 mm voxel is ~1.1 px, and one pixel of its 45 px outline
+            # off is already 0.03 of IoU): min 0.879 over seeds 0-4 x 4 views
+            assert v >= 0.85, (f, i, area, v)
             all_ious.append(v)
         untrimmed += list(_ious(render_instance_map(m, cams, f, edge_trim=False).ids, gt, synth_small.visible_ids(f)).values())
     assert np.median(all_ious) >= 0.935  # 0.944 measured
@@ -82,10 +82,9 @@ def test_point_render_of_fused_map_matches_gt_labels(synth_small, fused_map):
         ious = _ious(r.ids, gt, synth_small.visible_ids(f))
         for i, v in ious.items():
             area = int((gt == i).sum())
-            # on mapping's real output every visible object clears the bar (min 0.851, the 135 px
-            # occluded cone; 0.892 for objects of >= 200 px); the fusion's own tuning moves these
-            # by a point or two, hence the margin below 200 px
-            assert v >= (0.85 if area >= 200 else 0.8), (f, i, area, v)
+            # on mapping's real output every visible object clears the bar (min 0.879 over
+            # seeds 0-4 x 4 views)
+            assert v >= 0.85, (f, i, area, v)
         all_ious += list(ious.values())
     assert np.median(all_ious) >= 0.93  # 0.946 measured
 
