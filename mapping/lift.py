@@ -559,8 +559,13 @@ def _lift_one(
                 flag = flag.reshape(H, W)
                 report["mask_depth_edge"] = int((keep & flag).sum())
                 labelled_full = ~flag
-        if cfg.mask_silhouette_jump > 0 and len(mpix):
-            bad = _behind_silhouette(d, valid, mpix, mk, W, float(cfg.mask_silhouette_jump))
+        if (cfg.mask_silhouette_jump > 0 or cfg.mask_silhouette_slope > 0) and len(mpix):
+            if cfg.mask_silhouette_jump > 0:
+                jump = float(cfg.mask_silhouette_jump)
+            else:  # in pixel footprints: slope * z / f
+                K = geometry.cameras.K[f]
+                jump = float(cfg.mask_silhouette_slope) / (0.5 * float(K[0, 0] + K[1, 1]))
+            bad = _behind_silhouette(d, valid, mpix, mk, W, jump)
             if bad.any():
                 flag = np.zeros(H * W, dtype=bool)
                 flag[mpix[bad]] = True

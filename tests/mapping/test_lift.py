@@ -194,13 +194,13 @@ def test_mask_bleeding_past_a_silhouette_abstains():
     m[4:12, 5:15] = True  # the mask bleeds 5 columns onto the background
     tr = Tracks.from_masks(m[None, None])
     g = _geometry(depth)
-    pts = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=3))
+    pts = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=3, mask_silhouette_slope=0))
     assert pts.report["mask_depth_edge"] == 8 * 3  # columns 10..12 are within 3 px of the object
     idx = pts.pixel_index(0)
     assert not pts.labelled[idx[4:12, 10:13]].any()
     assert pts.labelled[idx[4:12, 13:15]].all() and pts.labelled[idx[4:12, 5:10]].all()
     assert len(pts) == H * W  # geometry kept
-    off = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=0))
+    off = lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_depth_edge_px=0, mask_silhouette_slope=0))
     assert off.report["mask_depth_edge"] == 0 and off.labelled.all()
 
 
@@ -225,4 +225,8 @@ def test_mask_parts_behind_a_silhouette_abstain():
     depth2[0, :, 10:20] = 0.5
     p2 = lift(_geometry(depth2), tr, config=LiftConfig(flying_pixel_jump=0, mask_silhouette_jump=0.05))
     assert p2.report["mask_depth_edge"] == 0 and p2.labelled.all()
-    assert lift(g, tr, config=LiftConfig(flying_pixel_jump=0)).report["mask_depth_edge"] == 0
+    assert lift(g, tr, config=LiftConfig(flying_pixel_jump=0, mask_silhouette_slope=0)).report["mask_depth_edge"] == 0
+    # the default threshold in pixel footprints (slope 6) finds the same bleed and keeps the ramp
+    d = lift(g, tr, config=LiftConfig(flying_pixel_jump=0))
+    assert not d.labelled[idx[4:12, 10:16]].any() and d.labelled[idx[14:20, 20:32]].all()
+    assert d.report["mask_depth_edge"] == 8 * 6

@@ -119,22 +119,31 @@ def test_missing_masks_do_not_erase_objects():
     assert sum(iou.values()) > sum(iou_naive.values()) + 0.1, (iou, iou_naive)
 
 
-def test_degraded_masks():
-    # +-3 px boundary jitter, 10 % object-views dropped, 5 % of pixels flipped to a neighbour.
-    # Measured, seeds 0-5 (mean / worst object), defaults -> LiftConfig(mask_silhouette_jump=0.05)
-    # + FuseConfig(smooth_iterations=1) (both leave the ground-truth-mask IoU unchanged or higher):
-    #   160x120, 5 views: mean 0.64-0.75 -> 0.68-0.78, worst 0.44-0.69 -> 0.50-0.73
-    #   320x240, 8 views: mean 0.81-0.86 -> 0.82-0.87, worst 0.65-0.77 -> 0.67-0.77
-    # The bar (every object >= 0.8) is NOT met at either size; this pins what is achieved
-    # and that the two noise filters help.
+@pytest.mark.parametrize("seed", [1, 2])
+def test_degraded_masks(seed):
+    # +-3 px boundary jitter, 10 % object-views dropped, 5 % of pixels flipped to a neighbour, at
+    # 640x480 with 8 views. Measured, seeds 0-5, defaults: every object >= 0.8 (worst 0.808, mean
+    # 0.912); without the silhouette cut (mask_silhouette_slope=0) the worst is 0.754 (a torus:
+    # dilated masks bleed past its tube onto the table behind). Seeds 1 and 2 hold the worst tori.
+    s = _scene(seed, size=(480, 640), views=8)
+    sc = s.scene
+    tr = Tracks.from_label_maps(degrade(sc.labels, seed))
+    m = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
+    iou = best_ious(s, m)
+    assert min(iou.values()) >= 0.8, iou
+    assert m.meta["lift"]["mask_depth_edge"] > 0
+
+
+def test_degraded_masks_low_resolution():
+    # the same noise at 320x240 is twice as strong relative to the objects: the bar is NOT met
+    # there (seeds 0-5: mean 0.866, worst 0.697, a small sphere eroded in 5 of its 7 kept views);
+    # this pins what is achieved and that the silhouette cut helps
     s = _scene(0, size=(240, 320), views=8)
     sc = s.scene
     tr = Tracks.from_label_maps(degrade(sc.labels, 0))
-    m = fuse(sc.geometry, tr, sc.frames, LiftConfig(mask_silhouette_jump=0.05),
-             FuseConfig(voxel_size=VS, smooth_iterations=1))
-    base = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
+    m = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
+    base = fuse(sc.geometry, tr, sc.frames, LiftConfig(mask_silhouette_slope=0), FuseConfig(voxel_size=VS))
     iou, iou0 = best_ious(s, m), best_ious(s, base)
     v, v0 = np.array(list(iou.values())), np.array(list(iou0.values()))
-    assert v.mean() >= 0.845 and v.min() >= 0.705, iou
-    assert v.mean() > v0.mean() + 0.01 and v.min() >= v0.min(), (iou, iou0)
-    assert m.meta["fuse"]["smoothed"]["filled"] > 0 and m.meta["lift"]["mask_depth_edge"] > 0
+    assert v.mean() >= 0.85 and v.min() >= 0.7, iou
+    assert v.mean() > v0.mean() + 0.005 and v.min() > v0.min() + 0.02, (iou, iou0)
