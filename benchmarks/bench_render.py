@@ -88,10 +88,20 @@ def main() -> int:
     nt = sum(len(np.asarray(m.triangles)) for m in meshes[:-1]) + 2
     print(f"{'meshes ray-cast (' + format(nt, ',') + ' tris)':34s} {t:6.3f} s wall {c:6.3f} s CPU   drawn {np.mean(r.depth > 0):.1%}"
           "  (Embree may use both cores)")
-    t0 = time.perf_counter()
     try:
+        t0 = time.perf_counter()
         r = render_points_open3d(xyz, cam, 0, ids=ids, point_size=3, timeout=a.open3d_timeout)
         print(f"{'Open3D OffscreenRenderer (1 call)':34s} {time.perf_counter() - t0:6.3f} s   drawn {np.mean(r.depth > 0):.1%} (incl. process + renderer start)")
+        # voxel footprints + the splatter's clean-up; 1 view vs 4 views in one call gives the
+        # start-up cost and the cost per further view
+        t0 = time.perf_counter()
+        render_points_open3d(xyz, cam, 0, ids=ids, voxel_size=voxel, timeout=a.open3d_timeout)
+        t1 = time.perf_counter() - t0
+        cams4 = Cameras(np.repeat(K[None], 4, 0), np.repeat(T[None], 4, 0), (H, W))
+        t0 = time.perf_counter()
+        render_points_open3d(xyz, cams4, [0, 1, 2, 3], ids=ids, voxel_size=voxel, timeout=a.open3d_timeout)
+        t4 = time.perf_counter() - t0
+        print(f"{'Open3D, voxel footprints + clean-up':34s} {t1:6.3f} s for 1 view, {(t4 - t1) / 3:6.3f} s per further view in one call")
     except RendererUnavailable as e:
         print(f"{'Open3D OffscreenRenderer':34s} unavailable: {e}")
     return 0
