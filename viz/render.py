@@ -339,14 +339,44 @@ def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6, tol
     return out
 
 
+def _enclosed(cand: np.ndarray, D: np.ndarray, tol: float, max_area: int) -> np.ndarray:
+    """(H, W) bool: the 4-connected components of ``cand`` with at most ``max_area`` pixels, off the
+    image border, whose outline pairs have the outside pixel nearer (``D``, inf = empty) by more
+    than ``tol`` for at least 90 % of the pairs (see :func:`close_holes`)."""
+    import cv2
+
+    H, W = cand.shape
+    if not cand.any():
+        return np.zeros((H, W), dtype=bool)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=4)
+    x, y, w, h, area = (stats[:, i] for i in range(5))
+    ok = (area <= max_area) & (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
+    ok[0] = False
+    if not ok.any():
+        return np.zeros((H, W), dtype=bool)
+    near = np.zeros(n, np.int64)
+    tot = np.zeros(n, np.int64)
+    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):
+        for p, q in ((a, b), (b, a)):
+            lp = lab[p]
+            cross = (lp > 0) & ~cand[q]
+            c = lp[cross]
+            tot += np.bincount(c, minlength=n)
+            nr = D[q][cross] < D[p][cross] - np.float32(tol)
+            near += np.bincount(c[nr], minlength=n)
+    ok &= (tot > 0) & (near >= 0.9 * np.maximum(tot, 1))
+    return ok[lab]
+
+
 def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> np.ndarray:
     """Close holes of up to ``max_area`` pixels in a splat index image.
 
     A hole is a 4-connected region of pixels that are empty or show a surface more than ``tol``
-    farther than some pixel within ``r = ceil(sqrt(max_area) / 2)`` of them, does not touch the
-    image border, and is enclosed by nearer surface: at least 90 % of the pixel pairs across its
-    outline have the outside pixel nearer by more than ``tol`` (an empty pixel counts as
-    infinitely far). Its pixels take the point of the nearest pixel outside it. Where splats of
+    farther than some pixel within ``r = ceil(sqrt(max_area) / 2)`` of them (or of empty pixels
+    only), does not touch the image border, and is enclosed by nearer surface: at least 90 % of
+    the pixel pairs across its outline have the outside pixel nearer by more than ``tol`` (an
+    empty pixel counts as infinitely far). Its pixels take the point of the nearest pixel outside it. Where splats of
     several pixels leave gaps between irregularly spaced voxel centroids (larger than the
     single pixels :func:`fill_pinholes` closes), the surface closes over them; the band of
     background around a silhouette is not enclosed (its outside is background too), nor is a
@@ -377,32 +407,12 @@ def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> 
     r = int(np.ceil(0.5 * np.sqrt(max_area)))
     Dn = cv2.erode(np.where(hit, D, np.float32(3e38)), np.ones((2 * r + 1, 2 * r + 1), np.uint8),
                    borderType=cv2.BORDER_CONSTANT, borderValue=3e38)
-    cand = ~hit | (D > Dn + np.float32(tol))
-    if not cand.any():
+    see = hit & (D > Dn + np.float32(tol))
+    # empty or see-through regions, and (so that a slightly farther pixel next to an empty hole
+    # does not spoil its outline test) empty regions on their own
+    fill = _enclosed(~hit | see, D, tol, max_area) | _enclosed(~hit, D, tol, max_area)
+    if not fill.any():
         return index
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(cand.astype(np.uint8), connectivity=4)
-    x, y, w, h, area = (stats[:, i] for i in range(5))
-    ok = (area <= max_area) & (x > 0) & (y > 0) & (x + w < W) & (y + h < H)
-    ok[0] = False
-    if not ok.any():
-        return index
-    # pixel pairs across each component's outline: is the outside nearer by more than tol?
-    near = np.zeros(n, np.int64)
-    tot = np.zeros(n, np.int64)
-    for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
-                 ((slice(0, -1), slice(None)), (slice(1, None), slice(None)))):
-        for p, q in ((a, b), (b, a)):
-            lp, lq = lab[p], lab[q]
-            cross = (lp > 0) & ~cand[q]
-            c = lp[cross]
-            tot += np.bincount(c, minlength=n)
-            nr = D[q][cross] < D[p][cross] - np.float32(tol)
-            near += np.bincount(c[nr], minlength=n)
-    ok &= near >= 0.9 * np.maximum(tot, 1)
-    ok &= tot > 0
-    if not ok.any():
-        return index
-    fill = ok[lab]
     # nearest pixel outside the holes (distance transform labels index the zero pixels)
     _, nl = cv2.distanceTransformWithLabels(fill.astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
     zy, zx = np.nonzero(~fill)

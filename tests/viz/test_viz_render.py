@@ -302,9 +302,33 @@ def test_close_holes_fills_enclosed_gaps_only():
     idx2 = np.zeros((8, 8), np.int64)
     idx2[0:2, 3:5] = -1
     assert (close_holes(idx2, z, tol=0.5, max_area=9)[0:2, 3:5] == -1).all()
-    # a gap whose outline is only partly nearer (a notch between two surfaces) stays
+    # an empty gap on the edge between a near and a far surface is shared by nearest pixel: the
+    # near surface does not grow over the far one
     idx3 = np.zeros((8, 8), np.int64)
     idx3[:, 4:] = 1
     idx3[3:5, 3:5] = -1
     out3 = close_holes(idx3, z, tol=0.5, max_area=9)
-    assert (out3[3:5, 3:5] == -1).all()
+    np.testing.assert_array_equal(out3, np.where(np.arange(8)[None, :] >= 4, 1, 0) * np.ones((8, 1), np.int64))
+    # far pixels seen through a notch in the near surface's edge are not enclosed by it: kept
+    idx4 = np.zeros((8, 8), np.int64)
+    idx4[:, 5:] = 1
+    idx4[3:5, 4] = 1
+    assert (close_holes(idx4, z, tol=0.5, max_area=9)[3:5, 4] == 1).all()
+
+
+def test_close_holes_on_a_steep_surface():
+    # a surface receding 0.3 per pixel (every pixel lies > tol behind one 2 px away, so the
+    # see-through test flags nearly all of it) with a 2x2 empty gap: the gap still closes
+    from viz.render import close_holes
+
+    H, W = 12, 12
+    idx = np.arange(H * W, dtype=np.int64).reshape(H, W)
+    z = 1.0 + 0.3 * np.tile(np.arange(W, dtype=np.float64), H)
+    idx[5:7, 5:7] = -1
+    out = close_holes(idx, z, tol=0.5, max_area=9)
+    assert (out[5:7, 5:7] >= 0).all()
+    # the gap took the points around it, nothing else changed
+    keep = np.ones((H, W), bool)
+    keep[5:7, 5:7] = False
+    np.testing.assert_array_equal(out[keep], idx[keep])
+    assert set(out[5:7, 5:7].ravel() % W) <= {4, 5, 6, 7}
