@@ -331,16 +331,41 @@ def _depth_edges(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
     return e
 
 
+def _relative_depth_noise(d: np.ndarray, valid: np.ndarray) -> float:
+    """Robust estimate of the per-pixel relative depth noise (std of ``dz / z``) from horizontal
+    second differences: ``median(|d[u-1] - 2 d[u] + d[u+1]| / d[u]) / (0.6745 * sqrt(6))`` over
+    valid triples (smooth surfaces and steps barely move the median). 0 for exact depth."""
+    ok = valid[:, :-2] & valid[:, 1:-1] & valid[:, 2:]
+    if not ok.any():
+        return 0.0
+    dd = d.astype(np.float32)
+    lap = np.abs(dd[:, :-2] - 2 * dd[:, 1:-1] + dd[:, 2:])[ok] / dd[:, 1:-1][ok]
+    return float(np.median(lap) / (0.6745 * np.sqrt(6.0)))
+
+
 def _behind_silhouette(d, valid, mpix, mk, W, jump):
     """(P,) bool over the (pixel, mask) pairs: the pixel lies in a part of its mask that is cut
     off from the mask's largest part by depth discontinuities and lies behind it (median depth
     more than ``jump`` relative farther): a mask bled past the object's silhouette onto the
-    background (or into a hole of the object). Parts in front (a handle) are kept."""
+    background (or into a hole of the object). Parts in front (a handle) are kept.
+
+    Discontinuities are the raw depth's steps; where the depth's own noise
+    (:func:`_relative_depth_noise`) would cross ``jump`` between neighbours (3 sigma), only those
+    within a pixel of a step of the 5x5 median depth: sensor noise of 1 % would otherwise cut a
+    face-on surface into pieces at thresholds near 1 %, while real steps survive a median."""
     import cv2
 
     out = np.zeros(len(mpix), dtype=bool)
-    H = d.shape[0]
+    if len(mpix) == 0:
+        return out
     edge = _depth_edges(d, valid, jump)
+    noise = 3.0 * np.sqrt(2.0) * _relative_depth_noise(d, valid)
+    behind = max(jump, noise)  # a part (or cut pixel) is behind only beyond the noise too
+    if noise > jump:
+        # noisy depth: keep only the raw steps within a pixel of a step of the median depth
+        ds = cv2.medianBlur(np.where(valid, d, 0).astype(np.float32), 5)
+        steps = _depth_edges(ds, valid & (ds > 0), jump)
+        edge &= cv2.dilate(steps.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     order = np.argsort(mk, kind="stable")
     ks = mk[order]
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
@@ -361,23 +386,22 @@ def _behind_silhouette(d, valid, mpix, mk, W, jump):
         if n <= 2:
             continue
         comp = lab[vv - y0, uu - x0]  # 0 for edge pixels
-        cnt = np.bincount(comp[core], minlength=n)
-        main = int(np.argmax(cnt[1:])) + 1
         z = df[fl]
-        zmain = float(np.median(z[comp == main]))
+        # median depth per part (vectorised: sort by (part, depth), take the middle element)
+        o = np.lexsort((z, comp))
+        cs = comp[o]
+        first = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
+        cnt = np.diff(np.r_[first, len(cs)])
         med = np.zeros(n)
-        oc = np.argsort(comp, kind="stable")
-        cs = comp[oc]
-        b = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
-        for i0, i1 in zip(b, np.r_[b[1:], len(cs)]):
-            c = int(cs[i0])
-            if c > 0:
-                med[c] = np.median(z[oc[i0:i1]])
-        far = med > zmain * (1.0 + jump)
+        med[cs[first]] = z[o[first + (cnt - 1) // 2]]
+        size = np.bincount(comp[core], minlength=n)
+        main = int(np.argmax(size[1:])) + 1
+        zmain = float(med[main])
+        far = med > zmain * (1.0 + behind)
         far[0] = False
         if far.any():
             # the far side of the cut itself (edge pixels behind the main part) goes with it
-            out[sel] = far[comp] | ((comp == 0) & (z > zmain * (1.0 + jump)))
+            out[sel] = far[comp] | ((comp == 0) & (z > zmain * (1.0 + behind)))
     return out
 
 

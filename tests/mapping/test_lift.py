@@ -230,3 +230,27 @@ def test_mask_parts_behind_a_silhouette_abstain():
     d = lift(g, tr, config=LiftConfig(flying_pixel_jump=0))
     assert not d.labelled[idx[4:12, 10:16]].any() and d.labelled[idx[14:20, 20:32]].all()
     assert d.report["mask_depth_edge"] == 8 * 6
+
+
+def test_silhouette_cut_ignores_depth_noise():
+    # a face-on object with an exact mask, depth with 1 % (relative) noise: at f = 550 the
+    # default threshold is 6 / 550 = 1.1 %, which raw neighbour differences (std 1.4 %) cross
+    # everywhere; steps are then taken from the median depth and nothing is cut
+    from samv3d.scene import Cameras
+
+    Hn, Wn, f = 120, 160, 550.0
+    K = np.array([[f, 0, (Wn - 1) / 2], [0, f, (Hn - 1) / 2], [0, 0, 1.0]])
+    cams = Cameras(K[None], np.eye(4)[None], np.array([[Hn, Wn]]))
+    rng = np.random.default_rng(0)
+    m = np.zeros((Hn, Wn), bool)
+    m[30:90, 40:120] = True
+    d = 2.0 * (1 + 0.01 * rng.standard_normal((Hn, Wn)))
+    tr = Tracks.from_masks(m[None, None])
+    p = lift(Geometry(d[None].astype(np.float32), cams), tr, config=LiftConfig(flying_pixel_jump=0))
+    assert p.report["mask_depth_edge"] == 0 and p.labelled.all()
+    # a real bleed past the silhouette onto a background 1 m behind is still found
+    d2 = d.copy()
+    d2[:, 100:] += 1.0
+    p2 = lift(Geometry(d2[None].astype(np.float32), cams), tr, config=LiftConfig(flying_pixel_jump=0))
+    idx = p2.pixel_index(0)
+    assert not p2.labelled[idx[30:90, 101:120]].any() and p2.labelled[idx[30:90, 40:99]].all()
