@@ -277,6 +277,10 @@ class FuseConfig:
             raise ValueError(f"FuseConfig.vote_threshold must be in [0, 1], got {self.vote_threshold}")
         if self.part_share is not None and not 0.0 < self.part_share <= 1.0:
             raise ValueError(f"FuseConfig.part_share must be in (0, 1] or None, got {self.part_share}")
+        if self.part_offset_voxels is not None and not (self.part_offset_voxels > 0 and math.isfinite(self.part_offset_voxels)):
+            raise ValueError(f"FuseConfig.part_offset_voxels must be positive (or None), got {self.part_offset_voxels}")
+        if not 0.0 < self.part_offset_share <= 1.0:
+            raise ValueError(f"FuseConfig.part_offset_share must be in (0, 1], got {self.part_offset_share}")
         if self.merge_overlap is not None and not 0.0 < self.merge_overlap <= 1.0:
             raise ValueError(f"FuseConfig.merge_overlap must be in (0, 1] or None, got {self.merge_overlap}")
         if not 0.0 <= self.support_share <= 1.0:

@@ -151,7 +151,7 @@ def _splat_sizes(cam, z: np.ndarray, point_size: int | None, voxel_size: float |
     if voxel_size is None or not voxel_size > 0:
         return 3, None
     if isinstance(cam, OrthoCamera):
-        return None, float(splat_scale * cam.scale * voxel_size)
+        return None, max(float(splat_scale * cam.scale * voxel_size), MIN_FOOTPRINT_PX)
     f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
     with np.errstate(divide="ignore"):
         return None, np.maximum(splat_scale * f * voxel_size / np.maximum(z, 1e-9), MIN_FOOTPRINT_PX)
@@ -392,17 +392,21 @@ def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> 
     Returns
     -------
     (H, W) int64 index image (a new array when anything changed).
+
+    Conventions: image (row, column) = (v, u); depths in the geometry's units.
     """
     import cv2
 
     index = np.asarray(index)
     if index.ndim != 2:
         raise ValueError(f"index must have shape (H, W), got {index.shape}")
+    zz = np.asarray(z, dtype=np.float64)
+    if zz.ndim != 1:
+        raise ValueError(f"z must have shape (M,), got {zz.shape}")
     H, W = index.shape
     hit = index >= 0
     if not hit.any() or max_area < 1:
         return index
-    zz = np.asarray(z, dtype=np.float64)
     D = np.where(hit, zz[np.maximum(index, 0)], np.inf).astype(np.float32)
     r = int(np.ceil(0.5 * np.sqrt(max_area)))
     Dn = cv2.erode(np.where(hit, D, np.float32(3e38)), np.ones((2 * r + 1, 2 * r + 1), np.uint8),
@@ -832,7 +836,7 @@ def _clean_open3d(rgb: np.ndarray, depth: np.ndarray, cam, xyz: np.ndarray, voxe
     gy, gx = np.divmod(np.arange(H * W), W)
     puv = np.where(land[:, None], np.stack([gx, gy], axis=1), -10.0).astype(np.float64)
     f = 0.5 * (cam.K[0, 0, 0] + cam.K[0, 1, 1])
-    sides = splat_scale * f * voxel_size / dflat[drawn.reshape(-1)]
+    sides = np.clip(splat_scale * f * voxel_size / dflat[drawn.reshape(-1)], MIN_FOOTPRINT_PX, 15)  # as the worker draws
     index = _clean_footprints(index, puv, dflat.astype(np.float64), sides, voxel_size)
     hit = index >= 0
     src = index[hit]

@@ -286,3 +286,14 @@ def test_one_view_minority_off_the_owning_surface_keeps_its_points():
     assert fused([batch(low)]).n_objects == 0
     # 0.5 voxel above the plane passes a 0.3-voxel gap, not a 0.6-voxel one
     assert fused([batch(pts)], CFG.replace(part_offset_voxels=0.6)).n_objects == 0
+
+
+@pytest.mark.parametrize("kw, msg", [
+    (dict(part_offset_voxels=0.0), "part_offset_voxels"), (dict(part_offset_voxels=-1.0), "part_offset_voxels"),
+    (dict(part_offset_voxels=float("nan")), "part_offset_voxels"), (dict(part_offset_share=0.0), "part_offset_share"),
+    (dict(part_offset_share=1.5), "part_offset_share"), (dict(vote_threshold=1.5), "vote_threshold"),
+])
+def test_fuse_config_rejects_bad_values(kw, msg):
+    with pytest.raises(ValueError, match=msg):
+        FuseConfig(**kw)
+    assert FuseConfig(part_offset_voxels=None).part_offset_voxels is None

@@ -332,3 +332,32 @@ def test_close_holes_on_a_steep_surface():
     keep[5:7, 5:7] = False
     np.testing.assert_array_equal(out[keep], idx[keep])
     assert set(out[5:7, 5:7].ravel() % W) <= {4, 5, 6, 7}
+
+
+def test_open3d_clean_up_in_image_space():
+    # the Open3D path's clean-up on a rendered depth/colour pair (no Open3D needed): a near
+    # surface at 0.1 m (5 mm voxels: a 30 px footprint, drawn at most 15 px wide) over a wall
+    from viz.render import BACKGROUND, _clean_open3d
+
+    H, W, f = 240, 320, 600.0
+    K = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
+    cam = Cameras(K[None], np.eye(4)[None], np.array([[H, W]]))
+    depth = np.full((H, W), 1.0, np.float32)
+    depth[40:200, 60:260] = 0.1
+    depth[100:140, 140:180] = 1.0  # a real 40 x 40 px opening showing the wall
+    depth[60:62, 80:82] = 0.0  # a 2 x 2 px gap in the near surface
+    rgb = np.zeros((H, W, 3), np.uint8)
+    rgb[...] = 100
+    rgb[depth == 0.1] = 200
+    rgb[depth == 0] = BACKGROUND
+    o_rgb, o_d = _clean_open3d(rgb, depth, cam, np.zeros((0, 3)), 0.005, 1.0)
+    assert (o_d[100:140, 140:180] == 1.0).all()  # the opening stays (capped footprint)
+    assert (o_d[60:62, 80:82] == np.float32(0.1)).all() and (o_rgb[60:62, 80:82] == 200).all()
+
+
+def test_splat_with_every_depth_equal_is_valid(recwarn):
+    # one depth for all points: z-buffer keys must stay finite (ties go to the lower index)
+    uv = np.array([[3.0, 3.0], [4.6, 3.0], [6.0, 6.0]])
+    idx = splat(uv, np.full(3, 2.0), (10, 10), footprint=3.0)
+    assert not [w for w in recwarn.list if issubclass(w.category, RuntimeWarning)]
+    assert idx[3, 3] == 0 and idx[3, 4] == 0 and idx[3, 5] == 1 and idx[6, 6] == 2
