@@ -132,3 +132,16 @@ def test_projection_uses_frame_depth_as_zbuffer():
 def test_config_rejects_unknown_keys():
     with pytest.raises(ValueError, match="consistency options: unknown key"):
         ConsistencyConfig.from_dict({"leak": 1})
+
+
+def test_repaired_miss_mask_matches_the_object(case):
+    # the re-projected mask of a missed (object, frame) covers the object and not the table it
+    # rests on: seed pixels whose nearest map point is not the object need another view's support
+    synth, tracks, bad, faults, _, faulty, _ = case
+    rep = check_consistency(faulty, synth.scene.geometry, bad)
+    fixed, _ = repair_tracks(bad, rep, faulty, synth.scene.geometry, frames=synth.scene.frames)
+    (oid, f), = [k for k, v in faults.items() if v == "miss"]
+    m = fixed.mask(tracks.index_of(oid), f)
+    gt = synth.labels[f] == oid
+    fp, tp = int((m & ~gt).sum()), int((m & gt).sum())
+    assert tp >= 0.9 * gt.sum() and fp <= 0.03 * gt.sum(), (oid, f, tp, fp, int(gt.sum()))
