@@ -334,11 +334,12 @@ def _depth_edges(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
 def _relative_depth_noise(d: np.ndarray, valid: np.ndarray) -> float:
     """Robust estimate of the per-pixel relative depth noise (std of ``dz / z``) from horizontal
     second differences: ``median(|d[u-1] - 2 d[u] + d[u+1]| / d[u]) / (0.6745 * sqrt(6))`` over
-    valid triples (smooth surfaces and steps barely move the median). 0 for exact depth."""
+    valid triples of every 4th row (smooth surfaces and steps barely move the median). 0 for
+    exact depth."""
+    valid, dd = valid[::4], np.asarray(d[::4], dtype=np.float32)
     ok = valid[:, :-2] & valid[:, 1:-1] & valid[:, 2:]
     if not ok.any():
         return 0.0
-    dd = d.astype(np.float32)
     lap = np.abs(dd[:, :-2] - 2 * dd[:, 1:-1] + dd[:, 2:])[ok] / dd[:, 1:-1][ok]
     return float(np.median(lap) / (0.6745 * np.sqrt(6.0)))
 
