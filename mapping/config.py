@@ -226,13 +226,13 @@ class FuseConfig:
         Passes of a 3D majority hole filling over the observed voxels (26-neighbourhood) after
         voting: a voxel takes object label ``L`` when more than ``smooth_majority`` of its
         observed neighbours (at least 6) hold ``L`` and the voxel has votes for ``L`` itself.
-        Surfaces are spatially coherent, mask noise is not: with degraded masks (+-3 px jitter,
-        dropped views, flipped pixels) one pass raised the worst per-object IoU by ~0.03-0.04
-        and never lowered the ground-truth-mask IoU (synthetic scenes, seeds 0-5). Labels are
-        never removed by it (dropping weakly supported voxels erodes true rims). 0 disables
-        (the default for now: with partly repaired masks, ``tests/mapping/test_consistency.py``,
-        it filled an object's neighbourhood with a wrong label and cost 0.03 IoU; opt in with 1
-        for noisy segmenters).
+        Surfaces are spatially coherent, mask noise is not. Labels are never removed by it
+        (dropping weakly supported voxels erodes true rims). Default 1, measured on synthetic
+        scenes (seeds 0-5): with degraded masks (+-3 px jitter, dropped views, flipped pixels)
+        the worst object at 320x240 rose from 0.697 to 0.720 (640x480: 0.808 -> 0.807, mean
+        0.912 -> 0.914); with ground-truth masks it changed nothing or helped (160x120 worst
+        0.958 -> 0.960); the consistency fault sweep stays 32/32 with no false flags. 0
+        disables.
     smooth_majority : float
         Neighbour share a label needs to replace a voxel's label in the majority filter.
     associate_overlap : float
@@ -262,7 +262,7 @@ class FuseConfig:
     support_share: float = 0.3
     split_gap_voxels: int = 2
     min_object_voxels: int = 3
-    smooth_iterations: int = 0
+    smooth_iterations: int = 1
     smooth_majority: float = 0.5
     associate_overlap: float = 0.25
     associate_voxel_factor: int = 2

@@ -37,7 +37,8 @@ def centre(i, j, k):
     return ((i + 0.5) * VS, (j + 0.5) * VS, (k + 0.5) * VS)
 
 
-CFG = FuseConfig(voxel_size=VS, background_weight=1.0, merge_overlap=None, split_gap_voxels=0, min_object_voxels=1)
+CFG = FuseConfig(voxel_size=VS, background_weight=1.0, merge_overlap=None, split_gap_voxels=0, min_object_voxels=1,
+                 smooth_iterations=0)  # each mechanism on its own; the majority filter has its own test
 
 
 def fused(batches, cfg=CFG, **kw):

@@ -122,8 +122,8 @@ def test_missing_masks_do_not_erase_objects():
 @pytest.mark.parametrize("seed", [1, 2])
 def test_degraded_masks(seed):
     # +-3 px boundary jitter, 10 % object-views dropped, 5 % of pixels flipped to a neighbour, at
-    # 640x480 with 8 views. Measured, seeds 0-5, defaults: every object >= 0.8 (worst 0.808, mean
-    # 0.912); without the silhouette cut (mask_silhouette_slope=0) the worst is 0.754 (a torus:
+    # 640x480 with 8 views. Measured, seeds 0-5, defaults: every object >= 0.8 (worst 0.807, mean
+    # 0.914); without the silhouette cut (mask_silhouette_slope=0) the worst is 0.754 (a torus:
     # dilated masks bleed past its tube onto the table behind). Seeds 1 and 2 hold the worst tori.
     s = _scene(seed, size=(480, 640), views=8)
     sc = s.scene
@@ -136,7 +136,7 @@ def test_degraded_masks(seed):
 
 def test_degraded_masks_low_resolution():
     # the same noise at 320x240 is twice as strong relative to the objects: the bar is NOT met
-    # there (seeds 0-5: mean 0.866, worst 0.697, a small sphere eroded in 5 of its 7 kept views);
+    # there (seeds 0-5: mean 0.869, worst 0.720, a small sphere eroded in 5 of its 7 kept views);
     # this pins what is achieved and that the silhouette cut helps
     s = _scene(0, size=(240, 320), views=8)
     sc = s.scene
