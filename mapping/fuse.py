@@ -24,8 +24,8 @@ number of frames):
    instances with share ``>= part_share`` seen in ``>= part_min_views`` frames, or with share
    ``>= part_offset_share`` whose points lie ``>= part_offset_voxels`` off the plane of the
    surface that owns the voxel, keep their points as their own map point; the voxel's remaining
-   points form an unassigned point when they are substantial. The map therefore has one point per (voxel, surface part), at the centroid of
-   that part's points.
+   points form an unassigned point when they are substantial. The map therefore has one point
+   per (voxel, surface part), at the centroid of that part's points.
 6. **Split** each instance into 3D-connected parts; the largest keeps the id, the rest become
    unassigned (reported). Instances under ``min_object_voxels`` dissolve.
 
@@ -669,23 +669,19 @@ def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
     return out
 
 
-def _owner_centroids(iv, iP, win_row, vsum):
-    """Per voxel: centroid (V, 3) and point count of its points outside every instance row (the
-    background part), and of its *owner* (the winning instance's points, else the background
-    part). ``iP``: (9, R) instance-row payload (weight, sum x y z, sum r g b, points, views);
-    ``vsum``: (7, V) per-voxel sums (x y z r g b points)."""
+def _owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
+    """(V, 3) centroid of each voxel's *owner*: the winning instance's points, else its points
+    outside every instance row (the background part); NaN where the owner has no points.
+    ``iP``: (9, R) instance-row payload (weight, sum x y z, sum r g b, points, views); ``vsum``:
+    (7, V) per-voxel sums (x y z r g b points)."""
     n_vox = vsum.shape[1]
-    inst_xyz = np.stack([np.bincount(iv, weights=iP[1 + j], minlength=n_vox) for j in range(3)])
-    bg_xyz = vsum[0:3] - inst_xyz
-    bg_n = vsum[6] - np.bincount(iv, weights=iP[7], minlength=n_vox)
-    own_xyz, own_n = bg_xyz.copy(), bg_n.copy()
+    own_xyz = vsum[0:3] - np.stack([np.bincount(iv, weights=iP[1 + j], minlength=n_vox) for j in range(3)])
+    own_n = vsum[6] - np.bincount(iv, weights=iP[7], minlength=n_vox)
     won = win_row >= 0
     own_xyz[:, won] = iP[1:4, win_row[won]]
     own_n[won] = iP[7, win_row[won]]
     with np.errstate(invalid="ignore", divide="ignore"):
-        bg_c = np.where(bg_n > 0.5, bg_xyz / bg_n, np.nan).T
-        own_c = np.where(own_n > 0.5, own_xyz / own_n, np.nan).T
-    return bg_c, bg_n, own_c, own_n
+        return np.where(own_n > 0.5, own_xyz / own_n, np.nan).T
 
 
 def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.ndarray, want: np.ndarray,
@@ -1011,7 +1007,7 @@ def fuse_points(
         # minority parts that lie off the surface owning the voxel (an object's lowest points
         # above the table it rests on) need neither part_share nor part_min_views
         cand = np.flatnonzero(~part & (row_share >= cfg.part_offset_share) & (iP[7] > 0))
-        _, _, own_c, _ = _owner_centroids(iv, iP, win_row, vsum)
+        own_c = _owner_centroids(iv, iP, win_row, vsum)
         cv = iv[cand]
         d = _plane_offsets(acc, own_c, lab_code, cv, lab_code[cv], (iP[1:4, cand] / iP[7, cand]).T)
         off = cand[d >= cfg.part_offset_voxels * float(voxel_size)]

@@ -339,6 +339,22 @@ def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6, tol
     return out
 
 
+def _landing_pixels(uv: np.ndarray, z: np.ndarray, D: np.ndarray, abs_tol: float = 0.0, rel_tol: float = 0.0) -> np.ndarray:
+    """(H, W) bool: pixels that a point lands in (column ``floor(u + 0.5)``, row likewise) at the
+    depth drawn there: ``|z - D| <= abs_tol + rel_tol * |z|`` (``D`` (H, W), inf = nothing drawn)."""
+    H, W = D.shape
+    uv = np.asarray(uv, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        cx, cy = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+        ok = np.isfinite(z) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
+    pix = cy[ok].astype(np.int64) * W + cx[ok].astype(np.int64)
+    zo = z[ok]
+    land = np.zeros(H * W, dtype=bool)
+    land[pix[np.abs(zo - D.reshape(-1)[pix]) <= abs_tol + rel_tol * np.abs(zo)]] = True
+    return land.reshape(H, W)
+
+
 def _enclosed(cand: np.ndarray, D: np.ndarray, tol: float, max_area: int) -> np.ndarray:
     """(H, W) bool: the 4-connected components of ``cand`` with at most ``max_area`` pixels, off the
     image border, whose outline pairs have the outside pixel nearer (``D``, inf = empty) by more
@@ -376,11 +392,11 @@ def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> 
     farther than some pixel within ``r = ceil(sqrt(max_area) / 2)`` of them (or of empty pixels
     only), does not touch the image border, and is enclosed by nearer surface: at least 90 % of
     the pixel pairs across its outline have the outside pixel nearer by more than ``tol`` (an
-    empty pixel counts as infinitely far). Its pixels take the point of the nearest pixel outside it. Where splats of
-    several pixels leave gaps between irregularly spaced voxel centroids (larger than the
-    single pixels :func:`fill_pinholes` closes), the surface closes over them; the band of
-    background around a silhouette is not enclosed (its outside is background too), nor is a
-    real opening larger than ``max_area``.
+    empty pixel counts as infinitely far). Its pixels take the point of the nearest pixel
+    outside it. Where splats of several pixels leave gaps between irregularly spaced voxel
+    centroids (larger than the single pixels :func:`fill_pinholes` closes), the surface closes
+    over them; the band of background around a silhouette is not enclosed (its outside is
+    background too), nor is a real opening larger than ``max_area``.
 
     Parameters
     ----------
@@ -428,7 +444,7 @@ def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> 
     return out
 
 
-def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float, land_tol: float | None = None) -> np.ndarray:
+def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> np.ndarray:
     """Take back the one-pixel rim that footprint splats add at depth edges.
 
     A splat wider than a pixel covers pixels around the one its point lands in (its *halo*).
@@ -438,7 +454,7 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float, lan
     beyond that one (so a one-pixel hole in a surface is no edge and does not grow), is handed to
     the nearest such farther neighbour's point (or emptied): each surface shrinks by one halo pixel against
     whatever lies behind it, never against a nearer surface, and never loses a pixel that a point
-    of it (within ``land_tol`` of the drawn depth) lands in (so 1-pixel splats, points denser than
+    of it (at the drawn depth, 1e-6 relative) lands in (so 1-pixel splats, points denser than
     pixels and thin objects keep every point).
 
     Parameters
@@ -447,8 +463,6 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float, lan
     uv : (M, 2) float pixel coordinates of the points (x, y)
     z : (M,) point depths
     tol : depth jump that separates two surfaces (e.g. a few voxels)
-    land_tol : a point lands on the drawn surface of its pixel when within this depth of it
-        (default: at the same depth, 1e-6 relative)
 
     Returns
     -------
@@ -486,16 +500,8 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float, lan
         return index
     # landing pixels: the drawn point lands there, or another point at the drawn depth (ties,
     # points denser than pixels) does
-    uv = np.asarray(uv, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        cx, cy = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
-        ok = np.isfinite(zz) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
-    pix = cy[ok].astype(np.int64) * W + cx[ok].astype(np.int64)
-    Dd = np.where(hit, zz[q], np.inf).reshape(-1)
-    lt = 1e-6 * np.abs(zz[ok]) if land_tol is None else float(land_tol)
-    land = np.zeros(H * W, dtype=bool)
-    land[pix[np.abs(zz[ok] - Dd[pix]) <= lt]] = True
-    halo = ~land.reshape(H, W)[ey, ex]
+    land = _landing_pixels(uv, zz, np.where(hit, zz[q], np.inf), rel_tol=1e-6)
+    halo = ~land[ey, ex]
     ey, ex = ey[halo], ex[halo]
     out = index.copy()
     out[ey, ex] = take[ey, ex]
@@ -825,13 +831,9 @@ def _clean_open3d(rgb: np.ndarray, depth: np.ndarray, cam, xyz: np.ndarray, voxe
     if not drawn.any():
         return rgb, depth
     uv, z = _project(cam, np.asarray(xyz, dtype=np.float64))
-    with np.errstate(invalid="ignore"):
-        cx, cy = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
-        ok = np.isfinite(z) & (z > 0) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
-    pix = cy[ok].astype(np.int64) * W + cx[ok].astype(np.int64)
     dflat = depth.reshape(-1)
-    land = np.zeros(H * W, dtype=bool)
-    land[pix[np.abs(z[ok] - dflat[pix]) < 0.5 * voxel_size]] = True
+    front = z > 0
+    land = _landing_pixels(uv[front], z[front], np.where(drawn, depth, np.inf), abs_tol=0.5 * voxel_size).reshape(-1)
     index = np.where(drawn.reshape(-1), np.arange(H * W), -1).reshape(H, W)
     gy, gx = np.divmod(np.arange(H * W), W)
     puv = np.where(land[:, None], np.stack([gx, gy], axis=1), -10.0).astype(np.float64)
