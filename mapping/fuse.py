@@ -647,15 +647,19 @@ def _split_rows(acc: "VoxelVotes") -> tuple[InstanceRows, BackgroundRows]:
     return inst, bg
 
 
-def _winners(inst: InstanceRows, bg: BackgroundRows, member: np.ndarray, n_vox: int, vote_threshold: float) -> Winners:
+def _winners(inst: InstanceRows, bg: BackgroundRows, member: np.ndarray, n_vox: int, vote_threshold: float,
+             kernel: str = "numpy") -> Winners:
     """Label each voxel from its instance rows and background rows.
 
     ``member[s, c]`` says whether a background vote of signature ``s`` counts against instance
     code ``c`` (its frame had a mask of ``c``). Instance ``k`` wins a voxel when its weight beats
     every single opposing label (each other instance, and the background counted against ``k``),
     strictly, and its share ``P_k / (P_k + other instances + background against k)`` is
-    ``>= vote_threshold``.
+    ``>= vote_threshold``. ``kernel="numba"``: :func:`mapping.kernels.winners` (same bits).
     """
+    if kernel == "numba":
+        return Winners(*_kernels().winners(inst.vox, inst.code, inst.weight, bg.vox, bg.sig, bg.weight, member, n_vox,
+                                           vote_threshold))
     iv, ic, iw = inst.vox, inst.code, inst.weight
     bv, bs, bw = bg
     ni = len(iv)
@@ -1014,7 +1018,7 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
             if len(tr_present):
                 member[sidx, group_of_final_track[tr_present] + 1] = True
     bg = bg._replace(sig=np.where(bg.sig == ANY_SIG, n_sig, bg.sig))
-    win = _winners(inst, bg, member, acc.n, cfg.vote_threshold)
+    win = _winners(inst, bg, member, acc.n, cfg.vote_threshold, acc.kernel)
     if cfg.smooth_iterations > 0 and len(inst.vox):
         lab, row, frep["smoothed"] = _mode_filter(acc, inst.vox, inst.code, win.label, win.row,
                                                  int(cfg.smooth_iterations), float(cfg.smooth_majority))
@@ -1132,11 +1136,18 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
             d = object_frames.setdefault(o, {})
             d[int(f)] = d.get(int(f), 0) + int(c)
     object_scores, source_ids, object_meta = {}, {}, {}
+    # each object's points as one contiguous run, in point order (stable sort by id): the
+    # per-object np.sum over a run adds the same values in the same (pairwise) order as over
+    # the boolean selection ``instance == o``, without a pass over all points per object
+    on = np.flatnonzero(instance > 0)
+    srt = on[np.argsort(instance[on], kind="stable")]
+    ids_s = instance[srt]
+    den_s, ww_s = pts.denominator[srt], pts.win_weight[srt]
     for g in final.tolist():
         o = int(oid_of_group[g])
-        sel = instance == o
-        tw = pts.denominator[sel].sum()
-        object_scores[o] = float(pts.win_weight[sel].sum() / tw) if tw > 0 else 0.0
+        s0, s1 = np.searchsorted(ids_s, o, "left"), np.searchsorted(ids_s, o, "right")
+        tw = den_s[s0:s1].sum()
+        object_scores[o] = float(ww_s[s0:s1].sum() / tw) if tw > 0 else 0.0
         mem = sorted(reps_all[g])
         source_ids[o] = int(track_ids[g]) if consistent else None
         meta = {}

@@ -401,3 +401,90 @@ def reduce_pairs(key, w, xyz, rgb, conf, rp, prim, cb: int, F: int):
         return (kp,) + _voxel_sums(kp, S, order, int(cb), int(F))
     finally:
         _reset(tk, us, S, n)
+
+
+@_njit
+def _winners_kernel(iv, ic, iw, bv, bs, bw, member, n_vox, thr):
+    # mapping.fuse._winners' numpy reference, one pass over the voxels' instance rows (sorted by
+    # voxel, then code) and background rows (sorted by voxel): every sum adds the same terms in
+    # the same order from 0.0 as its np.bincount
+    ni, nb = len(iv), len(bv)
+    lab = np.full(n_vox, -1, np.int64)
+    win_row = np.full(n_vox, -1, np.int64)
+    share = np.zeros(ni)
+    score = np.zeros(n_vox)
+    win_w = np.zeros(n_vox)
+    den_v = np.zeros(n_vox)
+    bg_tot = np.zeros(n_vox)
+    inst_tot = np.zeros(n_vox)
+    vmax = np.zeros(n_vox)
+    for j in range(nb):
+        bg_tot[bv[j]] += bw[j]
+    b0 = 0
+    a = 0
+    while a < ni:
+        v = iv[a]
+        e = a + 1
+        while e < ni and iv[e] == v:
+            e += 1
+        while b0 < nb and bv[b0] < v:
+            b0 += 1
+        b1 = b0
+        while b1 < nb and bv[b1] == v:
+            b1 += 1
+        tot = 0.0
+        t1 = -1
+        for r in range(a, e):
+            tot += iw[r]
+            if t1 < 0 or iw[r] > iw[t1]:
+                t1 = r
+        inst_tot[v] = tot
+        m = iw[t1]
+        vmax[v] = m if m > 0.0 else 0.0
+        t2w = 0.0  # the weight of the strongest row other than t1
+        has2 = False
+        for r in range(a, e):
+            if r != t1 and (not has2 or iw[r] > t2w):
+                t2w = iw[r]
+                has2 = True
+        best = -1
+        bsh = 0.0
+        bag_best = 0.0
+        den_best = 0.0
+        mo_best = 0.0
+        for r in range(a, e):
+            c = ic[r]
+            ag = 0.0
+            for q in range(b0, b1):
+                ag += bw[q] if member[bs[q], c] else 0.0
+            oth = tot - iw[r]
+            if not (oth > 0.0):
+                oth = 0.0
+            den = iw[r] + oth + ag
+            sh = iw[r] / den if den > 0 else 0.0
+            share[r] = sh
+            mo = t2w if r == t1 else iw[t1]
+            if best < 0 or sh > bsh or (sh == bsh and iw[r] > iw[best]):
+                best, bsh, bag_best, den_best, mo_best = r, sh, ag, den, mo
+        lim = mo_best if mo_best > bag_best else bag_best
+        if iw[best] > lim and bsh >= thr and den_best > 0:
+            lab[v] = ic[best]
+            win_row[v] = best
+            score[v] = bsh
+            win_w[v] = iw[best]
+            den_v[v] = den_best
+        a = e
+        b0 = b1
+    for v in range(n_vox):
+        if lab[v] < 0:
+            t = bg_tot[v] + inst_tot[v]
+            bst = bg_tot[v] if bg_tot[v] > vmax[v] else vmax[v]
+            score[v] = bst / t if t > 0 else 0.0
+    return lab, score, win_w, den_v, win_row, share
+
+
+def winners(iv, ic, iw, bv, bs, bw, member, n_vox: int, vote_threshold: float):
+    """``mapping.fuse._winners`` (same bits): ``(label, score, weight, denominator, row, row_share)``."""
+    c = np.ascontiguousarray
+    return _winners_kernel(c(iv, np.int64), c(ic, np.int64), c(iw, np.float64), c(bv, np.int64), c(bs, np.int64),
+                           c(bw, np.float64), c(member, np.bool_), int(n_vox), float(vote_threshold))

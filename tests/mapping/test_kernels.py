@@ -150,3 +150,31 @@ def test_reduce_batch_kernel_matches_numpy(overlap, frames):
     for f in ("voxel_keys", "masked", "voxel_sums", "pair_voxel", "pair_label", "pair_sums", "track_frame_counts"):
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
     assert a.n_points == b.n_points and all((x == y).all() for x, y in zip(a.present, b.present))
+
+
+def _random_rows(rng, n_vox=400, n_codes=7, n_sig=5):
+    from mapping.fuse import BackgroundRows, InstanceRows
+
+    # instance rows sorted by (voxel, code), weights with many ties (and zeros); background
+    # rows sorted by (voxel, signature)
+    ik = np.unique(rng.integers(0, n_vox, 1500) * 64 + rng.integers(1, n_codes + 1, 1500))
+    iv, ic = ik // 64, ik % 64
+    P = rng.normal(size=(9, len(ik)))
+    P[0] = rng.integers(0, 5, len(ik)) * 0.25
+    bk = np.unique(rng.integers(0, n_vox, 900) * 64 + rng.integers(0, n_sig + 1, 900))
+    bg = BackgroundRows(bk // 64, bk % 64, rng.integers(0, 4, len(bk)) * 0.25 + rng.random(len(bk)) * (rng.random(len(bk)) < 0.3))
+    member = rng.random((n_sig + 1, n_codes + 1)) < 0.6
+    return InstanceRows(iv, ic, P), bg, member
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_winners_kernel_matches_numpy(seed):
+    from mapping.fuse import _winners
+
+    inst, bg, member = _random_rows(np.random.default_rng(seed))
+    a = _winners(inst, bg, member, 410, 0.4, "numpy")
+    b = _winners(inst, bg, member, 410, 0.4, "numba")
+    assert (a.label >= 0).sum() > 50 and (a.label < 0).sum() > 50
+    for f in a._fields:
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
