@@ -373,6 +373,9 @@ class VoxelVotes:
         self.kernel = resolve_kernel(kernel)
         #: numba kernels: packed key -> voxel id hash (else the sorted ``keys`` / ``kid`` arrays)
         self.hash = _kernels().VoxelHash() if self.kernel == "numba" else None
+        #: numba kernels: the vote table as a hash (:class:`mapping.kernels.PairTable`, same bits
+        #: and schedule as the sorted ``_tab_k`` / ``_tab_w`` table and its buffer)
+        self.pairs = _kernels().PairTable() if self.kernel == "numba" else None
         self.keys = np.zeros(0, np.int64)  # sorted packed voxel keys
         self.kid = np.zeros(0, np.int64)  # voxel id of each sorted key
         self.n = 0
@@ -483,11 +486,22 @@ class VoxelVotes:
             self.sum_conf[ids] += Sv[7]
             self.masked[ids] += np.rint(r.masked).astype(np.int32)
             self.count[ids] += np.rint(Sv[8]).astype(np.int32)
-        self._vk.append((ids[r.pair_voxel] << _CODE_BITS) | pcode)
-        self._vw.append(r.pair_sums)
+        if self.pairs is not None:
+            self.pairs.add(ids[r.pair_voxel], pcode, r.pair_sums, self.n)
+        else:
+            self._vk.append((ids[r.pair_voxel] << _CODE_BITS) | pcode)
+            self._vw.append(r.pair_sums)
         self._buffered += r.pair_sums.shape[1]
-        if self._buffered > max(1_000_000, len(self._tab_k)):  # amortised: table at most doubles
+        if self._buffered > max(self.flush_rows, self.table_rows):  # amortised: table at most doubles
             self._consolidate()
+
+    #: buffered vote rows that trigger a consolidation (at least the table's size)
+    flush_rows = 1_000_000
+
+    @property
+    def table_rows(self) -> int:
+        """Rows of the consolidated vote table (as of the last consolidation)."""
+        return self.pairs.live if self.pairs is not None else len(self._tab_k)
 
     def _consolidate(self) -> None:
         """Fold the buffered per-frame rows into the sorted vote table.
@@ -496,8 +510,13 @@ class VoxelVotes:
         (``searchsorted``: matching keys add, new keys are inserted), so the table is never
         re-sorted. Voxels with no instance vote so far: their per-signature background rows are
         collapsed into one "against any" row to bound the table; every row of such a voxel is a
-        background row, so the collapsed keys keep the table sorted.
+        background row, so the collapsed keys keep the table sorted. With numba kernels,
+        :meth:`mapping.kernels.PairTable.consolidate` does the same (same bits).
         """
+        if self.pairs is not None:
+            self.pairs.consolidate(self.n)
+            self._buffered = 0
+            return
         if not self._vk:
             return
         k, w = _reduce(np.concatenate(self._vk), np.concatenate(self._vw, axis=1), self.kernel)
@@ -523,6 +542,8 @@ class VoxelVotes:
         is (9, R) float64: vote weight, sum of x, y, z, sum of r, g, b, point count, number of
         batches (frames) that voted it."""
         self._consolidate()
+        if self.pairs is not None:
+            return self.pairs.rows(self.n, False)[:3]
         return self._tab_k >> _CODE_BITS, self._tab_k & _CODE_MASK, self._tab_w
 
     def track_frames(self) -> np.ndarray:
@@ -640,6 +661,10 @@ class MapPoints(NamedTuple):
 
 
 def _split_rows(acc: "VoxelVotes") -> tuple[InstanceRows, BackgroundRows]:
+    if acc.pairs is not None:  # split as the hash table is read out (no boolean passes over the table)
+        acc._consolidate()
+        iv, ic, iW, bv, bs, bw = acc.pairs.rows(acc.n, True)
+        return InstanceRows(iv, ic, iW), BackgroundRows(bv, bs, bw)
     vid, code, W = acc.votes()
     isbg = code >= BG_FLAG
     inst = InstanceRows(vid[~isbg], code[~isbg], W[:, ~isbg])
@@ -767,6 +792,15 @@ def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.
     if len(vox) == 0:
         return np.zeros(0)
     nb = np.concatenate([vox[:, None], _neighbour_ids(acc, vox)], axis=1)  # (C, 27)
+    if acc.kernel == "numba":  # the moments compiled (same bits), the eigen solve where a plane can fit
+        cnt, mean, cov = _kernels().plane_moments(nb, cen, lab, want)
+        out = np.full(len(vox), np.nan)
+        sel = np.flatnonzero(cnt >= 5)
+        if len(sel):
+            evals, evecs = np.linalg.eigh(cov[sel])
+            d = np.abs(np.einsum("ci,ci->c", query[sel] - mean[sel], evecs[:, :, 0]))
+            out[sel] = np.where(evals[:, 0] <= 0.25 * evals[:, 1], d, np.nan)
+        return out
     ok = nb >= 0
     nbc = np.maximum(nb, 0)
     ok &= np.isfinite(cen[nbc, 0])

@@ -488,3 +488,464 @@ def winners(iv, ic, iw, bv, bs, bw, member, n_vox: int, vote_threshold: float):
     c = np.ascontiguousarray
     return _winners_kernel(c(iv, np.int64), c(ic, np.int64), c(iw, np.float64), c(bv, np.int64), c(bs, np.int64),
                            c(bw, np.float64), c(member, np.bool_), int(n_vox), float(vote_threshold))
+
+
+@_njit
+def _plane_moments(nb, cen, lab, want):
+    # mapping.fuse._plane_offsets' numpy reference up to the eigen decomposition: over each
+    # candidate's 27 voxels (itself, then its 26 neighbours; -1 = not observed) the count,
+    # mean and covariance of the finite centroids (neighbours only where labelled ``want``),
+    # each sum over k = 0..26 in order from 0.0 with 0.0 for the voxels left out
+    C = nb.shape[0]
+    cnt = np.zeros(C, np.int64)
+    mean = np.zeros((C, 3))
+    cov = np.zeros((C, 3, 3))
+    ok = np.zeros(27, np.bool_)
+    for c in range(C):
+        n = 0
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for k in range(27):
+            j = nb[c, k]
+            o = j >= 0
+            if o:
+                o = np.isfinite(cen[j, 0])
+                if o and k > 0:
+                    o = lab[j] == want[c]
+            ok[k] = o
+            if o:
+                n += 1
+                s0 += cen[j, 0]
+                s1 += cen[j, 1]
+                s2 += cen[j, 2]
+            else:
+                s0 += 0.0
+                s1 += 0.0
+                s2 += 0.0
+        d = n if n > 1 else 1
+        m0, m1, m2 = s0 / d, s1 / d, s2 / d
+        cnt[c] = n
+        mean[c, 0], mean[c, 1], mean[c, 2] = m0, m1, m2
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for k in range(27):
+            if ok[k]:
+                j = nb[c, k]
+                x, y, z = cen[j, 0] - m0, cen[j, 1] - m1, cen[j, 2] - m2
+            else:
+                x = y = z = 0.0
+            a00 += x * x
+            a01 += x * y
+            a02 += x * z
+            a11 += y * y
+            a12 += y * z
+            a22 += z * z
+        cov[c, 0, 0], cov[c, 0, 1], cov[c, 0, 2] = a00 / d, a01 / d, a02 / d
+        cov[c, 1, 0], cov[c, 1, 1], cov[c, 1, 2] = a01 / d, a11 / d, a12 / d
+        cov[c, 2, 0], cov[c, 2, 1], cov[c, 2, 2] = a02 / d, a12 / d, a22 / d
+    return cnt, mean, cov
+
+
+def plane_moments(nb, cen, lab, want):
+    """``(cnt, mean, cov)`` of ``mapping.fuse._plane_offsets`` (same bits): ``nb`` (C, 27) voxel ids
+    (the candidate, then its 26 neighbours), ``cen`` (V, 3) centroids (NaN = none), ``lab`` (V,)
+    labels, ``want`` (C,) the label a neighbour must hold."""
+    c = np.ascontiguousarray
+    return _plane_moments(c(nb, np.int64), c(cen, np.float64), c(lab, np.int64), c(want, np.int64))
+
+
+# --------------------------------------------------------------------------------------------
+# the (voxel, label) vote table as a hash (VoxelVotes' sorted table + buffer, same bits)
+# --------------------------------------------------------------------------------------------
+
+_CODE_BITS = 24
+_CODE_MASK = (1 << _CODE_BITS) - 1
+_BG_FLAG = 1 << 23
+_ANY_CODE = _BG_FLAG | (_BG_FLAG - 1)
+_TOMB = -2
+
+
+@_njit
+def _pt_find(ht, shift, k):
+    # hash entries ht (H, 3): key (-1 empty, -2 freed), slot, chunk row (-1 none)
+    mask = len(ht) - 1
+    h = _slot(k, shift)
+    while True:
+        t = ht[h, 0]
+        if t == -1 or t == k:
+            return h
+        h = (h + 1) & mask
+
+
+@_njit
+def _pt_add(ht, shift, key, nxt, head, cslot, chash, C, n, nc, vid, code, W):
+    # rows (vid, code) of one batch (unique) += W (9, P) into the chunk accumulator C, each
+    # key's chunk sum from 0.0 in batch order (as the buffered rows' stable-sort reduction)
+    for i in range(len(vid)):
+        v = vid[i]
+        k = (v << _CODE_BITS) | code[i]
+        h = _pt_find(ht, shift, k)
+        if ht[h, 0] == -1:
+            ht[h, 0] = k
+            ht[h, 1] = n
+            ht[h, 2] = -1
+            key[n] = k
+            nxt[n] = head[v]
+            head[v] = n
+            n += 1
+        q = ht[h, 2]
+        if q < 0:
+            q = nc
+            ht[h, 2] = q
+            cslot[q] = ht[h, 1]
+            chash[q] = h
+            nc += 1
+            for c in range(9):
+                C[q, c] = 0.0
+        for c in range(9):
+            C[q, c] += W[c, i]
+    return n, nc
+
+
+@_njit
+def _pw_block(x, a, n):
+    # numpy's pairwise summation of x[a:a+n] for n <= 128 (the float64 add.reduce inner loop)
+    if n < 8:
+        s = 0.0
+        for i in range(a, a + n):
+            s += x[i]
+        return s
+    r0, r1, r2, r3 = x[a], x[a + 1], x[a + 2], x[a + 3]
+    r4, r5, r6, r7 = x[a + 4], x[a + 5], x[a + 6], x[a + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += x[a + i]
+        r1 += x[a + i + 1]
+        r2 += x[a + i + 2]
+        r3 += x[a + i + 3]
+        r4 += x[a + i + 4]
+        r5 += x[a + i + 5]
+        r6 += x[a + i + 6]
+        r7 += x[a + i + 7]
+        i += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        s += x[a + i]
+        i += 1
+    return s
+
+
+@_njit
+def _np_pairwise(x, a, n):
+    # numpy's pairwise summation of x[a:a+n]: blocks of <= 128 summed by _pw_block, larger
+    # ranges split at n // 2 rounded down to a multiple of 8 and the halves added. Written as a
+    # post-order walk with an explicit stack (numba's cache mishandles recursive functions)
+    if n <= 128:
+        return _pw_block(x, a, n)
+    sa = np.empty(64, np.int64)
+    sn = np.empty(64, np.int64)
+    st = np.zeros(64, np.int64)
+    vals = np.empty(64)
+    nv = 0
+    top = 0
+    sa[0], sn[0] = a, n
+    while top >= 0:
+        a_, n_ = sa[top], sn[top]
+        if n_ <= 128:
+            vals[nv] = _pw_block(x, a_, n_)
+            nv += 1
+            top -= 1
+            continue
+        n2 = n_ // 2
+        n2 -= n2 % 8
+        if st[top] == 0:
+            st[top] = 1
+            top += 1
+            sa[top], sn[top], st[top] = a_, n2, 0
+        elif st[top] == 1:
+            st[top] = 2
+            top += 1
+            sa[top], sn[top], st[top] = a_ + n2, n_ - n2, 0
+        else:
+            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
+            nv -= 1
+            top -= 1
+    return vals[0]
+
+
+@_njit
+def _voxel_rows(head, nxt, key, v, buf):
+    # the slots of voxel v sorted by code (insertion sort: a voxel has few rows); buf may grow
+    m = 0
+    p = head[v]
+    while p >= 0:
+        if m == len(buf):
+            nb = np.empty(2 * len(buf), np.int64)
+            nb[:m] = buf[:m]
+            buf = nb
+        k = key[p]
+        j = m
+        while j > 0 and key[buf[j - 1]] > k:
+            buf[j] = buf[j - 1]
+            j -= 1
+        buf[j] = p
+        m += 1
+        p = nxt[p]
+    return m, buf
+
+
+@_njit
+def _pt_consolidate(ht, shift, key, T, nxt, head, cslot, chash, C, nc, inst_vox, vmark):
+    # fold the chunk into the table (existing keys: table + chunk sum; new keys: the chunk sum),
+    # then collapse the background rows of every voxel with no instance row into one "any" row
+    # summed in code order as np.add.reduceat does (first row + pairwise sum of the rest).
+    # Returns the number of slots it freed (their keys become -1, their hash entries -2).
+    for q in range(nc):
+        p = cslot[q]
+        if T[p, 0] != T[p, 0]:  # NaN marks a slot not in the table yet
+            for c in range(9):
+                T[p, c] = C[q, c]
+        else:
+            for c in range(9):
+                T[p, c] = T[p, c] + C[q, c]
+        ht[chash[q], 2] = -1
+        if (key[p] & _CODE_MASK) < _BG_FLAG:
+            inst_vox[key[p] >> _CODE_BITS] = True
+    buf = np.empty(64, np.int64)
+    x = np.empty(64)
+    freed = 0
+    for q in range(nc):
+        k0 = key[cslot[q]]
+        if k0 < 0:  # freed by its voxel's collapse above
+            continue
+        v = k0 >> _CODE_BITS
+        if inst_vox[v] or vmark[v]:
+            continue
+        vmark[v] = True
+        m, buf = _voxel_rows(head, nxt, key, v, buf)
+        last = buf[m - 1]
+        if m == 1 and (key[last] & _CODE_MASK) == _ANY_CODE:
+            continue
+        if len(x) < m:
+            x = np.empty(len(buf))
+        keep = last if (key[last] & _CODE_MASK) == _ANY_CODE else buf[0]
+        for c in range(9):
+            for j in range(m):
+                x[j] = T[buf[j], c]
+            x[0] = x[0] + _np_pairwise(x, 1, m - 1) if m > 1 else x[0]
+            T[keep, c] = x[0]
+        for j in range(m):
+            p = buf[j]
+            if p != keep:
+                ht[_pt_find(ht, shift, key[p]), 0] = _TOMB
+                key[p] = -1
+                freed += 1
+        if (key[keep] & _CODE_MASK) != _ANY_CODE:
+            ht[_pt_find(ht, shift, key[keep]), 0] = _TOMB
+            k = (v << _CODE_BITS) | _ANY_CODE
+            h = _pt_find(ht, shift, k)
+            ht[h, 0] = k
+            ht[h, 1] = keep
+            ht[h, 2] = -1
+            key[keep] = k
+        head[v] = keep
+        nxt[keep] = -1
+    return freed
+
+
+@_njit
+def _pt_unmark(vmark):
+    for i in range(len(vmark)):
+        vmark[i] = False
+
+
+@_njit
+def _pt_rehash(old, ht, shift, chash):
+    # move the live entries of ``old`` into the empty table ``ht`` (chunk rows follow them)
+    used = 0
+    for i in range(len(old)):
+        k = old[i, 0]
+        if k >= 0:
+            h = _pt_find(ht, shift, k)
+            ht[h, 0] = k
+            ht[h, 1] = old[i, 1]
+            q = old[i, 2]
+            ht[h, 2] = q
+            if q >= 0:
+                chash[q] = h
+            used += 1
+    return used
+
+
+@_njit
+def _pt_rehash_slots(ht, shift, key, n):
+    # the table of slots 0..n-1 (no chunk)
+    used = 0
+    for p in range(n):
+        k = key[p]
+        if k >= 0:
+            h = _pt_find(ht, shift, k)
+            ht[h, 0] = k
+            ht[h, 1] = p
+            ht[h, 2] = -1
+            used += 1
+    return used
+
+
+@_njit
+def _pt_compact(key, T, nxt, head, n, n_vox):
+    # drop freed slots (key -1), keeping the live ones in order; rebuild the voxel lists
+    j = 0
+    for p in range(n):
+        if key[p] >= 0:
+            key[j] = key[p]
+            for c in range(9):
+                T[j, c] = T[p, c]
+            j += 1
+    for p in range(j, n):
+        key[p] = -1
+        for c in range(9):
+            T[p, c] = np.nan
+    for v in range(n_vox):
+        head[v] = -1
+    for p in range(j - 1, -1, -1):
+        v = key[p] >> _CODE_BITS
+        nxt[p] = head[v]
+        head[v] = p
+    return j
+
+
+@_njit
+def _pt_emit(key, T, head, nxt, n_vox, n_rows, split):
+    # the table sorted by (voxel, code): split -> instance rows (vox, code, (9, R) payload) and
+    # background rows (vox, signature, weight); else all rows (vox, code, (9, R))
+    ni = nb = 0
+    for p in range(n_rows):
+        if key[p] >= 0:
+            if not split or (key[p] & _CODE_MASK) < _BG_FLAG:
+                ni += 1
+            else:
+                nb += 1
+    iv = np.empty(ni, np.int64)
+    ic = np.empty(ni, np.int64)
+    iW = np.empty((9, ni))
+    bv = np.empty(nb, np.int64)
+    bs = np.empty(nb, np.int64)
+    bw = np.empty(nb)
+    buf = np.empty(64, np.int64)
+    a = b = 0
+    for v in range(n_vox):
+        if head[v] < 0:
+            continue
+        m, buf = _voxel_rows(head, nxt, key, v, buf)
+        for j in range(m):
+            p = buf[j]
+            code = key[p] & _CODE_MASK
+            if split and code >= _BG_FLAG:
+                bv[b] = v
+                bs[b] = code - _BG_FLAG
+                bw[b] = T[p, 0]
+                b += 1
+            else:
+                iv[a] = v
+                ic[a] = code
+                for c in range(9):
+                    iW[c, a] = T[p, c]
+                a += 1
+    return iv, ic, iW, bv, bs, bw
+
+
+class PairTable:
+    """``(voxel id, label code)`` -> 9 float64 sums (weight, x y z, r g b, points, views): the
+    numba form of ``mapping.fuse.VoxelVotes``' sorted vote table and its per-frame buffer, with
+    the same bits and the same consolidation schedule (the caller says when to consolidate).
+
+    An open-addressing hash of packed keys ``voxel << 24 | code`` (each entry: key, slot, chunk
+    row, side by side: one cache line per lookup), per-slot sums ``T``, a chunk accumulator ``C``
+    for the rows added since the last consolidation, and per-voxel linked lists of slots
+    (``head`` / ``nxt``) so that consolidation and output visit a voxel's rows without sorting
+    the table. No per-frame sorts, no ``np.insert``.
+    """
+
+    def __init__(self, capacity: int = 1 << 18) -> None:
+        cap = 1 << max(4, int(capacity - 1).bit_length())
+        self.n = 0  # slots used (live + freed)
+        self.live = 0  # rows in the table after the last consolidation
+        self.used = 0  # hash entries used (live keys + freed)
+        self.nc = 0  # rows in the chunk
+        self.key = np.full(cap, -1, np.int64)
+        self.T = np.full((cap, 9), np.nan)
+        self.nxt = np.full(cap, -1, np.int64)
+        self.cslot = np.zeros(cap, np.int64)
+        self.chash = np.zeros(cap, np.int64)
+        self.C = np.zeros((cap, 9))
+        self.head = np.full(1024, -1, np.int64)
+        self.inst_vox = np.zeros(1024, np.bool_)
+        self.vmark = np.zeros(1024, np.bool_)
+        self.ht = np.full((2 * cap, 3), -1, np.int64)
+        self.shift = 64 - ((2 * cap).bit_length() - 1)
+
+    def _new_hash(self, hcap: int):
+        ht = np.full((hcap, 3), -1, np.int64)
+        return ht, 64 - (hcap.bit_length() - 1)
+
+    def _reserve(self, n_vox: int, P: int) -> None:
+        if n_vox > len(self.head):
+            cap = max(n_vox, 2 * len(self.head))
+            for name, fill in (("head", -1), ("inst_vox", False), ("vmark", False)):
+                a = getattr(self, name)
+                b = np.full(cap, fill, a.dtype)
+                b[: len(a)] = a
+                setattr(self, name, b)
+        if self.n + P > len(self.key):
+            cap = max(self.n + P, 2 * len(self.key))
+            for name, fill in (("key", -1), ("T", np.nan), ("nxt", -1)):
+                a = getattr(self, name)
+                b = np.empty((cap,) + a.shape[1:], a.dtype)
+                b[: self.n] = a[: self.n]
+                b[self.n :] = fill
+                setattr(self, name, b)
+        if self.nc + P > len(self.cslot):
+            cap = max(self.nc + P, 2 * len(self.cslot))
+            cs, ch, C = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros((cap, 9))
+            cs[: self.nc], ch[: self.nc], C[: self.nc] = self.cslot[: self.nc], self.chash[: self.nc], self.C[: self.nc]
+            self.cslot, self.chash, self.C = cs, ch, C
+        if 2 * (self.used + P) > len(self.ht):
+            h = len(self.ht)
+            while 2 * (self.used + P) > h:
+                h *= 2
+            ht, shift = self._new_hash(h)
+            self.used = _pt_rehash(self.ht, ht, shift, self.chash)
+            self.ht, self.shift = ht, shift
+
+    def add(self, vid: np.ndarray, code: np.ndarray, W: np.ndarray, n_vox: int) -> None:
+        """Rows ``(vid, code)`` (unique within the call) with (9, P) payloads ``W``."""
+        P = len(vid)
+        self._reserve(int(n_vox), P)
+        n0 = self.n
+        self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cslot, self.chash,
+                                  self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
+                                  np.ascontiguousarray(code, np.int64), np.ascontiguousarray(W, np.float64))
+        self.used += self.n - n0
+
+    def consolidate(self, n_vox: int) -> None:
+        """Fold the chunk into the table and collapse background-only voxels (see ``VoxelVotes._consolidate``)."""
+        if self.nc == 0:
+            return
+        self._reserve(int(n_vox), 0)
+        freed = _pt_consolidate(self.ht, self.shift, self.key, self.T, self.nxt, self.head, self.cslot, self.chash,
+                                self.C, self.nc, self.inst_vox, self.vmark)
+        _pt_unmark(self.vmark)
+        self.nc = 0
+        self.live = int(np.count_nonzero(self.key[: self.n] >= 0))
+        if freed and self.n - self.live > self.live // 2:  # many freed slots: compact and rehash
+            self.n = _pt_compact(self.key, self.T, self.nxt, self.head, self.n, len(self.head))
+            self.ht[:] = -1
+            self.used = _pt_rehash_slots(self.ht, self.shift, self.key, self.n)
+        else:
+            self.used = int(np.count_nonzero(self.ht[:, 0] != -1))  # live keys + freed entries
+
+    def rows(self, n_vox: int, split: bool):
+        """The consolidated table sorted by (voxel, code); see :func:`_pt_emit`."""
+        self._reserve(int(n_vox), 0)
+        return _pt_emit(self.key, self.T, self.head, self.nxt, int(n_vox), self.n, bool(split))

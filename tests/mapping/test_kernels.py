@@ -178,3 +178,73 @@ def test_winners_kernel_matches_numpy(seed):
     assert (a.label >= 0).sum() > 50 and (a.label < 0).sum() > 50
     for f in a._fields:
         np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+
+
+@needs_numba
+def test_plane_offsets_kernel_matches_numpy():
+    from mapping.fuse import VoxelVotes, _plane_offsets
+
+    rng = np.random.default_rng(5)
+    pts = _random_batch(rng, 6000, 4, 1, False)
+    pts.xyz[:, 2] *= 0.05  # near-planar patches (planes fit), plus noise off them
+    acc = {k: VoxelVotes(0.004, kernel=k) for k in ("numpy", "numba")}
+    for a in acc.values():
+        a.add(pts)
+    n = acc["numpy"].n
+    assert n == acc["numba"].n and n > 500
+    np.testing.assert_array_equal(acc["numpy"].vkey[:n], acc["numba"].vkey[:n])
+    cen = acc["numpy"].centroids.copy()
+    cen[rng.random(n) < 0.05] = np.nan
+    lab = rng.choice([-1, 0, 1], n, p=[0.05, 0.9, 0.05])
+    vox = rng.choice(n, 400, replace=False)
+    query = cen[vox] + rng.normal(scale=0.002, size=(400, 3))
+    d = [_plane_offsets(a, cen, lab, vox, lab[vox], query) for a in acc.values()]
+    assert np.isfinite(d[0]).sum() > 50 and np.isnan(d[0]).sum() > 20
+    np.testing.assert_array_equal(d[0], d[1])
+
+
+@needs_numba
+@pytest.mark.parametrize("flush", [300, 12000])
+def test_pair_table_matches_the_sorted_table_over_consolidations(flush):
+    # many frames with changing mask sets, consolidating every frame or every ~10 frames:
+    # background-only voxels collapse (some later get instance votes; with the rarer flushes
+    # they collect > 9 signatures, so the collapsed sums take numpy's pairwise order), the
+    # table compacts; rows and sums stay bit-identical
+    import copy
+
+    from mapping.fuse import BG_FLAG, VoxelVotes, _split_rows, reduce_batch
+
+    rng = np.random.default_rng(7)
+    acc = {k: VoxelVotes(0.01, True, 0.5, kernel=k) for k in ("numpy", "numba")}
+    for a in acc.values():
+        a.flush_rows = flush
+    acc["numba"].pairs = kernels.PairTable(capacity=16)  # grows (and rehashes) with rows in the chunk
+    for f in range(40):
+        pts = _random_batch(rng, 800, 5, 1, f % 3 == 0)
+        pts.frame[:] = f
+        pts.xyz[:] = pts.xyz[rng.permutation(len(pts))] * 0.5
+        # the frame's mask set: some tracks absent; the first 300 points (a wall 1 m away, seen
+        # by every frame) covered by no mask but in the last frame (background votes only)
+        drop = ((f >> np.arange(5)) & 1).astype(bool)  # a new mask set per frame
+        bgp = np.arange(len(pts)) < 300
+        pts.xyz[bgp] = rng.uniform(0, 0.03, (300, 3)).astype(np.float32) + np.float32(1.0)
+        ent = np.repeat(np.arange(len(pts)), np.diff(pts.mask_ptr))
+        keep = ~drop[pts.mask_track] & ~(bgp[ent] & (f < 39))
+        pts.mask_track, pts.mask_score = pts.mask_track[keep], pts.mask_score[keep]
+        pts.mask_ptr = np.r_[0, np.cumsum(np.bincount(ent[keep], minlength=len(pts)))].astype(np.int64)
+        r = reduce_batch(pts, 0.01, True, 0.5, "numpy")
+        # full float64 mantissas (sums of a few float32 values are exact in any order)
+        r.pair_sums[:8] *= 1.0 + 1e-3 * rng.random(r.pair_sums[:8].shape)
+        for a in acc.values():
+            a.add_reduced(copy.deepcopy(r))
+    a, b = acc["numpy"], acc["numba"]
+    assert a.n == b.n and a.table_rows == b.table_rows
+    va, vb = a.votes(), b.votes()
+    for x, y in zip(va, vb):
+        np.testing.assert_array_equal(x, y)
+    code = va[1]
+    assert (code == BG_FLAG | (BG_FLAG - 1)).sum() > 10  # collapsed rows
+    assert len(np.unique(va[0])) < len(va[0])  # voxels with several rows
+    for x, y in zip(_split_rows(a), _split_rows(b)):
+        for f in x._fields:
+            np.testing.assert_array_equal(getattr(x, f), getattr(y, f), err_msg=f)
