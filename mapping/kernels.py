@@ -949,3 +949,149 @@ class PairTable:
         """The consolidated table sorted by (voxel, code); see :func:`_pt_emit`."""
         self._reserve(int(n_vox), 0)
         return _pt_emit(self.key, self.T, self.head, self.nxt, int(n_vox), self.n, bool(split))
+
+
+# --------------------------------------------------------------------------------------------
+# lifting: mask parts behind the silhouette (mapping.lift._behind_silhouette), one pass per frame
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _uf_find(parent, p):
+    while parent[p] != p:
+        parent[p] = parent[parent[p]]
+        p = parent[p]
+    return p
+
+
+@_njit
+def _select(x, lo, hi, k):
+    # the k-th smallest of x[lo:hi] (k absolute), partitioning x in place (Wirth; finite values)
+    l, r = lo, hi - 1
+    while l < r:
+        pivot = x[k]
+        i, j = l, r
+        while True:
+            while x[i] < pivot:
+                i += 1
+            while pivot < x[j]:
+                j -= 1
+            if i <= j:
+                x[i], x[j] = x[j], x[i]
+                i += 1
+                j -= 1
+            if i > j:
+                break
+        if j < k:
+            l = i
+        if k < i:
+            r = j
+    return x[k]
+
+
+@_njit
+def _silhouette_parts(kmap, core, z, W, n_masks, behind, is32):
+    # kmap (N,) local mask index per pixel (-1 none; masks exclusive), core (N,) pixels off the
+    # depth edges, z (N,) float64 depth. Components: 4-connected core pixels of one mask (union
+    # find linking to the lower index, so a component's root is its first pixel in raster
+    # order, the order OpenCV numbers them in). Per mask with >= 2 components: the largest
+    # (ties: first) is the main part; a part whose lower median depth is beyond the main
+    # part's by ``behind`` (relative) is flagged, and so are the mask's edge pixels behind it.
+    N = len(kmap)
+    parent = np.arange(N)
+    for p in range(N):
+        k = kmap[p]
+        if k < 0 or not core[p]:
+            continue
+        if p % W > 0 and kmap[p - 1] == k and core[p - 1]:
+            a, b = _uf_find(parent, p), _uf_find(parent, p - 1)
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+        if p >= W and kmap[p - W] == k and core[p - W]:
+            a, b = _uf_find(parent, p), _uf_find(parent, p - W)
+            if a != b:
+                if a < b:
+                    parent[b] = a
+                else:
+                    parent[a] = b
+    # components (numbered by root, in raster order) and their sizes
+    cid = np.full(N, -1, np.int64)
+    nc = 0
+    for p in range(N):
+        if kmap[p] >= 0 and core[p] and parent[p] == p:
+            cid[p] = nc
+            nc += 1
+    size = np.zeros(nc, np.int64)
+    comp_mask = np.zeros(nc, np.int64)
+    for p in range(N):
+        if kmap[p] >= 0 and core[p]:
+            r = _uf_find(parent, p)
+            cid[p] = cid[r]
+            size[cid[p]] += 1
+            comp_mask[cid[p]] = kmap[p]
+    ncomp = np.zeros(n_masks, np.int64)
+    main = np.full(n_masks, -1, np.int64)
+    for c in range(nc):  # raster order of first pixels: strict > keeps the first of equal sizes
+        k = comp_mask[c]
+        ncomp[k] += 1
+        if main[k] < 0 or size[c] > size[main[k]]:
+            main[k] = c
+    # the main part's lower median depth per mask with >= 2 parts (a selection); another part
+    # is behind when its lower median exceeds thr, i.e. when at most (n - 1) // 2 of its n
+    # depths are <= thr (a count, no selection)
+    start = np.zeros(n_masks + 1, np.int64)
+    for k in range(n_masks):
+        start[k + 1] = start[k] + (size[main[k]] if ncomp[k] >= 2 else 0)
+    zs = np.empty(start[n_masks])
+    fill = start[:n_masks].copy()
+    for p in range(N):
+        c = cid[p]
+        if c >= 0:
+            k = comp_mask[c]
+            if ncomp[k] >= 2 and c == main[k]:
+                zs[fill[k]] = z[p]
+                fill[k] += 1
+    thr = np.zeros(n_masks)
+    for k in range(n_masks):
+        if ncomp[k] >= 2:
+            thr[k] = _select(zs, start[k], start[k + 1], start[k] + (start[k + 1] - start[k] - 1) // 2) * (1.0 + behind)
+    le = np.zeros(nc, np.int64)
+    for p in range(N):
+        c = cid[p]
+        if c >= 0:
+            k = comp_mask[c]
+            if ncomp[k] >= 2 and c != main[k] and z[p] <= thr[k]:
+                le[c] += 1
+    any_far = np.zeros(n_masks, np.bool_)
+    far = np.zeros(nc, np.bool_)
+    for c in range(nc):
+        k = comp_mask[c]
+        if ncomp[k] >= 2 and c != main[k] and le[c] <= (size[c] - 1) // 2:
+            far[c] = True
+            any_far[k] = True
+    out = np.zeros(N, np.bool_)
+    for p in range(N):
+        k = kmap[p]
+        if k < 0 or not any_far[k]:
+            continue
+        c = cid[p]
+        if c >= 0:
+            out[p] = far[c]
+        else:  # an edge pixel of the mask: behind the main part (compared at the depth's precision)
+            t = thr[k]
+            if is32:
+                t = np.float64(np.float32(t))
+            out[p] = z[p] > t
+    return out
+
+
+def silhouette_parts(kmap: np.ndarray, core: np.ndarray, z: np.ndarray, W: int, n_masks: int, behind: float) -> np.ndarray:
+    """(N,) bool per pixel: ``mapping.lift._behind_silhouette``'s flags for exclusive masks
+    (``kmap``: local mask index per pixel, -1 none; ``core``: pixels off the depth edges;
+    ``z``: the depth, float32 or float64)."""
+    is32 = z.dtype == np.float32
+    return _silhouette_parts(np.ascontiguousarray(kmap, np.int64), np.ascontiguousarray(core, np.bool_),
+                             np.ascontiguousarray(z, np.float64), int(W), int(n_masks), float(behind), bool(is32))

@@ -346,7 +346,7 @@ def _relative_depth_noise(d: np.ndarray, valid: np.ndarray) -> float:
     return float(np.median(lap) / (0.6745 * np.sqrt(6.0)))
 
 
-def _behind_silhouette(d, valid, mpix, mk, W, jump):
+def _behind_silhouette(d, valid, mpix, mk, W, jump, kernel: str = "auto"):
     """(P,) bool over the (pixel, mask) pairs: the pixel lies in a part of its mask that is cut
     off from the mask's largest part by depth discontinuities and lies behind it (median depth
     more than ``jump`` relative farther): a mask bled past the object's silhouette onto the
@@ -355,7 +355,12 @@ def _behind_silhouette(d, valid, mpix, mk, W, jump):
     Discontinuities are the raw depth's steps; where the depth's own noise
     (:func:`_relative_depth_noise`) would cross ``jump`` between neighbours (3 sigma), only those
     within a pixel of a step of the 5x5 median depth: sensor noise of 1 % would otherwise cut a
-    face-on surface into pieces at thresholds near 1 %, while real steps survive a median."""
+    face-on surface into pieces at thresholds near 1 %, while real steps survive a median.
+
+    ``kernel``: ``"numpy"`` (the reference: one ``cv2.connectedComponents`` per mask), ``"numba"``
+    (:func:`mapping.kernels.silhouette_parts`: one union-find pass over the frame, same flags;
+    exclusive masks only, overlapping ones take the reference) or ``"auto"`` (numba when it
+    imports)."""
     import cv2
 
     out = np.zeros(len(mpix), dtype=bool)
@@ -369,12 +374,21 @@ def _behind_silhouette(d, valid, mpix, mk, W, jump):
         ds = cv2.medianBlur(np.where(valid, d, 0).astype(np.float32), 5)
         steps = _depth_edges(ds, valid & (ds > 0), jump)
         edge &= cv2.dilate(steps.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    df = d.reshape(-1)
+    ef = edge.reshape(-1)
+    if kernel != "numpy":
+        from mapping import kernels
+
+        if kernels.available():
+            kmap = np.full(df.shape[0], -1, np.int64)
+            uk, local = np.unique(mk, return_inverse=True)
+            kmap[mpix] = local
+            if np.count_nonzero(kmap >= 0) == len(mpix):  # exclusive masks
+                return kernels.silhouette_parts(kmap, ~ef, df, W, len(uk), behind)[mpix]
     order = np.argsort(mk, kind="stable")
     ks = mk[order]
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
     ends = np.r_[starts[1:], len(ks)]
-    df = d.reshape(-1)
-    ef = edge.reshape(-1)
     for s0, e0 in zip(starts, ends):
         sel = order[s0:e0]
         fl = mpix[sel]

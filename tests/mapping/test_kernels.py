@@ -248,3 +248,45 @@ def test_pair_table_matches_the_sorted_table_over_consolidations(flush):
     for x, y in zip(_split_rows(a), _split_rows(b)):
         for f in x._fields:
             np.testing.assert_array_equal(getattr(x, f), getattr(y, f), err_msg=f)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed,noise", [(0, 0.0), (1, 0.0), (2, 0.004)])
+def test_silhouette_kernel_matches_numpy(seed, noise):
+    # random blocky depth (steps), exclusive masks that bleed across the steps (several parts
+    # each, some in front, some behind, equal-size ties), invalid pixels; noisy depth takes the
+    # median-step path. The union-find kernel flags the same (pixel, mask) pairs as one
+    # cv2.connectedComponents per mask
+    from mapping.lift import _behind_silhouette
+
+    rng = np.random.default_rng(seed)
+    H, W = 60, 80
+    d = np.kron(rng.uniform(1.0, 3.0, (6, 8)), np.ones((10, 10))).astype(np.float32)
+    d *= (1 + noise * rng.normal(size=d.shape)).astype(np.float32)
+    valid = rng.random((H, W)) > 0.03
+    lab = np.kron(rng.integers(0, 5, (12, 16)), np.ones((5, 5), np.int64))
+    lab[rng.random((H, W)) < 0.02] = 0
+    mpix = np.flatnonzero(lab.reshape(-1) > 0)
+    mk = (lab.reshape(-1)[mpix] * 3).astype(np.int32)  # sparse track indices
+    a = _behind_silhouette(d, valid, mpix, mk, W, 0.05, kernel="numpy")
+    b = _behind_silhouette(d, valid, mpix, mk, W, 0.05, kernel="numba")
+    assert 20 < a.sum() < len(a) - 20
+    np.testing.assert_array_equal(a, b)
+
+
+@needs_numba
+def test_silhouette_kernel_breaks_size_ties_as_opencv():
+    # one mask, two parts of equal size split by a depth step: the first in raster order is the
+    # main part (the far top half here, so the near bottom half is kept; and in the mirrored
+    # frame the near top half is main and the far bottom half is flagged)
+    from mapping.lift import _behind_silhouette
+
+    H, W = 20, 10
+    for top, flagged in ((2.0, 0), (1.0, 100)):
+        d = np.where(np.arange(H)[:, None] < 10, top, 3.0 - top).astype(np.float32) * np.ones((1, W), np.float32)
+        mpix = np.arange(H * W)
+        mk = np.zeros(H * W, np.int32)
+        a = _behind_silhouette(d, np.ones((H, W), bool), mpix, mk, W, 0.05, kernel="numpy")
+        b = _behind_silhouette(d, np.ones((H, W), bool), mpix, mk, W, 0.05, kernel="numba")
+        assert a.sum() >= flagged and (a.sum() == 0) == (flagged == 0)
+        np.testing.assert_array_equal(a, b)
