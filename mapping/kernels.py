@@ -567,9 +567,11 @@ _TOMB = -2
 
 @_njit
 def _pt_find(ht, shift, k):
-    # hash entries ht (H, 3): key (-1 empty, -2 freed), slot, chunk row (-1 none)
+    # hash entries ht (H, 2): key (-1 empty, -2 freed), slot. A voxel's rows start at entry
+    # 4 * voxel id (+ 2 bits of the code): the rows of a frame's voxels, whose ids come in runs,
+    # are probed in runs too (no random access per row)
     mask = len(ht) - 1
-    h = _slot(k, shift)
+    h = (((k >> _CODE_BITS) << 2) | (k & 3)) & mask
     while True:
         t = ht[h, 0]
         if t == -1 or t == k:
@@ -578,7 +580,7 @@ def _pt_find(ht, shift, k):
 
 
 @_njit
-def _pt_add(ht, shift, key, nxt, head, cslot, chash, C, n, nc, vid, code, W):
+def _pt_add(ht, shift, key, nxt, head, cpos, cslot, C, n, nc, vid, code, W):
     # rows (vid, code) of one batch (unique) += W (9, P) into the chunk accumulator C, each
     # key's chunk sum from 0.0 in batch order (as the buffered rows' stable-sort reduction)
     for i in range(len(vid)):
@@ -588,17 +590,17 @@ def _pt_add(ht, shift, key, nxt, head, cslot, chash, C, n, nc, vid, code, W):
         if ht[h, 0] == -1:
             ht[h, 0] = k
             ht[h, 1] = n
-            ht[h, 2] = -1
             key[n] = k
             nxt[n] = head[v]
             head[v] = n
+            cpos[n] = -1
             n += 1
-        q = ht[h, 2]
+        p = ht[h, 1]
+        q = cpos[p]
         if q < 0:
             q = nc
-            ht[h, 2] = q
-            cslot[q] = ht[h, 1]
-            chash[q] = h
+            cpos[p] = q
+            cslot[q] = p
             nc += 1
             for c in range(9):
                 C[q, c] = 0.0
@@ -695,7 +697,7 @@ def _voxel_rows(head, nxt, key, v, buf):
 
 
 @_njit
-def _pt_consolidate(ht, shift, key, T, nxt, head, cslot, chash, C, nc, inst_vox, vmark):
+def _pt_consolidate(ht, shift, key, T, nxt, head, cpos, cslot, C, nc, inst_vox, vmark):
     # fold the chunk into the table (existing keys: table + chunk sum; new keys: the chunk sum),
     # then collapse the background rows of every voxel with no instance row into one "any" row
     # summed in code order as np.add.reduceat does (first row + pairwise sum of the rest).
@@ -708,7 +710,7 @@ def _pt_consolidate(ht, shift, key, T, nxt, head, cslot, chash, C, nc, inst_vox,
         else:
             for c in range(9):
                 T[p, c] = T[p, c] + C[q, c]
-        ht[chash[q], 2] = -1
+        cpos[p] = -1
         if (key[p] & _CODE_MASK) < _BG_FLAG:
             inst_vox[key[p] >> _CODE_BITS] = True
     buf = np.empty(64, np.int64)
@@ -746,7 +748,6 @@ def _pt_consolidate(ht, shift, key, T, nxt, head, cslot, chash, C, nc, inst_vox,
             h = _pt_find(ht, shift, k)
             ht[h, 0] = k
             ht[h, 1] = keep
-            ht[h, 2] = -1
             key[keep] = k
         head[v] = keep
         nxt[keep] = -1
@@ -760,8 +761,8 @@ def _pt_unmark(vmark):
 
 
 @_njit
-def _pt_rehash(old, ht, shift, chash):
-    # move the live entries of ``old`` into the empty table ``ht`` (chunk rows follow them)
+def _pt_rehash(old, ht, shift):
+    # move the live entries of ``old`` into the empty table ``ht``
     used = 0
     for i in range(len(old)):
         k = old[i, 0]
@@ -769,10 +770,6 @@ def _pt_rehash(old, ht, shift, chash):
             h = _pt_find(ht, shift, k)
             ht[h, 0] = k
             ht[h, 1] = old[i, 1]
-            q = old[i, 2]
-            ht[h, 2] = q
-            if q >= 0:
-                chash[q] = h
             used += 1
     return used
 
@@ -787,7 +784,6 @@ def _pt_rehash_slots(ht, shift, key, n):
             h = _pt_find(ht, shift, k)
             ht[h, 0] = k
             ht[h, 1] = p
-            ht[h, 2] = -1
             used += 1
     return used
 
@@ -860,14 +856,14 @@ class PairTable:
     numba form of ``mapping.fuse.VoxelVotes``' sorted vote table and its per-frame buffer, with
     the same bits and the same consolidation schedule (the caller says when to consolidate).
 
-    An open-addressing hash of packed keys ``voxel << 24 | code`` (each entry: key, slot, chunk
-    row, side by side: one cache line per lookup), per-slot sums ``T``, a chunk accumulator ``C``
-    for the rows added since the last consolidation, and per-voxel linked lists of slots
-    (``head`` / ``nxt``) so that consolidation and output visit a voxel's rows without sorting
-    the table. No per-frame sorts, no ``np.insert``.
+    An open-addressing hash of packed keys ``voxel << 24 | code`` -> slot whose probes start at
+    ``4 x voxel id`` (a frame's rows are probed in runs, as its voxel ids come), per-slot sums
+    ``T``, a chunk accumulator ``C`` for the rows added since the last consolidation, and
+    per-voxel linked lists of slots (``head`` / ``nxt``) so that consolidation and output visit
+    a voxel's rows without sorting the table. No per-frame sorts, no ``np.insert``.
     """
 
-    def __init__(self, capacity: int = 1 << 18) -> None:
+    def __init__(self, capacity: int = 1 << 16) -> None:
         cap = 1 << max(4, int(capacity - 1).bit_length())
         self.n = 0  # slots used (live + freed)
         self.live = 0  # rows in the table after the last consolidation
@@ -876,18 +872,14 @@ class PairTable:
         self.key = np.full(cap, -1, np.int64)
         self.T = np.full((cap, 9), np.nan)
         self.nxt = np.full(cap, -1, np.int64)
+        self.cpos = np.full(cap, -1, np.int64)
         self.cslot = np.zeros(cap, np.int64)
-        self.chash = np.zeros(cap, np.int64)
         self.C = np.zeros((cap, 9))
         self.head = np.full(1024, -1, np.int64)
         self.inst_vox = np.zeros(1024, np.bool_)
         self.vmark = np.zeros(1024, np.bool_)
-        self.ht = np.full((2 * cap, 3), -1, np.int64)
-        self.shift = 64 - ((2 * cap).bit_length() - 1)
-
-    def _new_hash(self, hcap: int):
-        ht = np.full((hcap, 3), -1, np.int64)
-        return ht, 64 - (hcap.bit_length() - 1)
+        self.ht = np.full((2 * cap, 2), -1, np.int64)
+        self.shift = 0  # (unused: probes start at the voxel id)
 
     def _reserve(self, n_vox: int, P: int) -> None:
         if n_vox > len(self.head):
@@ -899,7 +891,7 @@ class PairTable:
                 setattr(self, name, b)
         if self.n + P > len(self.key):
             cap = max(self.n + P, 2 * len(self.key))
-            for name, fill in (("key", -1), ("T", np.nan), ("nxt", -1)):
+            for name, fill in (("key", -1), ("T", np.nan), ("nxt", -1), ("cpos", -1)):
                 a = getattr(self, name)
                 b = np.empty((cap,) + a.shape[1:], a.dtype)
                 b[: self.n] = a[: self.n]
@@ -907,23 +899,23 @@ class PairTable:
                 setattr(self, name, b)
         if self.nc + P > len(self.cslot):
             cap = max(self.nc + P, 2 * len(self.cslot))
-            cs, ch, C = np.zeros(cap, np.int64), np.zeros(cap, np.int64), np.zeros((cap, 9))
-            cs[: self.nc], ch[: self.nc], C[: self.nc] = self.cslot[: self.nc], self.chash[: self.nc], self.C[: self.nc]
-            self.cslot, self.chash, self.C = cs, ch, C
-        if 2 * (self.used + P) > len(self.ht):
+            cs, C = np.zeros(cap, np.int64), np.zeros((cap, 9))
+            cs[: self.nc], C[: self.nc] = self.cslot[: self.nc], self.C[: self.nc]
+            self.cslot, self.C = cs, C
+        if 2 * (self.used + P) > len(self.ht) or 4 * n_vox > len(self.ht):
             h = len(self.ht)
-            while 2 * (self.used + P) > h:
+            while 2 * (self.used + P) > h or 4 * n_vox > h:
                 h *= 2
-            ht, shift = self._new_hash(h)
-            self.used = _pt_rehash(self.ht, ht, shift, self.chash)
-            self.ht, self.shift = ht, shift
+            ht = np.full((h, 2), -1, np.int64)
+            self.used = _pt_rehash(self.ht, ht, self.shift)
+            self.ht = ht
 
     def add(self, vid: np.ndarray, code: np.ndarray, W: np.ndarray, n_vox: int) -> None:
         """Rows ``(vid, code)`` (unique within the call) with (9, P) payloads ``W``."""
         P = len(vid)
         self._reserve(int(n_vox), P)
         n0 = self.n
-        self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cslot, self.chash,
+        self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cpos, self.cslot,
                                   self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
                                   np.ascontiguousarray(code, np.int64), np.ascontiguousarray(W, np.float64))
         self.used += self.n - n0
@@ -933,7 +925,7 @@ class PairTable:
         if self.nc == 0:
             return
         self._reserve(int(n_vox), 0)
-        freed = _pt_consolidate(self.ht, self.shift, self.key, self.T, self.nxt, self.head, self.cslot, self.chash,
+        freed = _pt_consolidate(self.ht, self.shift, self.key, self.T, self.nxt, self.head, self.cpos, self.cslot,
                                 self.C, self.nc, self.inst_vox, self.vmark)
         _pt_unmark(self.vmark)
         self.nc = 0
