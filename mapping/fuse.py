@@ -831,6 +831,10 @@ def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
     """
     cand = np.unique(iv[ic != lab[iv]])
     nb = _neighbour_ids(acc, cand)
+    if acc.kernel == "numba":  # the iterations compiled (same labels and rows)
+        lab, win_row = np.ascontiguousarray(lab, np.int64), np.ascontiguousarray(win_row, np.int64)
+        filled = _kernels().mode_filter(nb, cand, lab, win_row, iv, ic, len(lab), iterations, majority)
+        return lab, win_row, {"filled": filled}
     rk = (iv << _CODE_BITS) | ic  # instance rows by (voxel, code) for lookups
     ro = np.argsort(rk, kind="stable")
     rks = rk[ro]
@@ -871,11 +875,10 @@ def _vmax(v, w, n):
     return out
 
 
-def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int) -> tuple[np.ndarray, dict]:
-    """Keep each label's largest 3D-connected part; others -> -1. Returns new labels + report."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
+def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int, kernel: str = "numpy") -> tuple[np.ndarray, dict]:
+    """Keep each label's largest 3D-connected part; others -> -1. Returns new labels + report.
+    ``kernel="numba"``: the components by :func:`mapping.kernels.node_components` (same numbering
+    as scipy's ``connected_components``, so the same parts are kept)."""
     sel = np.flatnonzero(lab > 0)
     rep = {"parts_dropped": 0, "voxels_dropped": 0, "per_label": {}}
     if len(sel) == 0 or gap <= 0:
@@ -890,6 +893,19 @@ def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int) -> tuple[np.n
     cell = (((g[:, 0] << b[1]) | g[:, 1]) << b[2]) | g[:, 2]
     node_key = (L << sum(b)) | cell
     nodes, inv = np.unique(node_key, return_inverse=True)
+    if kernel == "numba":
+        comp, ncomp = _kernels().node_components(nodes, b)
+    else:
+        comp, ncomp = _node_components(nodes, b)
+    return _keep_largest(sel, L, inv, comp, ncomp, lab, rep)
+
+
+def _node_components(nodes: np.ndarray, b) -> tuple[np.ndarray, int]:
+    """Components of the sorted node keys ``label | cell`` (``b``: bits per cell axis) over
+    26-neighbour cells of the same label (scipy's ``connected_components``)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     nl = nodes >> sum(b)
     ncell = nodes & ((1 << sum(b)) - 1)
     nc = np.stack([ncell >> (b[1] + b[2]), (ncell >> b[2]) & ((1 << b[1]) - 1), ncell & ((1 << b[2]) - 1)], axis=1)
@@ -910,6 +926,11 @@ def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int) -> tuple[np.n
     n = len(nodes)
     adj = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n, n))
     ncomp, comp = connected_components(adj, directed=False)
+    return comp, ncomp
+
+
+def _keep_largest(sel, L, inv, comp, ncomp, lab, rep) -> tuple[np.ndarray, dict]:
+    """The largest component of each label is kept, the others' voxels -> -1 (and reported)."""
     vcomp = comp[inv]  # component per labelled voxel
     csize = np.bincount(vcomp, minlength=ncomp)
     clab = np.zeros(ncomp, np.int64)
@@ -1118,7 +1139,8 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
 def _split(acc: "VoxelVotes", pts: MapPoints, n_groups: int, cfg: FuseConfig, frep: dict) -> tuple[MapPoints, dict]:
     """Step 6: keep each group's largest 3D-connected part (the rest -> unassigned), then
     dissolve groups under ``min_object_voxels``. Returns the points and the split report."""
-    lab_e, srep = _split_components(acc.vkey[pts.vox], np.where(pts.group >= 0, pts.group + 1, -1), int(cfg.split_gap_voxels))
+    lab_e, srep = _split_components(acc.vkey[pts.vox], np.where(pts.group >= 0, pts.group + 1, -1), int(cfg.split_gap_voxels),
+                                    acc.kernel)
     e_grp = np.where(lab_e > 0, lab_e - 1, -1)
     frep["split"] = srep
     gsz = np.bincount(e_grp[e_grp >= 0], minlength=n_groups)

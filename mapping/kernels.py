@@ -567,33 +567,35 @@ _TOMB = -2
 
 @_njit
 def _pt_find(ht, shift, k):
-    # hash entries ht (H, 2): key (-1 empty, -2 freed), slot. A voxel's rows start at entry
+    # hash entries ht (H, 2): key (0 empty: code 0 is never used; -2 freed), slot. The table is
+    # zero-initialised (lazily mapped pages: no pass over it). A voxel's rows start at entry
     # 4 * voxel id (+ 2 bits of the code): the rows of a frame's voxels, whose ids come in runs,
     # are probed in runs too (no random access per row)
     mask = len(ht) - 1
     h = (((k >> _CODE_BITS) << 2) | (k & 3)) & mask
     while True:
         t = ht[h, 0]
-        if t == -1 or t == k:
+        if t == 0 or t == k:
             return h
         h = (h + 1) & mask
 
 
 @_njit
-def _pt_add(ht, shift, key, nxt, head, cpos, cslot, C, n, nc, vid, code, W):
+def _pt_add(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, code, W):
     # rows (vid, code) of one batch (unique) += W (9, P) into the chunk accumulator C, each
     # key's chunk sum from 0.0 in batch order (as the buffered rows' stable-sort reduction)
     for i in range(len(vid)):
         v = vid[i]
         k = (v << _CODE_BITS) | code[i]
         h = _pt_find(ht, shift, k)
-        if ht[h, 0] == -1:
+        if ht[h, 0] == 0:
             ht[h, 0] = k
             ht[h, 1] = n
             key[n] = k
             nxt[n] = head[v]
             head[v] = n
             cpos[n] = -1
+            T[n, 0] = np.nan  # not in the table yet
             n += 1
         p = ht[h, 1]
         q = cpos[p]
@@ -766,7 +768,7 @@ def _pt_rehash(old, ht, shift):
     used = 0
     for i in range(len(old)):
         k = old[i, 0]
-        if k >= 0:
+        if k > 0:
             h = _pt_find(ht, shift, k)
             ht[h, 0] = k
             ht[h, 1] = old[i, 1]
@@ -869,16 +871,17 @@ class PairTable:
         self.live = 0  # rows in the table after the last consolidation
         self.used = 0  # hash entries used (live keys + freed)
         self.nc = 0  # rows in the chunk
-        self.key = np.full(cap, -1, np.int64)
-        self.T = np.full((cap, 9), np.nan)
-        self.nxt = np.full(cap, -1, np.int64)
-        self.cpos = np.full(cap, -1, np.int64)
-        self.cslot = np.zeros(cap, np.int64)
-        self.C = np.zeros((cap, 9))
+        # per-slot arrays: entries below n are set as slots are made (no fill pass)
+        self.key = np.empty(cap, np.int64)
+        self.T = np.empty((cap, 9))
+        self.nxt = np.empty(cap, np.int64)
+        self.cpos = np.empty(cap, np.int64)
+        self.cslot = np.empty(cap, np.int64)
+        self.C = np.empty((cap, 9))
         self.head = np.full(1024, -1, np.int64)
         self.inst_vox = np.zeros(1024, np.bool_)
         self.vmark = np.zeros(1024, np.bool_)
-        self.ht = np.full((2 * cap, 2), -1, np.int64)
+        self.ht = np.zeros((2 * cap, 2), np.int64)
         self.shift = 0  # (unused: probes start at the voxel id)
 
     def _reserve(self, n_vox: int, P: int) -> None:
@@ -891,22 +894,21 @@ class PairTable:
                 setattr(self, name, b)
         if self.n + P > len(self.key):
             cap = max(self.n + P, 2 * len(self.key))
-            for name, fill in (("key", -1), ("T", np.nan), ("nxt", -1), ("cpos", -1)):
+            for name in ("key", "T", "nxt", "cpos"):
                 a = getattr(self, name)
                 b = np.empty((cap,) + a.shape[1:], a.dtype)
                 b[: self.n] = a[: self.n]
-                b[self.n :] = fill
                 setattr(self, name, b)
         if self.nc + P > len(self.cslot):
             cap = max(self.nc + P, 2 * len(self.cslot))
-            cs, C = np.zeros(cap, np.int64), np.zeros((cap, 9))
+            cs, C = np.empty(cap, np.int64), np.empty((cap, 9))
             cs[: self.nc], C[: self.nc] = self.cslot[: self.nc], self.C[: self.nc]
             self.cslot, self.C = cs, C
         if 2 * (self.used + P) > len(self.ht) or 4 * n_vox > len(self.ht):
             h = len(self.ht)
             while 2 * (self.used + P) > h or 4 * n_vox > h:
                 h *= 2
-            ht = np.full((h, 2), -1, np.int64)
+            ht = np.zeros((h, 2), np.int64)
             self.used = _pt_rehash(self.ht, ht, self.shift)
             self.ht = ht
 
@@ -916,7 +918,7 @@ class PairTable:
         self._reserve(int(n_vox), P)
         n0 = self.n
         self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cpos, self.cslot,
-                                  self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
+                                  self.T, self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
                                   np.ascontiguousarray(code, np.int64), np.ascontiguousarray(W, np.float64))
         self.used += self.n - n0
 
@@ -932,10 +934,10 @@ class PairTable:
         self.live = int(np.count_nonzero(self.key[: self.n] >= 0))
         if freed and self.n - self.live > self.live // 2:  # many freed slots: compact and rehash
             self.n = _pt_compact(self.key, self.T, self.nxt, self.head, self.n, len(self.head))
-            self.ht[:] = -1
+            self.ht = np.zeros_like(self.ht)
             self.used = _pt_rehash_slots(self.ht, self.shift, self.key, self.n)
         else:
-            self.used = int(np.count_nonzero(self.ht[:, 0] != -1))  # live keys + freed entries
+            self.used = int(np.count_nonzero(self.ht[:, 0]))  # live keys + freed entries
 
     def rows(self, n_vox: int, split: bool):
         """The consolidated table sorted by (voxel, code); see :func:`_pt_emit`."""
@@ -1087,3 +1089,129 @@ def silhouette_parts(kmap: np.ndarray, core: np.ndarray, z: np.ndarray, W: int, 
     is32 = z.dtype == np.float32
     return _silhouette_parts(np.ascontiguousarray(kmap, np.int64), np.ascontiguousarray(core, np.bool_),
                              np.ascontiguousarray(z, np.float64), int(W), int(n_masks), float(behind), bool(is32))
+
+
+# --------------------------------------------------------------------------------------------
+# labelling: the 3D majority filter (mapping.fuse._mode_filter)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _mode_filter_kernel(nb, cand, lab, win_row, rstart, rend, ic, iterations, majority):
+    # per iteration (all candidates from the same labels, then applied): the most frequent
+    # object label among a candidate's observed neighbours (ties: the smaller), taken when it
+    # differs, >= 6 neighbours are observed, more than ``majority`` of them hold it and the
+    # voxel has an instance row for it (rows of voxel v: rstart[v]..rend[v], sorted by code)
+    C = len(cand)
+    best = np.empty(C, np.int64)
+    brow = np.empty(C, np.int64)
+    vals = np.empty(26, np.int64)
+    filled = 0
+    for _ in range(iterations):
+        n_ok = 0
+        for i in range(C):
+            m = 0
+            n_obs = 0
+            for j in range(26):
+                q = nb[i, j]
+                if q >= 0:
+                    n_obs += 1
+                    x = lab[q]
+                    if x >= 0:  # insertion sort of the object labels
+                        t = m
+                        while t > 0 and vals[t - 1] > x:
+                            vals[t] = vals[t - 1]
+                            t -= 1
+                        vals[t] = x
+                        m += 1
+            b, bn = -1, 0
+            t = 0
+            while t < m:
+                e = t + 1
+                while e < m and vals[e] == vals[t]:
+                    e += 1
+                if e - t > bn:
+                    b, bn = vals[t], e - t
+                t = e
+            best[i] = -1
+            v = cand[i]
+            if b >= 0 and b != lab[v] and n_obs >= 6 and bn > majority * n_obs:
+                for r in range(rstart[v], rend[v]):
+                    if ic[r] == b:
+                        best[i] = b
+                        brow[i] = r
+                        n_ok += 1
+                        break
+        if n_ok == 0:
+            break
+        for i in range(C):
+            if best[i] >= 0:
+                lab[cand[i]] = best[i]
+                win_row[cand[i]] = brow[i]
+        filled += n_ok
+    return filled
+
+
+def mode_filter(nb, cand, lab, win_row, iv, ic, n_vox: int, iterations: int, majority: float) -> int:
+    """``mapping.fuse._mode_filter``'s iterations in place on ``lab`` / ``win_row`` (same
+    result); ``iv`` / ``ic`` the instance rows sorted by (voxel, code). Returns the fill count."""
+    rstart = np.searchsorted(iv, np.arange(n_vox), "left")
+    rend = np.searchsorted(iv, np.arange(n_vox), "right")
+    return int(_mode_filter_kernel(np.ascontiguousarray(nb, np.int64), np.ascontiguousarray(cand, np.int64), lab, win_row,
+                                   rstart, rend, np.ascontiguousarray(ic, np.int64), int(iterations), float(majority)))
+
+
+# --------------------------------------------------------------------------------------------
+# splitting: connected parts of each label (mapping.fuse._split_components)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _node_components(nodes, b0, b1, b2):
+    # nodes: sorted unique keys label << (b0+b1+b2) | x << (b1+b2) | y << b2 | z. Two nodes of a
+    # label are joined when their cells are 26-neighbours. A neighbour's key is the node's key
+    # plus a constant per offset (when the offset stays inside the grid), so each of the 13
+    # forward offsets is one merge-like sweep over the sorted keys. Union-find links to the lower
+    # index, so components are numbered by their first node (as scipy's connected_components)
+    N = len(nodes)
+    parent = np.arange(N)
+    mx, my, mz = (1 << b0) - 1, (1 << b1) - 1, (1 << b2) - 1
+    for dx in range(-1, 2):
+        for dy in range(-1, 2):
+            for dz in range(-1, 2):
+                if not (dx > 0 or (dx == 0 and dy > 0) or (dx == 0 and dy == 0 and dz > 0)):
+                    continue
+                delta = (dx << (b1 + b2)) + (dy << b2) + dz
+                j = 0
+                for i in range(N):
+                    k = nodes[i]
+                    x, y, z = (k >> (b1 + b2)) & mx, (k >> b2) & my, k & mz
+                    if not (0 <= x + dx <= mx and 0 <= y + dy <= my and 0 <= z + dz <= mz):
+                        continue
+                    t = k + delta
+                    while j < N and nodes[j] < t:
+                        j += 1
+                    if j < N and nodes[j] == t:
+                        a, b = _uf_find(parent, i), _uf_find(parent, j)
+                        if a != b:
+                            if a < b:
+                                parent[b] = a
+                            else:
+                                parent[a] = b
+    comp = np.empty(N, np.int64)
+    nc = 0
+    for i in range(N):
+        r = _uf_find(parent, i)
+        if r == i:
+            comp[i] = nc
+            nc += 1
+        else:
+            comp[i] = comp[r]
+    return comp, nc
+
+
+def node_components(nodes: np.ndarray, bits) -> tuple[np.ndarray, int]:
+    """Component of every node (sorted keys ``label | x | y | z`` with ``bits`` per axis) over
+    26-neighbour cells of the same label, numbered by first node; and the number of components."""
+    b0, b1, b2 = (int(b) for b in bits)
+    return _node_components(np.ascontiguousarray(nodes, np.int64), b0, b1, b2)

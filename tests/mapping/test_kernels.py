@@ -290,3 +290,49 @@ def test_silhouette_kernel_breaks_size_ties_as_opencv():
         b = _behind_silhouette(d, np.ones((H, W), bool), mpix, mk, W, 0.05, kernel="numba")
         assert a.sum() >= flagged and (a.sum() == 0) == (flagged == 0)
         np.testing.assert_array_equal(a, b)
+
+
+@needs_numba
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_mode_filter_kernel_matches_numpy(iterations):
+    from mapping.fuse import VoxelVotes, _mode_filter
+
+    rng = np.random.default_rng(11)
+    pts = _random_batch(rng, 6000, 4, 1, False)
+    g = np.stack(np.meshgrid(np.arange(45), np.arange(45), np.arange(3), indexing="ij"), -1).reshape(-1, 3)[:6000]
+    pts.xyz[:] = ((g + 0.5) * 0.004).astype(np.float32)  # a dense slab: 26-neighbourhoods observed
+    acc = {k: VoxelVotes(0.004, kernel=k) for k in ("numpy", "numba")}
+    for a in acc.values():
+        a.add(pts)
+    n = acc["numpy"].n
+    # instance rows: every voxel votes for 1-3 of 4 codes; labels mostly one object (holes and
+    # rims of others, unassigned voxels)
+    ik = np.unique(rng.integers(0, n, 3 * n) * 8 + rng.integers(1, 5, 3 * n))
+    iv, ic = ik // 8, ik % 8
+    lab0 = rng.choice([-1, 1, 2, 3, 4], n, p=[0.2, 0.5, 0.1, 0.1, 0.1])
+    row0 = np.where(lab0 >= 0, rng.integers(0, len(iv), n), -1)
+    out = [_mode_filter(a, iv, ic, lab0.copy(), row0.copy(), iterations, 0.5) for a in acc.values()]
+    assert out[0][2]["filled"] > 20
+    for x, y in zip(out[0], out[1]):
+        if isinstance(x, dict):
+            assert x == y
+        else:
+            np.testing.assert_array_equal(x, y)
+
+
+@needs_numba
+@pytest.mark.parametrize("gap", [1, 2])
+def test_split_components_kernel_matches_scipy(gap):
+    # labels over a random voxel cloud: many parts per label, equal-size ties, parts touching
+    # the grid's edges (the forward offsets must not wrap)
+    from mapping.fuse import _split_components, pack_keys
+
+    rng = np.random.default_rng(gap)
+    g = np.unique(rng.integers(-30, 30, (6000, 3)), axis=0)
+    vkey = pack_keys(g)
+    lab = rng.choice([-1, 1, 2, 3, 7], len(g), p=[0.2, 0.2, 0.2, 0.2, 0.2])
+    a = _split_components(vkey, lab, gap, "numpy")
+    b = _split_components(vkey, lab, gap, "numba")
+    assert a[1]["parts_dropped"] > 5
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1]
