@@ -83,6 +83,12 @@ class GeometricConfig:
         Parts of a structure segment whose colour differs from the segment's median by more than
         this (CIE Lab, lightness half-weighted) and that form patches of at least
         ``min_cluster_voxels`` are given back to the objects (a magazine on a table). 0: off.
+    support_band : float
+        Atoms of the over-segmentation that continue a support (at least 60 % of their voxels
+        within ``support_band`` x the local rms of the support's *local* surface, fitted over
+        about half a metre, with the support's orientation and colour) join it: a real desk bends
+        and is registered to a centimetre, so its far parts leave the global plane's band.
+        0: off.
     concave_tol, color_tol : float
         Over-segmentation: an edge is cut at a concave join beyond ``concave_tol`` (convexity of
         unit normals along the unit edge direction) or a colour change beyond ``color_tol``
@@ -99,6 +105,10 @@ class GeometricConfig:
         Use the frames' colours (when given). False: geometry only.
     min_cluster_voxels : int
         Objects with fewer voxels are dropped.
+    min_object_voxels : int
+        Fragments (objects of fewer voxels) touching a larger object join the neighbour they
+        share most boundary with (colour-weighted), so a cupboard or a far shelf is not confetti of
+        hundreds of ids; small objects touching no larger one (a mug on a table) stay. 0: off.
     max_objects : int
         Keep at most this many objects (largest first); when it bites it is logged and recorded
         in ``meta["capped"]``. 0: no limit.
@@ -127,6 +137,7 @@ class GeometricConfig:
     near_share: float = 0.5
     grow_steps: int = 0
     color_release: float = 22.0
+    support_band: float = 3.0
     concave_tol: float = 0.2
     color_tol: float = 18.0
     fh_k: float = 0.5
@@ -136,6 +147,7 @@ class GeometricConfig:
     color_merge: float = 12.0
     use_color: bool = True
     min_cluster_voxels: int = 30
+    min_object_voxels: int = 200
     max_objects: int = 1000
     stride: int | None = None
     max_points: int = 1_200_000
@@ -262,7 +274,8 @@ def segment_geometric(
     t_graph = time.perf_counter()
     seg, segments, up = _structure(graph, geometry, config, use_color, vs)  # 3.
     t_struct = time.perf_counter()
-    obj = _objects(graph, seg, segments, up, config, use_color, vs)  # 4.
+    stats: dict = {}
+    obj = _objects(graph, seg, segments, up, config, use_color, vs, stats)  # 4.
     ids = _assign_ids(obj, seg, segments, config)
     t_obj = time.perf_counter()
     tracks = _frame_masks(geometry, graph, ids, noise, s, lo, vs, progress)  # 5.
@@ -281,6 +294,7 @@ def segment_geometric(
             "cluster_voxels": ids.cluster_voxels,
             "dropped_small_clusters": ids.dropped_small,
             "capped": ids.capped,
+            "fragments": stats,
             "seconds": {"graph": t_graph - t0, "structure": t_struct - t_graph, "objects": t_obj - t_struct,
                         "masks": t_end - t_obj},
         }
@@ -288,9 +302,11 @@ def segment_geometric(
     roles = {}
     for sgm in segments:
         roles[sgm["role"]] = roles.get(sgm["role"], 0) + 1
-    log.info("geometric segmenter: %d objects, %d structure segments (%s), clustering voxel %.4g m (not the map's), "
+    log.info("geometric segmenter: %d objects, %d structure segments (%s), %d fragments merged into neighbours and %d "
+             "dropped as clutter (min_object_voxels = %d), clustering voxel %.4g m (not the map's), "
              "depth noise %.2g-%.2g mm at 1 m", ids.n_objects, len(segments),
-             ", ".join(f"{v} {k}" for k, v in sorted(roles.items())) or "none", vs, 1e3 * noise.min(), 1e3 * noise.max())
+             ", ".join(f"{v} {k}" for k, v in sorted(roles.items())) or "none", stats.get("fragments_merged", 0),
+             stats.get("fragments_dropped", 0), config.min_object_voxels, vs, 1e3 * noise.min(), 1e3 * noise.max())
     return tracks
 
 
@@ -353,18 +369,29 @@ def _structure(graph, geometry: Geometry, config: GeometricConfig, use_color: bo
     return seg, segments, up
 
 
-def _objects(graph, seg, segments, up, config: GeometricConfig, use_color: bool, vs: float) -> np.ndarray:
+def _objects(graph, seg, segments, up, config: GeometricConfig, use_color: bool, vs: float, stats: dict) -> np.ndarray:
     """Step 4: objects over the non-structure voxels (FH + convexity / colour merging), loose
     fragments of structure given back to it, legs under horizontal surfaces moved to structure
     (``seg`` and ``segments`` are updated in place). Returns per-voxel object index or -1."""
     from samv3d.segment.objects import segment_objects
-    from samv3d.segment.structure import absorb_fragments, inlier_threshold
+    from samv3d.segment.structure import absorb_atoms, absorb_fragments, inlier_threshold, local_support
 
     color = {"color_tol": config.color_tol, "color_merge": config.color_merge} if use_color else \
         {"color_tol": np.inf, "color_merge": np.inf}
+    scale = 1.0 if vs == 0.01 else vs / 0.01
+    supports = [(k, *local_support(graph, seg, k, sg, cell=0.08 * scale, floor=0.002 * scale))
+                for k, sg in enumerate(segments) if config.support_band > 0 and "offset" in sg]
+
+    def absorb(voxels, atom):
+        gone = absorb_atoms(graph, seg, segments, voxels, atom, supports, band=config.support_band,
+                            color_delta=config.color_release if use_color else np.inf)
+        stats["atoms_to_structure"] = int(gone.sum())
+        return gone
+
     obj = segment_objects(
         graph, seg < 0, concave_tol=config.concave_tol, convex_merge=config.convex_merge,
         concave_share=config.concave_share, fh_k=config.fh_k, color_scale=config.color_scale, **color,
+        atom_filter=absorb if supports else None,
     )
     if segments:
         thr = inlier_threshold(graph, config.noise_k, _slack(config, vs))
@@ -376,6 +403,13 @@ def _objects(graph, seg, segments, up, config: GeometricConfig, use_color: bool,
                          "extent": [0.0, 0.0], "height": float(np.median(graph.mean[m] @ up)), "orientation": "vertical",
                          "role": "leg"})
         obj[m] = -1
+    if config.min_object_voxels > 0:
+        from samv3d.segment.objects import merge_small
+
+        n_before = int(obj.max()) + 1
+        obj, dropped = merge_small(graph, obj, config.min_object_voxels)
+        stats["fragments_dropped"] = dropped
+        stats["fragments_merged"] = n_before - dropped - (int(obj.max()) + 1)
     return obj
 
 

@@ -16,6 +16,11 @@ local convexity.
    two touching objects of different colours never merge) or when it is hardly concave (a concave share below
    ``concave_share``) and their mean colours agree within ``color_merge`` (one object split by
    noisy normals). A concave crease or a colour change with no convex evidence keeps them apart.
+   On noisy (far) surfaces (both atoms' mean depth-noise std above ``noisy_sigma`` voxels), whose
+   normals scatter so that half of any boundary reads concave, a boundary of at least ``noise_boundary`` edges between same-coloured atoms also merges when its
+   mean convexity is above ``-noise_merge`` x the std of the convexity inside the two atoms (a curved
+   surface's steady convexity is not scatter): only a crease
+   that stands out of the surfaces' own scatter separates them (a seated person, a far chair).
 3. **Small atoms** (fewer than ``min_atom`` voxels) join the neighbour they share most edges with.
 
 Everything is vectorised over edges and atoms (``np.unique`` over atom pairs); no per-voxel loops.
@@ -115,8 +120,16 @@ def segment_objects(
     min_boundary: int = 6,
     min_atom: int = 8,
     lightness_weight: float = 0.5,
+    noise_merge: float = 0.5,
+    noise_boundary: int = 20,
+    noisy_sigma: float = 0.2,
+    atom_filter=None,
 ) -> np.ndarray:
-    """(V,) int64 object segment per voxel (0..K-1, numbered by first voxel), -1 where not free."""
+    """(V,) int64 object segment per voxel (0..K-1, numbered by first voxel), -1 where not free.
+
+    ``atom_filter(voxels, atom)``, when given, sees the atoms before merging (``voxels``: the free
+    voxel indices, ``atom``: their atom label) and returns a bool per atom: those atoms leave the
+    objects (their voxels get -1; the caller has given them to structure)."""
     V = len(graph)
     out = np.full(V, -1, np.int64)
     idx = np.nonzero(free)[0]
@@ -136,6 +149,18 @@ def segment_objects(
     atom = felzenszwalb(n, a[keep], b[keep], w[keep], fh_k)
     _, atom = np.unique(atom, return_inverse=True)
     atom = atom.reshape(-1)
+    if atom_filter is not None:
+        gone = np.asarray(atom_filter(idx, atom), bool)
+        if gone.any():
+            stay = ~gone[atom]
+            remap[idx[~stay]] = -1
+            remap[idx[stay]] = np.arange(int(stay.sum()))
+            ke = stay[a] & stay[b]
+            idx, atom = idx[stay], np.unique(atom[stay], return_inverse=True)[1].reshape(-1)
+            a, b = remap[e[ke, 0]], remap[e[ke, 1]]
+            conv, concave = conv[ke], concave[ke]
+            if len(idx) == 0:
+                return out
     # boundary statistics between atoms
     for _ in range(2):
         na = int(atom.max()) + 1
@@ -158,6 +183,19 @@ def segment_objects(
         dmean = np.sqrt((dl**2).sum(1))
         small_a, small_b = nvox[pa] < min_atom, nvox[pb] < min_atom
         merge = ((mconv > convex_merge) & (ne >= min_boundary) & (dmean < convex_color)) | ((ncc / ne < concave_share) & (dmean < color_merge))
+        if noise_merge > 0:
+            # noisy far surfaces: their normals scatter so much that half of any boundary reads
+            # concave; there a boundary only separates when its mean convexity is clearly below
+            # the scatter of the atoms' own convexity (a real crease), not merely its concave share
+            inside = ~cross
+            n_in = np.maximum(np.bincount(A[inside], minlength=na), 1)
+            m_in = np.bincount(A[inside], weights=conv[inside], minlength=na) / n_in
+            var = np.maximum(np.bincount(A[inside], weights=conv[inside] ** 2, minlength=na) / n_in - m_in**2, 0.0)
+            tau = noise_merge * np.sqrt(0.5 * (var[pa] + var[pb]))
+            sig = np.bincount(atom, weights=graph.sigma[idx], minlength=na) / np.maximum(nvox, 1)
+            noisy = (sig[pa] > noisy_sigma * graph.size) & (sig[pb] > noisy_sigma * graph.size)
+            nm = noisy & (mconv > -tau) & (ne >= noise_boundary) & (dmean < color_merge)
+            merge |= nm
         # small atoms never merge by the criteria above: each joins exactly one neighbour, the one
         # with the most shared edges discounted by colour distance, so a small atom at a contact
         # can never chain two objects together
@@ -181,3 +219,61 @@ def segment_objects(
     _, atom = np.unique(atom, return_inverse=True)
     out[idx] = atom.reshape(-1)
     return out
+
+
+def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.0, enclosed: float = 0.5,
+                lightness_weight: float = 0.5, rounds: int = 4) -> tuple[np.ndarray, int]:
+    """Fragments join their neighbours or go: every object (``obj`` labels, -1 none) of fewer than
+    ``min_voxels`` voxels that touches a larger object joins the one of them it shares most edges
+    with, when that one holds at least ``enclosed`` of the fragment's whole boundary (a piece of it,
+    not clutter between things) and their mean colours are within ``color_gate`` (CIE Lab,
+    lightness weighted), for ``rounds`` rounds (a chain of fragments ends in the largest). A fragment that touches larger
+    objects but none of its colour is clutter between them (a brochure under a toy, cables): it is
+    dropped (-1). Small objects touching no larger object (a mug alone on a table) stay. Returns
+    (new labels numbered 0..K-1 by first voxel, number of fragments dropped)."""
+    obj = obj.copy()
+    e = graph.edges
+    dropped = 0
+    for r in range(rounds):
+        sel = obj >= 0
+        if not sel.any():
+            break
+        K = int(obj.max()) + 1
+        sz = np.bincount(obj[sel], minlength=K)
+        lab = np.stack([np.bincount(obj[sel], weights=graph.lab[sel, q], minlength=K) for q in range(3)], 1) / np.maximum(sz, 1)[:, None]
+        A, B = obj[e[:, 0]], obj[e[:, 1]]
+        bd = A != B
+        border = np.bincount(A[bd & (A >= 0)], minlength=K) + np.bincount(B[bd & (B >= 0)], minlength=K)
+        m = (A >= 0) & (B >= 0) & bd
+        src, dst = np.r_[A[m], B[m]], np.r_[B[m], A[m]]
+        ok = (sz[src] < min_voxels) & ((sz[dst] > sz[src]) | ((sz[dst] == sz[src]) & (dst < src)))
+        if not ok.any():
+            break
+        src, dst = src[ok], dst[ok]
+        pair, ne = np.unique(src * K + dst, return_counts=True)
+        ps, pd = pair // K, pair % K
+        dl = lab[ps] - lab[pd]
+        dl[:, 0] *= lightness_weight
+        near = (np.sqrt((dl**2).sum(1)) < color_gate) & (ne >= enclosed * border[ps])
+        has_bigger = np.zeros(K, bool)
+        has_bigger[ps] = True
+        fits = np.zeros(K, bool)
+        fits[ps[near]] = True
+        ps, pd, ne = ps[near], pd[near], ne[near]
+        o = np.lexsort((pd, -ne, ps))
+        first = np.r_[True, ps[o][1:] != ps[o][:-1]] if len(o) else np.zeros(0, bool)
+        a, b = ps[o][first], pd[o][first]
+        if r == rounds - 1 or not len(a):  # what is left without a fitting neighbour is clutter
+            gone = has_bigger & ~fits
+            dropped += int(gone.sum())
+            obj[sel & gone[np.maximum(obj, 0)]] = -1
+            if not len(a):
+                break
+        lab_new = _cc(K, a, b)
+        sel = obj >= 0
+        obj[sel] = lab_new[obj[sel]]
+    sel = obj >= 0
+    if sel.any():
+        _, inv = np.unique(obj[sel], return_inverse=True)
+        obj[sel] = inv.reshape(-1)
+    return obj, dropped

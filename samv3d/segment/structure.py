@@ -25,7 +25,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-__all__ = ["find_structure", "guess_roles", "snap_up", "inlier_threshold", "release_by_color", "absorb_fragments"]
+__all__ = ["find_structure", "guess_roles", "snap_up", "inlier_threshold", "release_by_color", "absorb_fragments",
+           "local_support", "absorb_atoms"]
 
 
 def inlier_threshold(graph, k_sigma: float, slack: float) -> np.ndarray:
@@ -379,3 +380,104 @@ def guess_roles(segments: list[dict], graph, seg: np.ndarray, up: np.ndarray, ca
             s["role"] = "ceiling"
         else:
             s["role"] = "horizontal_surface"
+
+
+def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
+    """Sums of a (ni, nj, ...) grid over (2w+1)^2 windows centred on each cell (zero outside)."""
+    pad = ((w + 1, w), (w + 1, w)) + ((0, 0),) * (a.ndim - 2)
+    c = np.cumsum(np.cumsum(np.pad(a, pad), 0), 1)
+    k = 2 * w + 1
+    return c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]
+
+
+def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0.08, window: int = 3,
+                  min_voxels: int = 30, passes: int = 3, floor: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
+    """Height of every voxel above the *local* surface of structure segment ``k``, and that
+    surface's local noise.
+
+    Real supports are not ideal planes (a desk top bends by centimetres, frames are registered to
+    a centimetre): the segment's voxels are binned on an in-plane grid of ``cell`` metres and, per
+    cell, a plane ``h = a + b u + c v`` is fitted by least squares to the segment's voxels in the
+    ``(2 window + 1)^2`` cells around it (about half a metre), twice more without the voxels off it
+    by more than 2.5 times the window's rms (things lying on it). Returns ``(e, s)``: (V,) signed
+    height above the local surface (positive on the side the cameras see; NaN where fewer than
+    ``min_voxels`` support voxels are in the window, e.g. farther than ``window`` cells from the
+    segment) and (V,) the
+    window's rms about its plane (at least ``floor``)."""
+    P = graph.mean
+    mem = seg == k
+    n = np.asarray(segment["normal"], np.float64)
+    d = float(segment["offset"])
+    if (graph.normal[mem] @ n).sum() < 0:
+        n, d = -n, -d
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    uv = np.stack([P @ e1, P @ e2], 1)
+    r = P @ n + d
+    e = np.full(len(P), np.nan)
+    s = np.full(len(P), np.nan)
+    if mem.sum() < min_voxels:
+        return e, s
+    lo = uv[mem].min(0) - window * cell  # the fits reach ``window`` cells beyond the segment
+    uv = uv - lo
+    ij = np.floor(uv / cell).astype(np.int64)
+    shape = ij[mem].max(0) + 1 + window
+    inside = np.all((ij >= 0) & (ij < shape), 1)
+    flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
+    sel = mem & inside
+    for _ in range(passes):
+        x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
+        M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
+        Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
+        Gm = _box_sum(Gm.reshape(shape[0], shape[1], 10), window).reshape(-1, 10)
+        A = Gm[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+        b = Gm[:, 6:9]
+        ok = Gm[:, 0] >= min_voxels
+        A[~ok] = np.eye(3)
+        b = np.where(ok[:, None], b, 0.0)
+        coef = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
+        sse = Gm[:, 9] - 2 * np.einsum("ij,ij->i", coef, b) + np.einsum("ij,ijk,ik->i", coef, A, coef)
+        rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(Gm[:, 0], 1.0))
+        c = coef[flat]
+        good = inside & ok[flat]
+        e = np.where(good, r - (c[:, 0] + c[:, 1] * uv[:, 0] + c[:, 2] * uv[:, 1]), np.nan)
+        s = np.where(good, np.maximum(rms[flat], floor), np.nan)
+        sel = mem & good & (np.abs(e) < 2.5 * s)
+    return e, s
+
+
+def absorb_atoms(graph, seg: np.ndarray, segments: list[dict], voxels: np.ndarray, atom: np.ndarray, supports: list,
+                 band: float = 3.0, below: float = 0.05, share: float = 0.6, normal_deg: float = 25.0,
+                 color_delta: float = 22.0, lightness_weight: float = 0.5) -> np.ndarray:
+    """Atoms (``atom`` labels of the free ``voxels``) that continue a support surface go to it:
+    at least ``share`` of their voxels lie within ``band`` x the local noise of the local surface
+    of a segment (``supports``: ``(k, e, s)`` from :func:`local_support`), or below it by at most
+    ``below`` (metres: the support seen a little lower from other frames; nothing lies inside a
+    desk), with their normal within ``normal_deg`` of the segment's, and their mean colour is
+    within ``color_delta`` of the segment's median (a desk registered a centimetre apart in some
+    frames, a wavy table top). Objects standing on the support rise above the band and stay. ``seg`` is updated in place; returns a
+    bool per atom (True: absorbed)."""
+    na = int(atom.max()) + 1 if len(atom) else 0
+    cnt = np.maximum(np.bincount(atom, minlength=na), 1)
+    best = np.zeros(na)
+    best_k = np.full(na, -1, np.int64)
+    lab = np.stack([np.bincount(atom, weights=graph.lab[voxels, q], minlength=na) for q in range(3)], 1) / cnt[:, None]
+    cos_n = np.cos(np.radians(normal_deg))
+    for k, e, s in supports:
+        ev, sv = e[voxels], s[voxels]
+        n = np.asarray(segments[k]["normal"], np.float64)
+        near = np.isfinite(ev) & (ev < band * np.nan_to_num(sv)) & (ev > -below) & (np.abs(graph.normal[voxels] @ n) > cos_n)
+        frac = np.bincount(atom, weights=near, minlength=na) / cnt
+        dl = lab - np.median(graph.lab[seg == k].astype(np.float64), axis=0)
+        dl[:, 0] *= lightness_weight
+        frac[np.sqrt((dl**2).sum(1)) >= color_delta] = 0.0
+        better = frac > best
+        best[better], best_k[better] = frac[better], k
+    gone = best >= share
+    take = gone[atom]
+    seg[voxels[take]] = best_k[atom[take]]
+    for k in np.unique(best_k[gone]):
+        segments[int(k)]["n_voxels"] = int((seg == k).sum())
+    return gone

@@ -156,6 +156,6 @@ def test_default_segmenter_separates_the_desk_objects(default_rows):
 
 
 @pytest.mark.xfail(strict=True, reason="known: the seated person is split into several segments "
-                   "(IoU 0.35 on these frames; 0.94 with the segmenter of 4df57f8, which merged the desk)")
+                   "(IoU 0.44 on these frames without colour; 0.94 with the segmenter of 4df57f8, which merged the desk)")
 def test_default_segmenter_keeps_the_person_whole(default_rows):
     assert default_rows[9]["iou"] >= 0.5  # person

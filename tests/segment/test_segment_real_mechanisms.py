@@ -1,0 +1,129 @@
+"""Mechanisms of the geometric segmenter added for real captures, on tiny synthetic voxel graphs:
+a support's local surface (a bent desk, a desk seen a centimetre lower from some frames) takes its
+lower layers but not what lies on it; far, noisy surfaces are not cut by their own normal scatter;
+small fragments join the object they are part of or are dropped as clutter between objects."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from samv3d.segment.objects import merge_small, segment_objects
+from samv3d.segment.structure import absorb_atoms, local_support
+from samv3d.segment.voxel_graph import VoxelGraph
+
+
+def _grid(x0, x1, y0, y1, step=0.005):
+    return np.stack(np.meshgrid(np.arange(x0, x1, step), np.arange(y0, y1, step), indexing="ij"), -1).reshape(-1, 2)
+
+
+def _graph(xyz, lab, sigma, cam=(0.6, -0.8, 1.6)):
+    view = np.asarray(cam) - xyz
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    return VoxelGraph.build(xyz, lab.astype(np.float32), np.full(len(xyz), sigma), view, 0.01)
+
+
+def _parts(g, which, n):
+    return np.bincount(g.point_voxel * n + which, minlength=len(g) * n).reshape(len(g), n).argmax(1)
+
+
+def test_local_support_takes_the_lower_layer_of_a_bent_desk_not_the_book_on_it():
+    """A 1.2 x 0.8 m desk bending down by 2 cm along x; a 20 cm band of it seen 1.5 cm lower
+    (frames registered a centimetre apart); a 2.5 cm book on it. The support is the rest of the
+    desk, as a plane fit would leave it: the lower band joins the support, the book stays free."""
+    rng = np.random.default_rng(0)
+    uv = _grid(0.0, 1.2, 0.0, 0.8)
+    h = 0.75 - 0.02 * (uv[:, 0] / 1.2) ** 2
+    right = (uv[:, 0] > 0.7) & (uv[:, 0] < 0.9)
+    h = h - 0.015 * right
+    book_uv = _grid(0.2, 0.45, 0.3, 0.5)
+    book = np.c_[book_uv, 0.75 + 0.025 - 0.02 * (book_uv[:, 0] / 1.2) ** 2]
+    under = (uv[:, 0] > 0.2) & (uv[:, 0] < 0.45) & (uv[:, 1] > 0.3) & (uv[:, 1] < 0.5)
+    desk = np.c_[uv, h][~under]
+    which = np.r_[np.where(right[~under], 1, 0), np.full(len(book), 2)]
+    xyz = np.r_[desk, book] + rng.normal(0, 0.001, (len(desk) + len(book), 3))
+    lab = np.tile([80.0, 0.0, 0.0], (len(xyz), 1))
+    lab[which == 2] = [70.0, 8.0, 0.0]  # a little darker: within the colour tolerance of the desk
+    g = _graph(xyz, lab, 0.001)
+    part = _parts(g, which, 3)
+    seg = np.where(part == 0, 0, -1)
+    # the plane of the support, as a RANSAC fit gives it
+    P = g.mean[part == 0]
+    c = P.mean(0)
+    n = np.linalg.svd(P - c)[2][-1]
+    n = n if n[2] > 0 else -n
+    segments = [{"normal": n.tolist(), "offset": float(-n @ c), "role": "horizontal_surface", "n_voxels": int((seg == 0).sum())}]
+    e, s = local_support(g, seg, 0, segments[0])
+    on = part == 0
+    assert np.nanmedian(np.abs(e[on])) < 0.002 and np.nanmedian(s[on]) < 0.004  # follows the bend
+    assert np.nanmedian(e[part == 2]) > 0.018  # the book stands 2.5 cm above its local desk
+    # the lower band is 1-2 cm off the support's plane: no noise band of the plane takes it
+    assert np.median(np.abs(g.mean[part == 1] @ n + segments[0]["offset"])) > 0.01
+    supports = [(0, e, s)]
+    obj = segment_objects(g, seg < 0, atom_filter=lambda v, a: absorb_atoms(g, seg, segments, v, a, supports))
+    assert (seg[part == 1] == 0).mean() > 0.9  # the lower layer joined the desk
+    assert (seg[part == 2] < 0).mean() > 0.9 and (obj[part == 2] >= 0).mean() > 0.9  # the book did not
+    # without the local surface, the lower layer is left as an object
+    seg0 = np.where(part == 0, 0, -1)
+    obj0 = segment_objects(g, seg0 < 0)
+    assert (obj0[part == 1] >= 0).mean() > 0.9
+
+
+def _noisy_surface(sigma, rng, bend=0.1, step=0.008):
+    """A seated-person-sized surface (0.5 x 0.8 m, bulging by ``bend`` m) of one colour, seen from
+    3 m, sampled about once per 1 cm voxel (``step``, jittered), with depth noise ``sigma`` along
+    the view."""
+    uv = _grid(-0.25, 0.25, 0.0, 0.8, step)
+    uv = uv + rng.uniform(-step / 2, step / 2, uv.shape)
+    xyz = np.c_[uv[:, 0], -bend * (1 - (uv[:, 0] / 0.25) ** 2), uv[:, 1]]
+    cam = np.array([0.0, -3.0, 1.0])
+    d = xyz - cam
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return xyz + d * rng.normal(0, sigma, (len(xyz), 1)), cam
+
+
+def test_noisy_far_surface_is_not_cut_by_its_own_normal_scatter():
+    rng = np.random.default_rng(1)
+    xyz, cam = _noisy_surface(0.008, rng)  # 8 mm: a Kinect at about 2.5-3 m
+    g = _graph(xyz, np.tile([60.0, 5.0, 5.0], (len(xyz), 1)), 0.008, cam)
+    free = np.ones(len(g), bool)
+    share = lambda o: np.bincount(o).max() / len(o)  # noqa: E731
+    assert share(segment_objects(g, free, noise_merge=0.0)) < 0.6  # the concave-share rule shatters it
+    assert share(segment_objects(g, free)) > 0.85  # measured 0.43 and 0.93
+    # two such surfaces meeting in a real crease (a box's inside corner) near the camera, with
+    # little noise, stay apart: the rule only applies where the noise is high
+    xyz2, cam2 = _noisy_surface(0.0005, rng, bend=0.0, step=0.004)
+    wall = np.c_[np.full(len(xyz2), -0.25), xyz2[:, 0] - 0.25, xyz2[:, 2]]
+    xyz2 = np.r_[xyz2, wall]
+    g2 = _graph(xyz2, np.tile([60.0, 5.0, 5.0], (len(xyz2), 1)), 0.0005, (0.3, -1.2, 1.0))
+    o2 = segment_objects(g2, np.ones(len(g2), bool))
+    side = g2.mean[:, 0] < -0.24
+    top = np.bincount(o2[~side]).argmax()
+    assert (o2[~side] == top).mean() > 0.8 and (o2[side & (g2.mean[:, 1] < -0.05)] == top).mean() < 0.2
+
+
+def test_fragments_join_their_object_or_are_dropped_as_clutter():
+    """Labels on a 40 x 20 x 1 voxel slab: object A (x < 20, grey) holding a grey 3 x 3 patch of its
+    own id 3; object B (x >= 22, grey); a red 2-voxel-wide strip between them (id 2); an isolated
+    small object far away (id 4)."""
+    ijk = np.array([(i, j, 0) for i in range(40) for j in range(20)] + [(i, j, 0) for i in range(60, 64) for j in range(4)])
+    V = len(ijk)
+    xyz = (ijk + 0.5) * 0.01
+    lab = np.tile([60.0, 0.0, 0.0], (V, 1))
+    obj = np.where(ijk[:, 0] < 20, 0, 1)
+    strip = (ijk[:, 0] >= 20) & (ijk[:, 0] < 22)
+    obj[strip] = 2
+    lab[strip] = [50.0, 60.0, 40.0]
+    patch = (ijk[:, 0] >= 8) & (ijk[:, 0] < 11) & (ijk[:, 1] >= 8) & (ijk[:, 1] < 11)
+    obj[patch] = 3
+    obj[ijk[:, 0] >= 60] = 4
+    g = VoxelGraph.build(xyz, lab.astype(np.float32), np.full(V, 0.001), np.tile([0, 0, 1.0], (V, 1)), 0.01,
+                         origin=np.zeros(3))
+    vox = g.lookup(ijk)
+    o = np.full(len(g), -1)
+    o[vox] = obj
+    out, dropped = merge_small(g, o, min_voxels=50)
+    back = out[vox]
+    assert dropped == 1 and np.all(back[strip] == -1)  # clutter between A and B
+    assert len(set(back[(ijk[:, 0] < 20)])) == 1  # the patch joined A
+    assert back[ijk[:, 0] >= 60][0] >= 0 and len(set(back[ijk[:, 0] >= 60])) == 1  # alone: stays
+    assert len(set(back[back >= 0])) == 3
