@@ -73,24 +73,62 @@ def overlay_labels(
     out = img.astype(np.float32)
     out[draw] = (1 - alpha) * out[draw] + alpha * cols[draw].astype(np.float32)
     out = np.clip(np.round(out), 0, 255).astype(np.uint8)
-    present = [int(i) for i in np.unique(lab) if i > 0]
     H, W = lab.shape
     thick = 1 if max(H, W) < 400 else 2
     pos, txt = [], []
-    for i in present:
-        m = (lab == i).astype(np.uint8)
+    rank, boxes = _label_boxes(lab)
+    palette = id_colors(np.array([b[0] for b in boxes], dtype=np.int64)).tolist()
+    for (i, r, (y0, y1, x0, x1), area), c in zip(boxes, palette):
         if contours:
-            cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-            c = tuple(int(x) for x in id_colors(i))
-            cv2.drawContours(out, cs, -1, c, thick)
-        if ids and m.sum() >= min_label_area:
+            # traced in the label's bounding box grown by one pixel (the same contours as in the
+            # whole image: nothing else is non-zero there), shifted back by ``offset``
+            m = (rank[y0:y1, x0:x1] == r).astype(np.uint8)
+            cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE, offset=(x0, y0))
+            cv2.drawContours(out, cs, -1, tuple(c), thick)
+        if ids and area >= min_label_area:
+            # the distance to the nearest pixel off the mask (the image border counts as off it)
+            # is the same in the grown box as in the whole image (the box's ring is off the mask
+            # wherever it lies inside the image), and so is the first maximum in raster order.
+            # The box starts at a column that is a multiple of 16: OpenCV's (IPP) transform
+            # rounds by column phase, and so gives the whole image's float values bit for bit
+            xa = x0 - x0 % 16
+            m = (rank[y0:y1, xa:x1] == r).astype(np.uint8)
             dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
             v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
-            pos.append((u, v))
+            pos.append((xa + u, y0 + v))
             txt.append(str(i))
     if pos:
         out = draw_labels(out, np.array(pos, dtype=np.float64), txt)
     return out
+
+
+def _label_boxes(lab: np.ndarray) -> tuple[np.ndarray, list[tuple[int, int, tuple[int, int, int, int], int]]]:
+    """``(rank, boxes)``: ``rank`` (H, W) int32 is 0 off the labels and ``r`` on the ``r``-th
+    id > 0 of ``lab`` (ascending); ``boxes`` lists ``(id, r, (y0, y1, x0, x1), area)`` per id:
+    its bounding box grown by one pixel on each side within the image (rows ``y0:y1``, columns
+    ``x0:x1``) and its pixel count."""
+    fg = lab > 0
+    present = np.unique(lab[fg])
+    rank = np.zeros(lab.shape, dtype=np.int32)
+    if len(present) == 0:
+        return rank, []
+    ys, xs = np.nonzero(fg)
+    r = (np.searchsorted(present, lab[ys, xs]) + 1).astype(np.int32)
+    rank[ys, xs] = r
+    n = len(present) + 1
+    H, W = lab.shape
+    lo_y, lo_x = np.full(n, H, np.int64), np.full(n, W, np.int64)
+    hi_y, hi_x = np.zeros(n, np.int64), np.zeros(n, np.int64)
+    np.minimum.at(lo_y, r, ys)
+    np.minimum.at(lo_x, r, xs)
+    np.maximum.at(hi_y, r, ys)
+    np.maximum.at(hi_x, r, xs)
+    area = np.bincount(r, minlength=n)
+    boxes = []
+    for k in range(1, n):
+        box = (max(int(lo_y[k]) - 1, 0), min(int(hi_y[k]) + 2, H), max(int(lo_x[k]) - 1, 0), min(int(hi_x[k]) + 2, W))
+        boxes.append((int(present[k - 1]), k, box, int(area[k])))
+    return rank, boxes
 
 
 def place_labels(points_uv: np.ndarray, box_sizes: np.ndarray, image_size: tuple[int, int],

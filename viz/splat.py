@@ -74,6 +74,7 @@ def splat(
     footprint: np.ndarray | float | None = None,
     near: float = 1e-6,
     max_splat: int = 15,
+    index_bits: int | None = None,
 ) -> np.ndarray:
     """Z-buffered square splats: the index of the nearest point covering each pixel.
 
@@ -89,6 +90,10 @@ def splat(
         own pixel). With ``s = f * voxel / z`` this is the voxel's projected square, so a voxelised
         surface renders hole-free without growing its silhouette.
     max_splat : cap on the side in pixels.
+    index_bits : bits of the point index in the z-buffer keys (default: those of ``M - 1``); the
+        depth is quantised to ``62 - index_bits`` bits. A caller that splats an order-kept subset
+        of a larger cloud passes the larger cloud's, and gets the larger cloud's picture (see
+        :func:`render_points`).
 
     Returns
     -------
@@ -137,7 +142,9 @@ def splat(
     # z-buffer keys: quantised depth in the high bits, point index in the low bits, so one
     # ``np.minimum.at`` per splat offset keeps the nearest point (ties: the lower index) and no
     # sort is needed
-    ibits = max(1, int(M - 1).bit_length())
+    ibits = max(1, int(M - 1).bit_length()) if index_bits is None else int(index_bits)
+    if (1 << ibits) < M:
+        raise ValueError(f"index_bits={ibits} cannot index {M} points")
     zbits = 62 - ibits
     zs = z[sel]
     zmin, zmax = float(zs.min()), float(zs.max())
@@ -569,8 +576,20 @@ def render_points(
         raise ValueError(f"colors must be uint8, got {colors.dtype}")
     cam, (H, W) = camera_at(camera, frame, size)
     uv, z = project_view(cam, xyz)
+    # only the points that can touch the image go on (in their order, and with the whole cloud's
+    # index bits, so the picture is the whole cloud's bit for bit): in front of the camera and
+    # within the largest splat of the image. The others draw nothing, nor do they land in any
+    # pixel at a drawn depth (trim_edges)
+    ibits = max(1, int(M - 1).bit_length())
+    pad = max_splat + 2
+    with np.errstate(invalid="ignore"):
+        inside = (z > 0) & np.isfinite(z) & (uv[:, 0] > -pad) & (uv[:, 0] < W + pad) & (uv[:, 1] > -pad) & (uv[:, 1] < H + pad)
+    if not inside.all():
+        keep = np.flatnonzero(inside)
+        uv, z, colors = uv[keep], z[keep], colors[keep]
+        ids = None if ids is None else ids[keep]
     k, fp = _splat_sizes(cam, z, point_size, voxel_size, splat_scale)
-    index = splat(uv, z, (H, W), k=k, footprint=fp, near=near, max_splat=max_splat)
+    index = splat(uv, z, (H, W), k=k, footprint=fp, near=near, max_splat=max_splat, index_bits=ibits)
     if fp is not None:
         # voxel footprints: close pinholes (empty, or showing a farther surface through a nearer
         # one), then take back the halo rim the footprints add at silhouettes

@@ -7,6 +7,7 @@ Conventions: as :mod:`viz.render` (OpenCV cameras, integer pixel centres, sizes 
 
 from __future__ import annotations
 
+import functools
 import logging
 from pathlib import Path
 from typing import Sequence
@@ -95,12 +96,23 @@ def framing_bounds(imap, pad: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
     Scenes lifted from depth often hold far, sparse background (floors, walls, sky noise); framing
     on it would shrink the objects to a few pixels.
     """
-    pts = _framing_points(imap)
+    return _bounds_of(imap, _framing_points(imap), pad)
+
+
+def _bounds_of(imap, pts: np.ndarray, pad: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`framing_bounds` from the framing points ``pts`` of ``imap``."""
     if len(pts) != len(imap.xyz) or np.any(np.asarray(imap.instance) > 0):
         lo, hi = scene_bounds(pts, quantile=0.002)
         ext = np.maximum(hi - lo, 1e-3)
         return lo - pad * ext, hi + pad * ext
     return scene_bounds(pts)
+
+
+def _framing(imap) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """``(framing points, framing box)`` of ``imap`` (:func:`_framing_points`,
+    :func:`framing_bounds`), computed once for all the standard views of one map."""
+    pts = _framing_points(imap)
+    return pts, _bounds_of(imap, pts)
 
 
 def fit_view(cam_from_world: np.ndarray, K: np.ndarray, size: tuple[int, int], pts: np.ndarray,
@@ -200,7 +212,8 @@ def orbit_azimuths(cameras: Cameras | None, up: np.ndarray, n_views: int, min_ha
     return [float(np.degrees(c) - half + 2 * half * i / (n_views - 1)) for i in range(n_views)]
 
 
-def orbit_for_map(imap, n_views: int = 8, size: tuple[int, int] = (480, 640), elevation_deg: float = 30.0, fov_deg: float = 50.0) -> Cameras:
+def orbit_for_map(imap, n_views: int = 8, size: tuple[int, int] = (480, 640), elevation_deg: float = 30.0, fov_deg: float = 50.0,
+                  framing: tuple | None = None) -> Cameras:
     """Turntable cameras framing the objects, up = :func:`viz.camera.estimate_up`.
 
     The views start around :func:`framing_bounds` (the bounding sphere of the box fills the
@@ -212,8 +225,9 @@ def orbit_for_map(imap, n_views: int = 8, size: tuple[int, int] = (480, 640), el
 
     Conventions: returns OpenCV camera-from-world ``Cameras`` of image size ``size = (H, W)``
     (integer pixel centres), each seen from ``elevation_deg`` above the ground plane.
+    ``framing``: :func:`_framing` of ``imap`` when the caller has it.
     """
-    lo, hi = framing_bounds(imap)
+    pts, (lo, hi) = _framing(imap) if framing is None else framing
     center = 0.5 * (lo + hi)
     radius = fit_radius(lo, hi, fov_deg, size, margin=1.0)
     up = _map_up(imap)
@@ -226,7 +240,6 @@ def orbit_for_map(imap, n_views: int = 8, size: tuple[int, int] = (480, 640), el
                        np.concatenate([c.sizes for c in one]))
     # then each view moved in (or out) and re-centred so the objects fill it: a sphere around
     # the box leaves a flat room small in a mostly black frame
-    pts = _framing_points(imap)
     pts = pts[np.all((pts >= lo) & (pts <= hi), axis=1)]
     pts = pts[:: max(1, len(pts) // 20_000)]  # plenty for quantiles, and quick
     if len(pts) < 10:
@@ -254,9 +267,10 @@ def render_orbit(
 ) -> list[Render]:
     """``n_views`` turntable renders around the map (see :func:`orbit_for_map`); splats are
     :data:`VIEW_SPLAT_SCALE` x the voxel footprint unless ``splat_scale`` is given."""
-    cams = orbit_for_map(imap, n_views, size, elevation_deg)
+    framing = _framing(imap)
+    cams = orbit_for_map(imap, n_views, size, elevation_deg, framing=framing)
     kw.setdefault("splat_scale", VIEW_SPLAT_SCALE)
-    return list(_views(imap, cams, range(len(cams)), clip_box=framing_bounds(imap), color=color, mode=mode, **kw))
+    return list(_views(imap, cams, range(len(cams)), clip_box=framing[1], color=color, mode=mode, **kw))
 
 
 def _centroids(imap) -> tuple[np.ndarray, np.ndarray]:
@@ -283,7 +297,8 @@ def _centroids(imap) -> tuple[np.ndarray, np.ndarray]:
 
 
 def render_topdown(
-    imap, size: int | tuple[int, int] = 800, color: str = "instance", mode: str = "flat", labels: bool = True, **kw
+    imap, size: int | tuple[int, int] = 800, color: str = "instance", mode: str = "flat", labels: bool = True,
+    framing: tuple | None = None, **kw
 ) -> tuple[Render, OrthoCamera]:
     """Orthographic top-down map of the whole scene, with object ids drawn at their centroids.
 
@@ -291,9 +306,10 @@ def render_topdown(
     camera (so callers can place more marks).
 
     Conventions: the camera looks down the estimated world up axis (:func:`viz.camera.estimate_up`);
-    ``size`` is the longer side or an explicit ``(H, W)``.
+    ``size`` is the longer side or an explicit ``(H, W)``; ``framing``: :func:`_framing` of
+    ``imap`` when the caller has it.
     """
-    lo, hi = framing_bounds(imap)
+    lo, hi = (_framing(imap) if framing is None else framing)[1]
     cam = topdown_camera(lo, hi, _map_up(imap), size=size)
     kw.setdefault("splat_scale", VIEW_SPLAT_SCALE)
     r = render_instance_map(imap, cam, color=color, mode=mode, **kw)
@@ -331,19 +347,30 @@ def _frame_stems(imap) -> list[str]:
 
 
 class _PointSubset:
-    """The points of an instance map that ``keep`` selects, with the fields the renderers read."""
+    """The points of an instance map that ``keep`` selects, with the fields the renderers read
+    (those the points renderer does not read when given colours are selected on first use)."""
 
     def __init__(self, imap, keep: np.ndarray) -> None:
         self.keep = keep
+        self._imap = imap
         self.xyz = np.asarray(imap.xyz)[keep]
-        self.rgb = np.asarray(imap.rgb)[keep]
         self.instance = np.asarray(imap.instance)[keep]
-        self.score = np.asarray(imap.score)[keep]
         self.objects = getattr(imap, "objects", [])
         self.voxel_size = getattr(imap, "voxel_size", None)
         self.cameras = getattr(imap, "cameras", None)
-        attrs = getattr(imap, "point_attrs", None) or {}
-        self.point_attrs = {k: np.asarray(v)[keep] for k, v in attrs.items() if len(np.asarray(v)) == len(keep)}
+
+    @functools.cached_property
+    def rgb(self) -> np.ndarray:
+        return np.asarray(self._imap.rgb)[self.keep]
+
+    @functools.cached_property
+    def score(self) -> np.ndarray:
+        return np.asarray(self._imap.score)[self.keep]
+
+    @functools.cached_property
+    def point_attrs(self) -> dict:
+        attrs = getattr(self._imap, "point_attrs", None) or {}
+        return {k: np.asarray(v)[self.keep] for k, v in attrs.items() if len(np.asarray(v)) == len(self.keep)}
 
 
 def _near_clipped(imap, cam_from_world: np.ndarray, box: tuple[np.ndarray, np.ndarray]):
@@ -422,17 +449,18 @@ def _sheet_picks(rendered: list[int]) -> set[int]:
     return {rendered[i] for i in sample_frames(len(rendered), SHEET_MAX)}
 
 
-def _write_orbit(imap, out: Path, views: int, size, gif: bool, bar, **kw) -> list[Path]:
+def _write_orbit(imap, out: Path, views: int, size, gif: bool, bar, framing, **kw) -> list[Path]:
     """``orbit_000.png`` ... (and with ``gif`` ``orbit.gif``, streamed from the same renders) for
-    :func:`write_renders`; ``kw`` goes to :func:`render_instance_map`."""
+    :func:`write_renders`; ``framing`` is :func:`_framing` of ``imap``; ``kw`` goes to
+    :func:`render_instance_map`."""
     from viz.image_io import save_gif, save_png
 
-    cams = orbit_for_map(imap, views, size)
+    cams = orbit_for_map(imap, views, size, framing=framing)
     vkw = {"splat_scale": VIEW_SPLAT_SCALE, **kw}
     written: list[Path] = []
 
     def orbit():
-        for i, r in enumerate(_views(imap, cams, range(views), clip_box=framing_bounds(imap), **vkw)):
+        for i, r in enumerate(_views(imap, cams, range(views), clip_box=framing[1], **vkw)):
             written.append(save_png(out / f"orbit_{i:03d}.png", r.rgb))
             bar.update(1)
             yield r.rgb
@@ -498,12 +526,13 @@ def write_renders(
     backend = kw.get("backend", "points")
     if backend == "points" and "colors" not in kw:
         kw["colors"] = point_colors(imap, color, kw.get("scores"))  # the palette, once
+    framing = _framing(imap) if views > 0 or topdown else None  # once for the orbit and the top-down view
     bar = tqdm(total=n_total, desc="render", unit="view", disable=not progress)
     try:
         if views > 0:
-            written += _write_orbit(imap, out, views, size, gif, bar, color=color, mode=mode, **kw)
+            written += _write_orbit(imap, out, views, size, gif, bar, framing, color=color, mode=mode, **kw)
         if topdown:
-            r, _ = render_topdown(imap, size=max(size), color=color, mode=mode, **kw)
+            r, _ = render_topdown(imap, size=max(size), color=color, mode=mode, framing=framing, **kw)
             written.append(save_png(out / "topdown.png", r.rgb))
             bar.update(1)
         if todo:

@@ -75,3 +75,56 @@ def test_reprojection_overlay_draws_map_from_frame_camera():
     m = ids == 7
     assert abs(m.sum() - 4 * 20 * 15) <= 2 * (2 * 20 + 2 * 15) * 2  # the box, scaled 2x (edges +-)
     assert np.all(np.isin(ids[~m], [-1, 0])) and (ids == -1).mean() > 0.8  # the wall (borders may miss a row)
+
+
+def _overlay_whole_image(img, lab, alpha=0.5, min_label_area=30):
+    """overlay_labels as it was written before the per-box version: every label's contours and
+    interior point found in the whole image (the reference the box version must equal)."""
+    import cv2
+
+    draw = lab > 0
+    out = img.astype(np.float32)
+    out[draw] = (1 - alpha) * out[draw] + alpha * id_colors(lab)[draw].astype(np.float32)
+    out = np.clip(np.round(out), 0, 255).astype(np.uint8)
+    thick = 1 if max(lab.shape) < 400 else 2
+    pos, txt = [], []
+    for i in [int(i) for i in np.unique(lab) if i > 0]:
+        m = (lab == i).astype(np.uint8)
+        cs, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, cs, -1, tuple(int(x) for x in id_colors(i)), thick)
+        if m.sum() >= min_label_area:
+            dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+            v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
+            pos.append((u, v))
+            txt.append(str(i))
+    from viz.overlay import draw_labels
+
+    return draw_labels(out, np.array(pos, dtype=np.float64), txt) if pos else out
+
+
+@pytest.mark.parametrize("shape", [(90, 130), (420, 500)])
+def test_overlay_in_label_boxes_equals_the_whole_image_version(shape):
+    """Contours and id positions are found in each label's box: the same pixels as in the whole
+    image, for masks at the image border, in several pieces, with holes, one pixel wide, and blobs
+    whose interior maximum is a plateau of ties."""
+    import cv2
+
+    rng = np.random.default_rng(3)
+    H, W = shape
+    lab = np.zeros((H, W), np.int32)
+    for k in range(1, 40):  # rectangles (ties along their ridge) and discs anywhere, some clipped
+        y, x = rng.integers(-10, H), rng.integers(-10, W)
+        h, w = rng.integers(1, H // 3), rng.integers(1, W // 3)
+        if k % 3:
+            lab[max(y, 0):y + h, max(x, 0):x + w] = 10 * k
+        else:
+            cv2.circle(lab, (int(x), int(y)), int(min(h, w)), int(10 * k), -1)
+    noise = cv2.GaussianBlur(rng.random((H, W)).astype(np.float32), (0, 0), 4)
+    blobs = np.digitize(noise, np.quantile(noise, np.linspace(0, 1, 12)[1:-1])) * 100 + 1000
+    lab = np.where((lab == 0) & (noise > np.quantile(noise, 0.3)), blobs, lab)  # irregular blobs
+    lab[H // 2, :] = 7  # one pixel wide, across the whole image
+    lab[:, 0] = 9       # the left border column
+    lab[rng.random((H, W)) < 0.02] = 5  # scattered pixels: one label in many pieces
+    lab[lab == 40] = -1  # unassigned
+    img = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(overlay_labels(img, lab, 0.5), _overlay_whole_image(img, lab, 0.5))

@@ -383,3 +383,37 @@ def test_consistency_colours_come_from_the_callers_scores():
     assert tuple(given[0]) == tuple(UNASSIGNED)  # unscored: grey
     with pytest.raises(TypeError, match="render_views"):
         render_instance_map(m, _camera(), [0, 1])
+
+
+def test_render_points_culls_without_changing_the_picture():
+    """render_points splats only the points that can reach the image (in front of the camera,
+    near the frame), with the whole cloud's index bits: the picture is the one splatting and
+    cleaning every point gives, including depth ties decided by point order."""
+    from viz.render_common import camera_at, project_view
+    from viz.colors import id_colors
+    from viz.splat import _clean_footprints, _splat_sizes
+
+    rng = np.random.default_rng(5)
+    n = 40_000
+    xyz = np.c_[rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(-2, 6, n)]
+    xyz[:500, 2] = 2.0  # a slab of equal depths: ties go to the lower point index
+    xyz[500:1000] = xyz[:500]  # duplicated points (exact ties) ...
+    xyz[1000:1500] = xyz[:500]
+    xyz[1000:1500, 2] -= np.geomspace(1e-15, 1e-11, 500)  # ... and nearer by less than a depth quantum or so
+    ids = rng.integers(-1, 30, n).astype(np.int32)
+    colors = id_colors(ids)
+    K = np.array([[60.0, 0, 40], [0, 60, 30], [0, 0, 1]])
+    cams = Cameras(K[None], np.eye(4)[None], np.array([[60, 80]]))
+    for vs in (0.05, 0.2):
+        r = render_points(xyz, cams, 0, colors=colors, ids=ids, voxel_size=vs)
+        cam, (H, W) = camera_at(cams, 0, None)
+        uv, z = project_view(cam, xyz)
+        _, fp = _splat_sizes(cam, z, None, vs, 1.0)
+        index = splat(uv, z, (H, W), footprint=fp)
+        s_px = np.minimum(np.broadcast_to(fp, z.shape)[index[index >= 0]], 15)
+        index = _clean_footprints(index, uv, z, s_px, vs)
+        hit = index >= 0
+        assert 0.2 < hit.mean() < 1 and (z <= 0).sum() > 1000 and np.any((z > 0) & ~(np.abs(uv[:, 0] - 40) < 60))
+        np.testing.assert_array_equal(r.ids[hit], ids[index[hit]])
+        np.testing.assert_array_equal(r.ids[~hit], 0)
+        np.testing.assert_array_equal(r.depth[hit], z[index[hit]].astype(np.float32))
