@@ -23,6 +23,13 @@ For every (object, frame) this module compares the object's 2D mask ``M`` with t
 Verdicts are tested in the order swap, miss, leak. An object's consistency score is the share of
 its checked frames (frames where it is masked or visible) whose verdict is ok.
 
+**Structure** (map entries of ``kind == "structure"``: floor, walls, table tops) is not checked:
+a floor seen in part by every view has no single extent the views could agree on (each view's
+floor mask reaches beyond what the others saw, and would read as a leak in every frame), and
+it has no identity to swap. Structure is no swap partner of an object either. The report lists
+the structure entries apart (``ConsistencyReport.structure``, ``consistency.json``
+``"structure"``), and :func:`repair_tracks` never touches their masks.
+
 ``repair_tracks`` removes leaked pixels and re-projects (or drops) swapped and missed masks, so
 the masks can be fused again.
 
@@ -114,13 +121,16 @@ class ConsistencyReport:
 
     ``objects``: list of ``{"id", "source_id", "track", "score", "frames": [{"frame", "verdict",
     "iou", "precision", "recall", "mask_px", "visible_px", "leak_px", "leak_fraction",
-    "swap_with", "swap_iou"}]}``.
+    "swap_with", "swap_iou"}]}``, the entries of ``kind == "object"``; ``structure``: list of
+    ``{"id", "source_id", "track", "role"}``, the structure entries, which are not checked
+    (see the module docstring).
     """
 
     objects: list[dict]
     config: dict
     frame_names: list[str] | None = None
     summary: dict = field(default_factory=dict)
+    structure: list[dict] = field(default_factory=list)
 
     def verdict(self, obj_id: int, frame: int) -> str | None:
         for o in self.objects:
@@ -135,7 +145,7 @@ class ConsistencyReport:
         return [(o["id"], f["frame"], f["verdict"]) for o in self.objects for f in o["frames"] if f["verdict"] != "ok"]
 
     def to_json(self) -> dict:
-        return {
+        doc = {
             "schema_version": 1,
             "verdicts": list(VERDICTS),
             "config": self.config,
@@ -143,6 +153,9 @@ class ConsistencyReport:
             "summary": self.summary,
             "objects": self.objects,
         }
+        if self.structure:  # (a map without structure writes the same file as before)
+            doc["structure"] = self.structure
+        return doc
 
     def save(self, path: str | Path) -> None:
         from samv3d.atomic import atomic_path
@@ -166,6 +179,9 @@ class ConsistencyReport:
             )
         if len(self.objects) > max_rows:
             lines.append(f"... {len(self.objects) - max_rows} more objects")
+        if self.structure:
+            lines.append(f"structure (not checked): {len(self.structure)} entries, ids "
+                         + " ".join(str(o["id"]) for o in self.structure[:12]) + (" ..." if len(self.structure) > 12 else ""))
         return "\n".join(lines)
 
 
@@ -462,8 +478,10 @@ def check_consistency(
     o2t = dict(object_to_track) if object_to_track is not None else object_track_index(imap, tracks)
     vs = float(imap.voxel_size)
     tree = _map_grid(imap, config.match_voxels * vs)
-    obj_ids = [int(o.id) for o in imap.objects]
+    obj_ids = [int(o.id) for o in imap.objects if getattr(o, "kind", "object") != "structure"]
     obj_set = set(obj_ids)
+    # structure is no swap partner: its projection pixels count as "no object" for the masks
+    structure_ids = np.array(sorted(int(o.id) for o in imap.objects if getattr(o, "kind", "object") == "structure"), np.int64)
     t2o: dict[int, list[int]] = {}
     for oid in obj_ids:
         if oid in o2t:
@@ -485,6 +503,8 @@ def check_consistency(
     for f in frames:
         proj, pw = projection_labels(imap, geometry, f, config.match_voxels, tree)
         proj_flat = proj.reshape(-1)
+        if len(structure_ids):
+            proj_flat = np.where(np.isin(proj_flat, structure_ids), 0, proj_flat)
         proj_area = np.bincount(proj_flat, minlength=max(obj_ids, default=0) + 1)
         # the objects this frame masks or sees: the only ones it has to look at
         here = {oid for k in by_frame.get(f, []) for oid in t2o.get(k, [])}
@@ -500,6 +520,17 @@ def check_consistency(
 
     _assign_verdicts(per_obj, config, min_vis)
     return _report(imap, per_obj, o2t, config, frame_names)
+
+
+def _structure_entries(imap, o2t: Mapping[int, int]) -> list[dict]:
+    """The report's list of the (unchecked) structure entries."""
+    out = []
+    for ob in imap.objects:
+        if getattr(ob, "kind", "object") == "structure":
+            sid = getattr(ob, "source_id", None)
+            out.append({"id": int(ob.id), "source_id": None if sid is None else int(sid), "track": o2t.get(int(ob.id)),
+                        "role": getattr(ob, "role", None)})
+    return out
 
 
 def _frame_record(imap, oid: int, f: int, crop, vis: int, W: int, proj_flat, proj_area, pw, support, fused_grids,
@@ -592,6 +623,8 @@ def _report(imap, per_obj: dict, o2t: dict, config: ConsistencyConfig, frame_nam
     objects = []
     for ob in imap.objects:
         oid = int(ob.id)
+        if oid not in per_obj:  # structure: listed apart, unchecked
+            continue
         fr = per_obj[oid]
         score = float(np.mean([r["verdict"] == "ok" for r in fr])) if fr else 1.0
         sid = getattr(ob, "source_id", None)
@@ -614,7 +647,11 @@ def _report(imap, per_obj: dict, o2t: dict, config: ConsistencyConfig, frame_nam
         "counts": counts,
         "mean_score": float(np.mean([o["score"] for o in objects])) if objects else 1.0,
     }
-    return ConsistencyReport(objects, dataclasses.asdict(config), None if frame_names is None else list(frame_names), summary)
+    structure = _structure_entries(imap, o2t)
+    if structure:
+        summary["n_structure_unchecked"] = len(structure)
+    return ConsistencyReport(objects, dataclasses.asdict(config), None if frame_names is None else list(frame_names), summary,
+                             structure)
 
 
 def repair_tracks(
@@ -643,7 +680,8 @@ def repair_tracks(
 
     An empty mask is not neutral in fusion: the object's pixels in that frame then vote for
     "no object", which is why swapped and missed masks are re-projected rather than dropped by
-    default.
+    default. Structure entries of ``imap`` (``kind == "structure"``) are never repaired, even
+    when a report lists them among its objects (one written before structure was left out).
     """
     if swap not in ("project", "drop") or miss not in ("project", "keep"):
         raise ValueError(f"repair_tracks: swap must be project|drop and miss project|keep, got {swap!r}, {miss!r}")
@@ -651,6 +689,9 @@ def repair_tracks(
     cfg = config or ConsistencyConfig(**{k: v for k, v in report.config.items() if k in names})
     out = tracks.copy()
     done: dict = {"trimmed": [], "reprojected": [], "dropped": []}
+    structure = {int(o.id) for o in imap.objects if getattr(o, "kind", "object") == "structure"}
+    if structure:
+        report = dataclasses.replace(report, objects=[o for o in report.objects if int(o["id"]) not in structure])
     proj = _Projections(imap, geometry, cfg)
     _repair_swaps(out, tracks, report, proj, cfg, swap, done)
     # misses and leaks frame by frame (a frame's projections are cached only while it is worked

@@ -80,7 +80,9 @@ def test_map_writes_everything(small_scene, tmp_path):
     assert meta["versions"]["numpy"] and "options" in meta and "configs" in meta
     cons = json.loads((d / "consistency.json").read_text())
     m = samv3d.load_map(out)
-    assert {o["id"] for o in cons["objects"]} == {o.id for o in m.objects}
+    # objects are checked; structure (floor, table top) is listed apart, unchecked
+    assert {o["id"] for o in cons["objects"]} == {o.id for o in m.only_objects()}
+    assert {o["id"] for o in cons.get("structure", [])} == {o.id for o in m.structure()}
     mj = json.loads((d / "map.json").read_text())
     assert all("mesh" in o["meta"] for o in mj["objects"])
     # masks/ round-trips as Tracks

@@ -162,3 +162,47 @@ def test_repaired_miss_mask_matches_the_object(case):
     gt = synth.labels[f] == oid
     fp, tp = int((m & ~gt).sum()), int((m & gt).sum())
     assert tp >= 0.9 * gt.sum() and fp <= 0.03 * gt.sum(), (oid, f, tp, fp, int(gt.sum()))
+
+
+@pytest.fixture(scope="module")
+def floor_case():
+    """A synthetic tabletop whose masks also hold the floor and table (every valid-depth pixel no
+    object covers) as one id per view, marked as structure: each view's floor mask reaches past
+    what the other views saw, which the leak test would flag in every frame."""
+    from samv3d.synth import make_scene
+
+    synth = make_scene(views=6, objects=4, seed=4, size=(120, 160))
+    depth = synth.scene.geometry.depth
+    gt = np.stack(synth.labels)
+    labels = np.where((gt == 0) & (depth > 0), 99, gt).astype(np.int32)
+    tracks = Tracks.from_label_maps(labels)
+    m = fuse(synth.scene.geometry, tracks, synth.scene.frames, fuse_config=FuseConfig(voxel_size=VOXEL))
+    return synth, tracks, m
+
+
+def test_structure_is_not_checked_and_never_repaired(floor_case):
+    synth, tracks, m = floor_case
+    floor = [o for o in m.objects if o.source_id == 99]
+    assert len(floor) == 1
+    fid = floor[0].id
+    report = check_consistency(m, synth.scene.geometry, tracks)
+    # as an object the floor is flagged in most frames (what structure must be spared from)
+    assert sum(f["verdict"] == "leak" for o in report.objects if o["id"] == fid for f in o["frames"]) >= 3
+    m.set_kinds({99: {"kind": "structure", "role": "floor"}})
+    rep = check_consistency(m, synth.scene.geometry, tracks)
+    assert fid not in [o["id"] for o in rep.objects]
+    assert rep.structure == [{"id": fid, "source_id": 99, "track": int(np.flatnonzero(tracks.ids == 99)[0]), "role": "floor"}]
+    assert rep.summary["n_objects"] == len(m.objects) - 1 and rep.summary["n_structure_unchecked"] == 1
+    assert json.loads(json.dumps(rep.to_json()))["structure"][0]["id"] == fid
+    # the objects' records are those of the check without the floor, except that the floor is
+    # no swap partner: no record names it
+    assert all(f["swap_with"] != fid for o in rep.objects for f in o["frames"])
+    before = {o["id"]: [f["frame"] for f in o["frames"]] for o in report.objects if o["id"] != fid}
+    assert {o["id"]: [f["frame"] for f in o["frames"]] for o in rep.objects} == before
+    # repair never touches structure masks, even from a report that lists it among the objects
+    k = int(np.flatnonzero(tracks.ids == 99)[0])
+    for r in (rep, report):
+        fixed, done = repair_tracks(tracks, r, m, synth.scene.geometry)
+        assert all(e[0] != fid for what in ("trimmed", "reprojected", "dropped") for e in done[what])
+        for f in range(tracks.n_frames):
+            np.testing.assert_array_equal(fixed.mask(k, f), tracks.mask(k, f))
