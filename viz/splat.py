@@ -22,7 +22,12 @@ import numpy as np
 from samv3d.scene import Cameras, check_shape
 from viz.camera import OrthoCamera
 from viz.colors import BACKGROUND, UNASSIGNED, id_colors
+from viz import splat_kernels as _kernels
 from viz.render_common import Render, camera_at, project_view
+
+#: use the compiled kernels (:mod:`viz.splat_kernels`) where numba imports; False: the numpy
+#: reference (the same bits)
+_KERNELS = True
 
 __all__ = [
     "splat",
@@ -111,6 +116,27 @@ def splat(
     out = np.full((H, W), -1, dtype=np.int64)
     if M == 0:
         return out
+    ibits = max(1, int(M - 1).bit_length()) if index_bits is None else int(index_bits)
+    if (1 << ibits) < M:
+        raise ValueError(f"index_bits={ibits} cannot index {M} points")
+    if _KERNELS and _kernels.available():
+        if footprint is None:
+            kk = np.asarray(k, dtype=np.int64)
+            kb = np.broadcast_to(kk, (M,))
+            if kb.min() < 1:
+                raise ValueError("splat sizes k must be >= 1")
+            side = kk if kk.ndim == 0 else np.ascontiguousarray(kb)
+        else:
+            fp = np.asarray(footprint, dtype=np.float64)
+            side = fp if fp.ndim == 0 else np.ascontiguousarray(np.broadcast_to(fp, (M,)))
+        return _kernels.splat_keys(uv, z, (H, W), side, footprint is not None, near, max_splat, ibits)
+    return _splat_numpy(uv, z, H, W, k, footprint, near, max_splat, ibits)
+
+
+def _splat_numpy(uv, z, H: int, W: int, k, footprint, near: float, max_splat: int, ibits: int) -> np.ndarray:
+    """:func:`splat` in numpy (the reference of :func:`viz.splat_kernels.splat_keys`)."""
+    M = len(uv)
+    out = np.full((H, W), -1, dtype=np.int64)
     with np.errstate(invalid="ignore"):
         cx = np.floor(uv[:, 0] + 0.5)
         cy = np.floor(uv[:, 1] + 0.5)
@@ -142,9 +168,6 @@ def splat(
     # z-buffer keys: quantised depth in the high bits, point index in the low bits, so one
     # ``np.minimum.at`` per splat offset keeps the nearest point (ties: the lower index) and no
     # sort is needed
-    ibits = max(1, int(M - 1).bit_length()) if index_bits is None else int(index_bits)
-    if (1 << ibits) < M:
-        raise ValueError(f"index_bits={ibits} cannot index {M} points")
     zbits = 62 - ibits
     zs = z[sel]
     zmin, zmax = float(zs.min()), float(zs.max())
@@ -575,19 +598,23 @@ def render_points(
     if colors.dtype != np.uint8:
         raise ValueError(f"colors must be uint8, got {colors.dtype}")
     cam, (H, W) = camera_at(camera, frame, size)
-    uv, z = project_view(cam, xyz)
     # only the points that can touch the image go on (in their order, and with the whole cloud's
     # index bits, so the picture is the whole cloud's bit for bit): in front of the camera and
     # within the largest splat of the image. The others draw nothing, nor do they land in any
     # pixel at a drawn depth (trim_edges)
     ibits = max(1, int(M - 1).bit_length())
     pad = max_splat + 2
-    with np.errstate(invalid="ignore"):
-        inside = (z > 0) & np.isfinite(z) & (uv[:, 0] > -pad) & (uv[:, 0] < W + pad) & (uv[:, 1] > -pad) & (uv[:, 1] < H + pad)
-    if not inside.all():
-        keep = np.flatnonzero(inside)
-        uv, z, colors = uv[keep], z[keep], colors[keep]
-        ids = None if ids is None else ids[keep]
+    if _KERNELS and _kernels.available() and not isinstance(cam, OrthoCamera):
+        keep, uv, z = _kernels.project_cull(xyz, cam.K[0], cam.cam_from_world[0], (H, W), pad)
+        if len(keep) == M:
+            keep = None
+    else:
+        uv, z = project_view(cam, xyz)
+        with np.errstate(invalid="ignore"):
+            inside = (z > 0) & np.isfinite(z) & (uv[:, 0] > -pad) & (uv[:, 0] < W + pad) & (uv[:, 1] > -pad) & (uv[:, 1] < H + pad)
+        keep = None if inside.all() else np.flatnonzero(inside)
+        if keep is not None:
+            uv, z = uv[keep], z[keep]
     k, fp = _splat_sizes(cam, z, point_size, voxel_size, splat_scale)
     index = splat(uv, z, (H, W), k=k, footprint=fp, near=near, max_splat=max_splat, index_bits=ibits)
     if fp is not None:
@@ -599,12 +626,13 @@ def render_points(
         index = fill_pinholes(index, z)
     hit = index >= 0
     hi = index[hit]
+    src = hi if keep is None else keep[hi]  # the drawn points' indices in the whole cloud
     rgb = np.empty((H, W, 3), dtype=np.uint8)
     rgb[...] = np.asarray(background, dtype=np.uint8)
-    rgb[hit] = colors[hi]
+    rgb[hit] = colors[src]
     id_img = np.zeros((H, W), dtype=np.int32)
     if ids is not None:
-        id_img[hit] = ids[hi]
+        id_img[hit] = ids[src]
     else:
         id_img[hit] = -1
     depth = np.zeros((H, W), dtype=np.float32)

@@ -76,7 +76,8 @@ def _framing_points(imap) -> np.ndarray:
             drop.append(int(o.id))
         elif len(getattr(o, "points", ())) >= 10 and diag > 0:
             p = np.asarray(o.points, dtype=np.float64)
-            e = np.quantile(p, 0.98, axis=0) - np.quantile(p, 0.02, axis=0)
+            q = np.quantile(p, [0.02, 0.98], axis=0)
+            e = q[1] - q[0]
             if np.linalg.norm(e) > STRUCTURE_EXTENT * diag:
                 drop.append(int(o.id))
     keep = obj & ~np.isin(inst, drop) if drop else obj
@@ -151,8 +152,8 @@ def fit_view(cam_from_world: np.ndarray, K: np.ndarray, size: tuple[int, int], p
             x, zz = pc[front, axis], Z[front]
 
             def g(o):
-                r = (x + o) / zz
-                return float(np.quantile(r, 1 - quantile) + np.quantile(r, quantile))
+                lo_q, hi_q = np.quantile((x + o) / zz, [quantile, 1 - quantile])
+                return float(hi_q + lo_q)
 
             span = float(np.ptp(x)) + float(np.max(np.abs(x))) + 1.0
             a, b = d[axis] - span, d[axis] + span

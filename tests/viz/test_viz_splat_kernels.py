@@ -1,0 +1,78 @@
+"""The compiled splat kernels (viz.splat_kernels) give the numpy reference's bits."""
+
+import numpy as np
+import pytest
+
+import viz.splat as S
+from samv3d.camera import project
+from samv3d.scene import Cameras
+from viz import splat_kernels as K
+
+pytestmark = pytest.mark.skipif(not K.available(), reason="numba not installed")
+
+
+def _cloud(n, seed):
+    rng = np.random.default_rng(seed)
+    uv = np.c_[rng.uniform(-30, 110, n), rng.uniform(-30, 90, n)]
+    z = rng.uniform(-0.5, 4.0, n)
+    z[:50] = 1.0            # equal depths: ties by index
+    uv[50:100] = uv[:50]    # same pixel, same depth
+    z[100:110] = np.nan
+    uv[110:120, 0] = np.inf
+    uv[120:130, 1] = np.nan
+    z[130:140] = 1e-7       # nearer than ``near``
+    return uv, z, rng
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_splat_kernel_equals_numpy(seed, monkeypatch):
+    n = 4000
+    uv, z, rng = _cloud(n, seed)
+    fps = [rng.uniform(0.2, 6.0, n), 2.5, 40.0, np.where(rng.random(n) < 0.02, np.nan, rng.uniform(0.5, 20, n))]
+    ks = [1, 3, rng.integers(1, 20, n)]
+    cases = [dict(footprint=f) for f in fps] + [dict(k=k) for k in ks] + [dict(footprint=fps[0], index_bits=20)]
+    for kw in cases:
+        monkeypatch.setattr(S, "_KERNELS", True)
+        a = S.splat(uv, z, (60, 80), **kw)
+        monkeypatch.setattr(S, "_KERNELS", False)
+        b = S.splat(uv, z, (60, 80), **kw)
+        assert (a >= 0).mean() > 0.1
+        np.testing.assert_array_equal(a, b, err_msg=str({k: np.shape(v) for k, v in kw.items()}))
+    with pytest.raises(ValueError, match=">= 1"):
+        S.splat(uv, z, (60, 80), k=0)
+
+
+def test_project_cull_equals_camera_project():
+    rng = np.random.default_rng(2)
+    xyz = np.c_[rng.uniform(-4, 4, 5000), rng.uniform(-3, 3, 5000), rng.uniform(-1, 6, 5000)]
+    xyz[:10] = np.nan
+    T = np.eye(4)
+    a = 0.3
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[:3, 3] = [0.1, -0.2, 0.5]
+    Km = np.array([[80.3, 0.7, 41.2], [0, 79.1, 29.8], [0, 0, 1]])
+    for P in (xyz, xyz.astype(np.float32)):
+        keep, uv, z = K.project_cull(P, Km, T, (60, 80), 17)
+        uv0, z0 = project(Km, T, P)
+        with np.errstate(invalid="ignore"):
+            inside = (z0 > 0) & np.isfinite(z0) & (uv0[:, 0] > -17) & (uv0[:, 0] < 97) & (uv0[:, 1] > -17) & (uv0[:, 1] < 77)
+        assert 0.2 < inside.mean() < 0.9
+        np.testing.assert_array_equal(keep, np.flatnonzero(inside))
+        np.testing.assert_array_equal(uv, uv0[inside])
+        np.testing.assert_array_equal(z, z0[inside])
+
+
+def test_render_points_same_with_and_without_kernels(monkeypatch):
+    rng = np.random.default_rng(4)
+    n = 20_000
+    xyz = np.c_[rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(0.5, 5, n)].astype(np.float32)
+    ids = rng.integers(-1, 12, n).astype(np.int32)
+    cams = Cameras(np.array([[[70.0, 0, 40], [0, 70, 30], [0, 0, 1]]]), np.eye(4)[None], np.array([[60, 80]]))
+    for kw in (dict(voxel_size=0.03), dict(voxel_size=0.03, mode="shaded", splat_scale=1.5), dict(point_size=3)):
+        monkeypatch.setattr(S, "_KERNELS", True)
+        a = S.render_points(xyz, cams, 0, ids=ids, **kw)
+        monkeypatch.setattr(S, "_KERNELS", False)
+        b = S.render_points(xyz, cams, 0, ids=ids, **kw)
+        assert (a.ids != 0).mean() > 0.3
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)

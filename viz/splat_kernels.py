@@ -1,0 +1,205 @@
+"""Compiled kernels of the point splatter (numba, optional): projection with culling, and the
+z-buffered splat itself.
+
+Each kernel does the arithmetic of its numpy reference in :mod:`viz.splat` and
+:func:`samv3d.camera.project` in the same order (float64, no fused multiply-adds, no
+reassociation), so the two give the same bits (tested in ``tests/viz/test_viz_splat_kernels.py``).
+The kernels are serial: results do not depend on the number of threads. ``available()`` says
+whether numba imports; without it :mod:`viz.splat` takes the numpy path.
+
+Conventions: as :mod:`viz.splat` (OpenCV camera-from-world, ``K`` in pixels, integer pixel
+centres, depth = camera z).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["available", "project_cull", "splat_keys"]
+
+try:  # pragma: no cover - exercised where numba is installed
+    import numba as _nb
+
+    _njit = _nb.njit(cache=True, nogil=True)
+    _HAVE = True
+except ImportError:  # pragma: no cover
+    _nb = None
+    _HAVE = False
+
+    def _njit(f):
+        return f
+
+
+def available() -> bool:
+    """True when numba imports."""
+    return _HAVE
+
+
+@_njit
+def _project_cull(P, K, T, W, H, pad):
+    M = P.shape[0]
+    keep = np.empty(M, np.int64)
+    uv = np.empty((M, 2), np.float64)
+    zz = np.empty(M, np.float64)
+    n = 0
+    for i in range(M):
+        X = np.float64(P[i, 0])
+        Y = np.float64(P[i, 1])
+        Z = np.float64(P[i, 2])
+        zc = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * Z + T[2, 3]
+        if not (zc > 0.0 and np.isfinite(zc)):
+            continue
+        xc = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * Z + T[0, 3]
+        yc = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * Z + T[1, 3]
+        xn = xc / zc
+        yn = yc / zc
+        u = K[0, 0] * xn + K[0, 1] * yn + K[0, 2]
+        v = K[1, 1] * yn + K[1, 2]
+        if u > -pad and u < W + pad and v > -pad and v < H + pad:
+            keep[n] = i
+            uv[n, 0] = u
+            uv[n, 1] = v
+            zz[n] = zc
+            n += 1
+    return keep[:n], uv[:n], zz[:n]
+
+
+def project_cull(xyz: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int], pad: float):
+    """``(keep, uv, z)``: the indices (ascending) of the points in front of a pinhole camera
+    (``0 < z``, finite) that project within ``pad`` pixels of the image (``-pad < u < W + pad``,
+    likewise ``v``), with their pixel coordinates and depths, as
+    :func:`samv3d.camera.project` computes them (same bits)."""
+    H, W = (int(s) for s in size)
+    P = np.asarray(xyz)
+    if P.dtype not in (np.float32, np.float64):
+        P = P.astype(np.float64)
+    return _project_cull(np.ascontiguousarray(P), np.ascontiguousarray(K, dtype=np.float64),
+                         np.ascontiguousarray(cam_from_world, dtype=np.float64), float(W), float(H), float(pad))
+
+
+@_njit
+def _extents(uv, z, side, scalar, footprint, H, W, near, max_splat):
+    """Per point: (ok, x0, y0, wx, wy) as :func:`viz.splat.splat` computes them."""
+    n = z.shape[0]
+    ok = np.zeros(n, np.bool_)
+    x0s = np.empty(n, np.int64)
+    y0s = np.empty(n, np.int64)
+    wxs = np.empty(n, np.int64)
+    wys = np.empty(n, np.int64)
+    for i in range(n):
+        u = uv[i, 0]
+        v = uv[i, 1]
+        cx = np.floor(u + 0.5)
+        cy = np.floor(v + 0.5)
+        s = side[0] if scalar else side[i]
+        if footprint:
+            s = max_splat if s > max_splat else s  # np.minimum: NaN stays NaN
+            x0 = np.ceil(u - 0.5 * s)
+            y0 = np.ceil(v - 0.5 * s)
+            x1 = np.floor(u + 0.5 * s)
+            y1 = np.floor(v + 0.5 * s)
+            if not (x1 >= x0):
+                x0 = cx
+                wx = 1.0
+            else:
+                wx = x1 - x0 + 1
+            if not (y1 >= y0):
+                y0 = cy
+                wy = 1.0
+            else:
+                wy = y1 - y0 + 1
+        else:
+            kk = np.int64(s)
+            kk = max_splat if kk > max_splat else kk
+            x0 = cx - (kk // 2)
+            y0 = cy - (kk // 2)
+            wx = np.float64(kk)
+            wy = np.float64(kk)
+        zi = z[i]
+        if not (zi > near and np.isfinite(zi) and np.isfinite(x0) and np.isfinite(y0) and np.isfinite(wx) and np.isfinite(wy)):
+            continue
+        if not (x0 + wx > 0 and x0 < W and y0 + wy > 0 and y0 < H):
+            continue
+        ok[i] = True
+        x0s[i] = np.int64(x0)
+        y0s[i] = np.int64(y0)
+        wxs[i] = np.int64(wx)
+        wys[i] = np.int64(wy)
+    return ok, x0s, y0s, wxs, wys
+
+
+@_njit
+def _scatter(uv, z, ok, x0s, y0s, wxs, wys, H, W, ibits, footprint):
+    n = z.shape[0]
+    empty = np.iinfo(np.int64).max
+    zmin = np.inf
+    zmax = -np.inf
+    r = 0
+    cnt = 0
+    for i in range(n):
+        if ok[i]:
+            cnt += 1
+            zmin = min(zmin, z[i])
+            zmax = max(zmax, z[i])
+            r = max(r, wxs[i], wys[i])
+    out = np.full((H, W), -1, np.int64)
+    if cnt == 0:
+        return out
+    zbits = 62 - ibits
+    scale = (2.0 ** zbits - 1) / (zmax - zmin) if zmax > zmin else 0.0
+    Wp = W + 2 * r
+    Hp = H + 2 * r
+    buf = np.full(Wp * Hp, empty, np.int64)
+    keys = np.empty(n, np.int64)
+    base = np.empty(n, np.int64)
+    for i in range(n):
+        if ok[i]:
+            keys[i] = (np.int64((z[i] - zmin) * scale) << ibits) | i
+            x0 = min(max(x0s[i], -r), W)
+            y0 = min(max(y0s[i], -r), H)
+            base[i] = (y0 + r) * Wp + (x0 + r)
+    if not footprint and r > 1:
+        # fixed sizes: the nearest point per centre pixel hides the others (see splat)
+        for i in range(n):
+            if ok[i]:
+                c = (np.int64(np.floor(uv[i, 1] + 0.5)) + r) * Wp + (np.int64(np.floor(uv[i, 0] + 0.5)) + r)
+                if keys[i] < buf[c]:
+                    buf[c] = keys[i]
+        for i in range(n):
+            if ok[i]:
+                c = (np.int64(np.floor(uv[i, 1] + 0.5)) + r) * Wp + (np.int64(np.floor(uv[i, 0] + 0.5)) + r)
+                if buf[c] != keys[i]:
+                    ok[i] = False
+        buf[:] = empty
+    for i in range(n):
+        if not ok[i]:
+            continue
+        k = keys[i]
+        b = base[i]
+        for dy in range(wys[i]):
+            row = b + dy * Wp
+            for dx in range(wxs[i]):
+                if k < buf[row + dx]:
+                    buf[row + dx] = k
+    mask = (np.int64(1) << ibits) - 1
+    for y in range(H):
+        row = (y + r) * Wp + r
+        for x in range(W):
+            k = buf[row + x]
+            if k != empty:
+                out[y, x] = k & mask
+    return out
+
+
+def splat_keys(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], side, footprint: bool, near: float, max_splat: int,
+               ibits: int) -> np.ndarray:
+    """The index image of :func:`viz.splat.splat` (same bits): ``side`` is the footprint (float)
+    with ``footprint``, else ``k`` (int, checked >= 1 by the caller), a scalar or one per point."""
+    H, W = (int(s) for s in size)
+    uv = np.ascontiguousarray(uv, dtype=np.float64)
+    z = np.ascontiguousarray(z, dtype=np.float64)
+    s = np.asarray(side, dtype=np.float64 if footprint else np.int64)
+    scalar = s.ndim == 0 or s.size == 1
+    s = np.ascontiguousarray(s.reshape(-1)[:1] if scalar else s.reshape(-1))
+    ok, x0, y0, wx, wy = _extents(uv, z, s, scalar, footprint, H, W, float(near), int(max_splat))
+    return _scatter(uv, z, ok, x0, y0, wx, wy, H, W, int(ibits), footprint)
