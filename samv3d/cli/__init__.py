@@ -18,10 +18,19 @@ import argparse
 import contextlib
 import importlib
 import logging
+import os
 import signal
 import sys
 
 from samv3d._version import __version__
+
+# numpy's OpenBLAS threads: the matrix products samv3d makes are skinny ((N, 3) @ (3, 3) point
+# transforms), where OpenBLAS's worker threads burn more CPU than they save (one depth
+# registration of a 640x480 frame: 65 ms CPU with the default threads, 8 ms with one; loading
+# 30 kitchen frames 3.6-4.2 -> 1.8-2.1 CPU s). Set before numpy is first imported (nothing above
+# imports it); an explicit OPENBLAS_NUM_THREADS wins. Results are the same bits (one thread or
+# many, OpenBLAS splits the rows, not the sums). torch keeps its own thread pool.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # order = order in --help; a module that does not exist yet is skipped
 COMMANDS = ["map", "map_batch", "segment", "render", "synth", "eval", "eval_benchmark", "compare", "export", "view", "weights"]
