@@ -69,10 +69,9 @@ def overlay_labels(
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
     draw = (lab > 0) | (show_unassigned & (lab < 0))
-    cols = id_colors(lab)
-    out = img.astype(np.float32)
-    out[draw] = (1 - alpha) * out[draw] + alpha * cols[draw].astype(np.float32)
-    out = np.clip(np.round(out), 0, 255).astype(np.uint8)
+    out = img.copy()  # the blend, on the drawn pixels only (the others keep their exact values)
+    blend = (1 - alpha) * img[draw].astype(np.float32) + alpha * id_colors(lab[draw]).astype(np.float32)
+    out[draw] = np.clip(np.round(blend), 0, 255).astype(np.uint8)
     H, W = lab.shape
     thick = 1 if max(H, W) < 400 else 2
     pos, txt = [], []
@@ -92,8 +91,9 @@ def overlay_labels(
             # The box starts at a column that is a multiple of 16: OpenCV's (IPP) transform
             # rounds by column phase, and so gives the whole image's float values bit for bit
             xa = x0 - x0 % 16
-            m = (rank[y0:y1, xa:x1] == r).astype(np.uint8)
-            dist = cv2.distanceTransform(np.pad(m, 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+            m = np.zeros((y1 - y0 + 2, x1 - xa + 2), np.uint8)  # the box, padded by one pixel
+            m[1:-1, 1:-1] = rank[y0:y1, xa:x1] == r
+            dist = cv2.distanceTransform(m, cv2.DIST_L2, 3)[1:-1, 1:-1]
             v, u = np.unravel_index(int(np.argmax(dist)), dist.shape)
             pos.append((xa + u, y0 + v))
             txt.append(str(i))
