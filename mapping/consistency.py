@@ -261,6 +261,7 @@ class _MaskSupport:
         self._pending: dict[int, list[tuple[np.ndarray, int]]] = {}
         self._pending_n: dict[int, int] = {}
         self._grids: dict = {}
+        self._frames: dict[int, int | None] = {}
 
     def add(self, oid: int, frame: int, keys: np.ndarray) -> None:
         """Add one frame's unique voxel keys of object ``oid``."""
@@ -289,13 +290,22 @@ class _MaskSupport:
     def finish(self) -> None:
         for oid in list(self._pending):
             self._merge(oid)
+        # per object, the frames whose masks it has: -1 (two or more frames), the one frame, or
+        # None (no voxel), for has_other
+        self._frames = {}
+        for oid, c in self.count.items():
+            if not len(c):
+                self._frames[oid] = None
+            elif np.any(c >= 2):
+                self._frames[oid] = -1
+            else:
+                o = self.only[oid]
+                self._frames[oid] = int(o[0]) if np.all(o == o[0]) else -1
 
     def has_other(self, oid: int, frame: int) -> bool:
         """Whether a frame other than ``frame`` masks ``oid`` (with valid depth)."""
-        c = self.count.get(oid)
-        if c is None or not len(c):
-            return False
-        return bool(np.any((c >= 2) | (self.only[oid] != frame)))
+        fr = self._frames.get(oid)
+        return fr is not None and (fr == -1 or fr != int(frame))
 
     def supported(self, oid: int, frame: int, points: np.ndarray, radius: float) -> np.ndarray:
         """(M,) bool: the point lies closer than ``radius`` to the centre of a voxel that a
