@@ -48,13 +48,25 @@ def _slot(k, shift):
 
 
 @_njit
+def _vslot(k, shift):
+    """Slot of packed voxel key ``k`` in a table of 2**(64 - shift) slots: voxels in 4x4x4
+    blocks, the block's Fibonacci hash in the high bits and the voxel's place in its block in
+    the low 6, so a voxel's grid neighbours (and a frame's voxels, which come in runs) are
+    probed in the same few cache lines instead of at random."""
+    x, y, z = (k >> 42) & 0x1FFFFF, (k >> 21) & 0x1FFFFF, k & 0x1FFFFF
+    b = ((x >> 2) << 42) | ((y >> 2) << 21) | (z >> 2)
+    loc = ((x & 3) << 4) | ((y & 3) << 2) | (z & 3)
+    return (np.int64((np.uint64(b) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift + 6)) << 6) | loc
+
+
+@_njit
 def _insert(tk, tv, shift, keys, n0):
     mask = len(tk) - 1
     ids = np.empty(len(keys), np.int64)
     n = n0
     for i in range(len(keys)):
         k = keys[i]
-        h = _slot(k, shift)
+        h = _vslot(k, shift)
         while True:
             t = tk[h]
             if t == -1:
@@ -76,7 +88,7 @@ def _lookup(tk, tv, shift, keys):
     out = np.empty(len(keys), np.int64)
     for i in range(len(keys)):
         k = keys[i]
-        h = _slot(k, shift)
+        h = _vslot(k, shift)
         out[i] = -1
         while True:
             t = tk[h]
@@ -108,7 +120,7 @@ def _neighbours(tk, tv, shift, vkeys):
                     qx, qy, qz = x + dx, y + dy, z + dz
                     if 0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF:
                         q = (qx << 42) | (qy << 21) | qz
-                        h = _slot(q, shift)
+                        h = _vslot(q, shift)
                         while True:
                             t = tk[h]
                             if t == -1:
@@ -129,7 +141,7 @@ class VoxelHash:
     """
 
     def __init__(self, capacity: int = 1 << 16) -> None:
-        cap = 1 << max(4, int(capacity - 1).bit_length())
+        cap = 1 << max(7, int(capacity - 1).bit_length())  # at least two 64-slot blocks
         self._alloc(cap)
         self.n = 0
         self._order = np.zeros(0, np.int64)  # keys by id (for rehashing)
