@@ -1111,6 +1111,12 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
         off = cand[d >= cfg.part_offset_voxels * float(acc.voxel_size)]
         part[off] = True
         frep["offset_parts"] = int(len(off))
+    frac = 0.0 if cfg.part_share is None else cfg.part_share
+    if acc.kernel == "numba":  # the points compiled (same bits)
+        out = MapPoints(*_kernels().part_points(part, is_win, iv, ic, iP, vsum, row_share, win.score, win.denominator,
+                                                cfg.part_share is not None, frac))
+        frep["minority_parts"] = int(np.count_nonzero(part) - is_win.sum())
+        return out
     pr = np.flatnonzero(part)
     p_vox, p_grp = iv[pr], ic[pr] - 1
     p_sum = iP[1:8, pr]  # x y z r g b n
@@ -1121,7 +1127,6 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
     has_part = used[6] > 0
     # the rest of a voxel is its own (unassigned) point when it is a real surface there: at least
     # part_share of the voxel's points (a few stray background votes inside an object are not)
-    frac = 0.0 if cfg.part_share is None else cfg.part_share
     rest_ok = (rest[6] > 0.5) & (~has_part | ((cfg.part_share is not None) & (rest[6] >= frac * vsum[6])))
     rv = np.flatnonzero(rest_ok)
     frep["minority_parts"] = int(len(pr) - is_win.sum())

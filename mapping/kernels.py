@@ -1227,3 +1227,74 @@ def node_components(nodes: np.ndarray, bits) -> tuple[np.ndarray, int]:
     26-neighbour cells of the same label, numbered by first node; and the number of components."""
     b0, b1, b2 = (int(b) for b in bits)
     return _node_components(np.ascontiguousarray(nodes, np.int64), b0, b1, b2)
+
+
+# --------------------------------------------------------------------------------------------
+# parts: the map's points (the tail of mapping.fuse._parts)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_share, frac):
+    # the part rows' points, then each voxel's rest (its points outside the parts) as an
+    # unassigned point where it is substantial; per-voxel sums over the part rows in row order
+    # from 0.0 (as np.bincount), everything else elementwise as the numpy reference
+    R = len(iv)
+    V = vsum.shape[1]
+    used = np.zeros((7, V))
+    npr = 0
+    for r in range(R):
+        if part[r]:
+            npr += 1
+            v = iv[r]
+            for j in range(7):
+                used[j, v] += iP[1 + j, r]
+    nrv = 0
+    rest_ok = np.zeros(V, np.bool_)
+    for v in range(V):
+        rn = vsum[6, v] - used[6, v]
+        ok = rn > 0.5 and (not (used[6, v] > 0) or (rest_share and rn >= frac * vsum[6, v]))
+        rest_ok[v] = ok
+        if ok:
+            nrv += 1
+    E = npr + nrv
+    vox = np.empty(E, np.int64)
+    grp = np.empty(E, np.int64)
+    sums = np.empty((7, E))
+    score = np.empty(E)
+    ww = np.zeros(E)
+    den = np.zeros(E)
+    e = 0
+    for r in range(R):
+        if part[r]:
+            v = iv[r]
+            vox[e] = v
+            grp[e] = ic[r] - 1
+            for j in range(7):
+                sums[j, e] = iP[1 + j, r]
+            score[e] = row_share[r]
+            ww[e] = iP[0, r]
+            if is_win[r]:
+                den[e] = win_den[v]
+            else:
+                s = row_share[r]
+                den[e] = iP[0, r] / (s if s > 1e-12 else 1e-12)
+            e += 1
+    for v in range(V):
+        if rest_ok[v]:
+            vox[e] = v
+            grp[e] = -1
+            for j in range(7):
+                sums[j, e] = vsum[j, v] - used[j, v]
+            score[e] = win_score[v]
+            e += 1
+    return vox, grp, sums, score, ww, den
+
+
+def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_share: bool, frac: float):
+    """``mapping.fuse._parts``' map points from the part flags (same bits):
+    ``(vox, group, sums (7, E), score, win_weight, denominator)``."""
+    c = np.ascontiguousarray
+    return _part_points(c(part, np.bool_), c(is_win, np.bool_), c(iv, np.int64), c(ic, np.int64), c(iP, np.float64),
+                        c(vsum, np.float64), c(row_share, np.float64), c(win_score, np.float64), c(win_den, np.float64),
+                        bool(rest_share), float(frac))
