@@ -51,3 +51,22 @@ def test_device_auto_and_prompt_alias(monkeypatch):
     s1 = parser.parse_args(["segment", "frames", "--prompt", "3,4@1"])
     s2 = parser.parse_args(["segment", "frames", "--point", "3,4@1"])
     assert s1.point == s2.point and s1.device == "auto"
+
+
+def test_cli_limits_openblas_threads_unless_set():
+    """The command sets OPENBLAS_NUM_THREADS=1 before numpy loads (its products are (N, 3) @ (3, 3)
+    point transforms, where OpenBLAS's threads only burn CPU); a value the user set is kept."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    code = "import sys, os, samv3d.cli; assert 'numpy' not in sys.modules; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    env["PYTHONPATH"] = str(repo)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "1"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OPENBLAS_NUM_THREADS": "3"}, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip() == "3"
