@@ -237,6 +237,47 @@ def _legs(graph, obj: np.ndarray, seg: np.ndarray, segments: list[dict], up: np.
     return sorted(legs)
 
 
+def _floor_from_objects(graph, obj: np.ndarray, seg: np.ndarray, segments: list[dict], up: np.ndarray, cam_h: np.ndarray,
+                        min_area: float, stats: dict, level_deg: float = 20.0, band: float = 0.05) -> None:
+    """Objects that are mostly floor: at least 70 % of their voxels within ``band`` (metres) of the
+    median height of their level voxels (normal within ``level_deg`` of up), that band 5 x
+    ``min_area`` or more, at least 0.9 m below the cameras' median height and not above a floor
+    already found. The band becomes a structure ``floor`` (RANSAC can spend ``max_planes`` on a
+    table seen in several layers before it gets to the floor); the rest stays an object (chair
+    feet on it). ``obj``, ``seg`` and ``segments`` change in place."""
+    sel = obj >= 0
+    if not sel.any() or len(cam_h) == 0:
+        return
+    K = int(obj.max()) + 1
+    o = obj[sel]
+    h = graph.mean[sel] @ up
+    lev = np.abs(graph.normal[sel] @ up) > np.cos(np.radians(level_deg))
+    cnt = np.bincount(o, minlength=K)
+    floors = [sg["height"] for sg in segments if sg.get("role") == "floor"]
+    top = min(floors) + 0.1 if floors else float(np.median(cam_h)) - 0.9
+    moved = 0
+    vox = np.nonzero(sel)[0]
+    for k in np.nonzero(cnt * graph.size**2 >= 5 * min_area)[0]:
+        mk = o == k
+        if not (mk & lev).any():
+            continue
+        med = float(np.median(h[mk & lev]))
+        inb = mk & (np.abs(h - med) < band)
+        if med > top or inb.sum() < 0.7 * cnt[k] or inb.sum() * graph.size**2 < 5 * min_area:
+            continue
+        m = vox[inb]
+        seg[m] = len(segments)
+        segments.append({"normal": up.tolist(), "offset": -med, "n_voxels": int(len(m)), "area": float(len(m) * graph.size**2),
+                         "extent": [0.0, 0.0], "height": med, "orientation": "horizontal", "role": "floor",
+                         "from_objects": True})
+        obj[m] = -1
+        moved += 1
+    if moved:
+        stats["floor_from_objects"] = moved
+        sel = obj >= 0
+        obj[sel] = np.unique(obj[sel], return_inverse=True)[1].reshape(-1)
+
+
 def segment_geometric(
     geometry: Geometry,
     config: GeometricConfig = GeometricConfig(),
@@ -276,6 +317,7 @@ def segment_geometric(
     t_struct = time.perf_counter()
     stats: dict = {}
     obj = _objects(graph, seg, segments, up, config, use_color, vs, stats)  # 4.
+    _floor_from_objects(graph, obj, seg, segments, up, geometry.cameras.centers @ up, config.min_support_area, stats)
     ids = _assign_ids(obj, seg, segments, config)
     t_obj = time.perf_counter()
     tracks = _frame_masks(geometry, graph, ids, noise, s, lo, vs, progress)  # 5.

@@ -127,3 +127,20 @@ def test_fragments_join_their_object_or_are_dropped_as_clutter():
     assert len(set(back[(ijk[:, 0] < 20)])) == 1  # the patch joined A
     assert back[ijk[:, 0] >= 60][0] >= 0 and len(set(back[ijk[:, 0] >= 60])) == 1  # alone: stays
     assert len(set(back[back >= 0])) == 3
+
+
+def test_floor_left_among_the_objects_becomes_structure():
+    """With one plane allowed, RANSAC finds a wall and stops; the floor, left as a big object, is
+    recognised as floor (level, flat, far below the cameras) and becomes structure at the height
+    RANSAC finds it at when it may."""
+    from samv3d.segment.geometric import GeometricConfig, segment_geometric
+    from samv3d.synth_room import make_room
+
+    r = make_room(seed=0, size=(240, 320), views=5, pairs=1, flat=1)
+    one = segment_geometric(r.scene.geometry, GeometricConfig(max_planes=1), images=r.scene.frames.images)
+    roles = [s["role"] for s in one.meta["structure"]]
+    assert roles == ["wall", "floor"] and one.meta["fragments"]["floor_from_objects"] == 1, roles
+    two = segment_geometric(r.scene.geometry, GeometricConfig(max_planes=2), images=r.scene.frames.images)
+    assert [s["role"] for s in two.meta["structure"]] == ["wall", "floor"] and "floor_from_objects" not in two.meta["fragments"]
+    f1, f2 = one.meta["structure"][1], two.meta["structure"][1]
+    assert abs(f1["height"] - f2["height"]) < 0.01 and f1["n_voxels"] > 0.8 * f2["n_voxels"]
