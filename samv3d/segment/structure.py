@@ -391,7 +391,7 @@ def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
 
 
 def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0.08, window: int = 3,
-                  min_voxels: int = 30, passes: int = 3, floor: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
+                  min_voxels: int = 30, passes: int = 3, floor: float = 0.002, reach: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
     """Height of every voxel above the *local* surface of structure segment ``k``, and that
     surface's local noise.
 
@@ -402,24 +402,52 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
     by more than 2.5 times the window's rms (things lying on it). Returns ``(e, s)``: (V,) signed
     height above the local surface (positive on the side the cameras see; NaN where fewer than
     ``min_voxels`` support voxels are in the window, e.g. farther than ``window`` cells from the
-    segment) and (V,) the
-    window's rms about its plane (at least ``floor``)."""
-    P = graph.mean
-    mem = seg == k
+    segment, or farther than ``reach`` from its plane) and (V,) the window's rms about its plane
+    (at least ``floor``)."""
+    mem_all = seg == k
     n = np.asarray(segment["normal"], np.float64)
     d = float(segment["offset"])
-    if (graph.normal[mem] @ n).sum() < 0:
+    if (graph.normal[mem_all] @ n).sum() < 0:
         n, d = -n, -d
+    e_out = np.full(len(graph), np.nan)
+    s_out = np.full(len(graph), np.nan)
+    if mem_all.sum() < min_voxels:
+        return e_out, s_out
+    r_all = graph.mean @ n + d
+    sub = np.nonzero(mem_all | (np.abs(r_all) < reach))[0]  # nothing farther can be on it
+    P, mem, r = graph.mean[sub], mem_all[sub], r_all[sub]
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = np.cross(n, a)
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     uv = np.stack([P @ e1, P @ e2], 1)
-    r = P @ n + d
-    e = np.full(len(P), np.nan)
-    s = np.full(len(P), np.nan)
-    if mem.sum() < min_voxels:
-        return e, s
+    lo = uv[mem].min(0) - window * cell  # the fits reach ``window`` cells beyond the segment
+    uv = uv - lo
+    ij = np.floor(uv / cell).astype(np.int64)
+    shape = ij[mem].max(0) + 1 + window
+    inside = np.all((ij >= 0) & (ij < shape), 1)
+    flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
+    sel = mem & inside
+    for _ in range(passes):
+        x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
+        M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
+        Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
+        Gm = _box_sum(Gm.reshape(shape[0], shape[1], 10), window).reshape(-1, 10)
+        A = Gm[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+        b = Gm[:, 6:9]
+        ok = Gm[:, 0] >= min_voxels
+        A[~ok] = np.eye(3)
+        b = np.where(ok[:, None], b, 0.0)
+        coef = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
+        sse = Gm[:, 9] - 2 * np.einsum("ij,ij->i", coef, b) + np.einsum("ij,ijk,ik->i", coef, A, coef)
+        rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(Gm[:, 0], 1.0))
+        c = coef[flat]
+        good = inside & ok[flat]
+        e = np.where(good, r - (c[:, 0] + c[:, 1] * uv[:, 0] + c[:, 2] * uv[:, 1]), np.nan)
+        s = np.where(good, np.maximum(rms[flat], floor), np.nan)
+        sel = mem & good & (np.abs(e) < 2.5 * s)
+    e_out[sub], s_out[sub] = e, s
+    return e_out, s_out
     lo = uv[mem].min(0) - window * cell  # the fits reach ``window`` cells beyond the segment
     uv = uv - lo
     ij = np.floor(uv / cell).astype(np.int64)
