@@ -391,7 +391,7 @@ def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
 
 
 def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0.08, window: int = 3,
-                  min_voxels: int = 30, passes: int = 3, floor: float = 0.002, reach: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+                  min_voxels: int = 30, passes: int = 3, floor: float = 0.002, reach: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Height of every voxel above the *local* surface of structure segment ``k``, and that
     surface's local noise.
 
@@ -428,7 +428,7 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
     inside = np.all((ij >= 0) & (ij < shape), 1)
     flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
     sel = mem & inside
-    for _ in range(passes):
+    for it in range(passes):
         x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
         M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
         Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
@@ -441,11 +441,15 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
         coef = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
         sse = Gm[:, 9] - 2 * np.einsum("ij,ij->i", coef, b) + np.einsum("ij,ijk,ik->i", coef, A, coef)
         rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(Gm[:, 0], 1.0))
-        c = coef[flat]
-        good = inside & ok[flat]
-        e = np.where(good, r - (c[:, 0] + c[:, 1] * uv[:, 0] + c[:, 2] * uv[:, 1]), np.nan)
-        s = np.where(good, np.maximum(rms[flat], floor), np.nan)
-        sel = mem & good & (np.abs(e) < 2.5 * s)
+        last = it == passes - 1
+        w = slice(None) if last else mem  # the support's own voxels until the last pass
+        c = coef[flat[w]]
+        good = inside[w] & ok[flat[w]]
+        e = np.where(good, r[w] - (c[:, 0] + c[:, 1] * uv[w, 0] + c[:, 2] * uv[w, 1]), np.nan)
+        s = np.where(good, np.maximum(rms[flat[w]], floor), np.nan)
+        if not last:
+            sel = np.zeros(len(sub), bool)
+            sel[np.nonzero(mem)[0][good & (np.abs(e) < 2.5 * s)]] = True
     e_out[sub], s_out[sub] = e, s
     return e_out, s_out
     lo = uv[mem].min(0) - window * cell  # the fits reach ``window`` cells beyond the segment
@@ -455,7 +459,7 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
     inside = np.all((ij >= 0) & (ij < shape), 1)
     flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
     sel = mem & inside
-    for _ in range(passes):
+    for it in range(passes):
         x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
         M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
         Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
