@@ -2,22 +2,22 @@
 
 Scenes: ``samv3d.synth.make_scene(views=6, objects=6, seed=s, size=(H, W), touching=s % 2 == 1)``
 for the seeds given (default 100-105: the tests use 0-5). Masks: the ground-truth label maps,
-degraded per (object, view) with ``numpy.random.default_rng(seed * 1000 + 7)``: 10 % of the
-object-views are dropped, every other one is dilated or eroded by 1-3 px (radius uniform in
-{-3, -2, -1, 1, 2, 3}, square kernel), each mask independently (dilated masks may overlap, as
-real masks do). The degradation depends on the seed and the labels only, so it is the same for
+degraded per (object, view) by ``samv3d.synth.degrade_masks`` (10 % of the object-views
+dropped, every other one dilated or eroded by 1-3 px, each mask independently: dilated masks
+may overlap, as real masks do). The degradation depends on the seed and the labels only, so it is the same for
 the old and the new fusion. Fusion: ``fuse`` with default ``LiftConfig`` / ``FuseConfig``
 (voxel size derived from the depth, as ``samv3d map`` does). IoU: each ground-truth object
 (``SynthScene.gt_points``, visible) against its best fused object, voxel sets at the map's
 voxel size (``mapping.instance_map.voxel_iou``).
 
 Usage: ``python benchmarks/bench_degraded_masks.py [--seeds 100 101 ...] [--sizes 320x240 480x360 640x480]
-[--clean] [--voxel 0.01]``
+[--clean] [--voxel 0.01] [--lift JSON] [--fuse JSON]``
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -27,36 +27,6 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
-
-def degrade_tracks(labels, seed: int, drop: float = 0.1, radius: int = 3):
-    """Consistent ``Tracks`` from label maps, each (object, view) mask dropped with probability
-    ``drop``, else dilated or eroded by 1..``radius`` px (independently per mask)."""
-    import cv2
-
-    from samv3d.scene import Tracks
-
-    rng = np.random.default_rng(seed * 1000 + 7)
-    ids = np.unique(np.concatenate([np.unique(m) for m in labels]))
-    ids = ids[ids > 0]
-    tr = Tracks([m.shape for m in labels], ids, None, consistent=True)
-    radii = np.r_[-radius:0, 1:radius + 1]
-    n = {"kept": 0, "dropped": 0, "dilated": 0, "eroded": 0}
-    for f, lab in enumerate(labels):
-        for k, i in enumerate(ids.tolist()):
-            m = (lab == i).astype(np.uint8)
-            if not m.any():
-                continue
-            d, r = rng.random(), int(rng.choice(radii))  # two draws per object-view, always
-            if d < drop:
-                n["dropped"] += 1
-                continue
-            ker = np.ones((2 * abs(r) + 1, 2 * abs(r) + 1), np.uint8)
-            m = cv2.dilate(m, ker) if r > 0 else cv2.erode(m, ker)
-            n["dilated" if r > 0 else "eroded"] += 1
-            n["kept"] += 1
-            tr.set_mask(k, f, m > 0)
-    return tr, n
 
 
 def object_ious(synth, m) -> dict:
@@ -78,11 +48,13 @@ def main(argv=None) -> int:
     ap.add_argument("--clean", action="store_true", help="also fuse the ground-truth masks")
     ap.add_argument("--voxel", type=float, default=None, help="voxel size (default: derived from the depth)")
     ap.add_argument("--verbose", action="store_true", help="per-object IoUs")
+    ap.add_argument("--lift", default="{}", help='LiftConfig overrides as JSON, e.g. \'{"mask_fit_px": 0}\'')
+    ap.add_argument("--fuse", default="{}", help='FuseConfig overrides as JSON, e.g. \'{"grow_iterations": 0}\'')
     a = ap.parse_args(argv)
 
     from mapping.config import FuseConfig, LiftConfig
     from mapping.fuse import fuse
-    from samv3d.synth import make_scene
+    from samv3d.synth import degrade_masks, make_scene
 
     print(f"load {os.getloadavg()[0]:.1f}; seeds {a.seeds}; {a.views} views; voxel {a.voxel or 'auto'}")
     rows = {}
@@ -92,11 +64,12 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             syn = make_scene(views=a.views, objects=6, seed=s, size=(H, W), touching=s % 2 == 1)
             sc = syn.scene
-            cases = [("degraded", degrade_tracks(sc.labels, s)[0])]
+            cases = [("degraded", degrade_masks(sc.labels, s))]
             if a.clean:
                 cases.append(("clean", sc.label_tracks()))
             for name, tr in cases:
-                m = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=a.voxel))
+                m = fuse(sc.geometry, tr, sc.frames, LiftConfig.from_dict(json.loads(a.lift)),
+                         FuseConfig.from_dict({"voxel_size": a.voxel, **json.loads(a.fuse)}))
                 iou = object_ious(syn, m)
                 rows.setdefault((size, name), []).append((s, iou))
                 worst = min(iou, key=iou.get)

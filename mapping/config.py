@@ -56,6 +56,8 @@ class LiftConfig:
     """Pixels within this Chebyshev distance of a label change carry no mask evidence; 0 off."""
     boundary_mode: Literal["abstain", "drop"] = "abstain"
     """What ``boundary_erosion_px`` pixels become: geometry casting no vote, or no point at all."""
+    mask_fit_px: int = 3
+    """Masks whose silhouette (depth steps) lies within this many px outside (inside) them look eroded (dilated): an eroded mask's uncovered rim is a near miss that does not stop the object being extended there (``mapping.missed``), a dilated mask's rim casts no vote; 0 off."""
     boundary_soft_px: float = 0.0
     """Scale votes by ``clip((dist + 0.5) / boundary_soft_px, 0.05, 1)``, ``dist`` in pixels to a label change; 0 off."""
     pixel_stride: int = 1
@@ -80,6 +82,8 @@ class LiftConfig:
             raise ValueError(f"LiftConfig.mask_silhouette_jump must be in [0, 1), got {self.mask_silhouette_jump}")
         if not (self.mask_silhouette_slope >= 0 and math.isfinite(self.mask_silhouette_slope)):
             raise ValueError(f"LiftConfig.mask_silhouette_slope must be >= 0, got {self.mask_silhouette_slope}")
+        if int(self.mask_fit_px) != self.mask_fit_px or self.mask_fit_px < 0:
+            raise ValueError(f"LiftConfig.mask_fit_px must be a non-negative integer, got {self.mask_fit_px}")
         if self.boundary_mode not in ("abstain", "drop"):
             raise ValueError(f"LiftConfig.boundary_mode must be 'abstain' or 'drop', got {self.boundary_mode!r}")
         if not (self.boundary_soft_px >= 0 and math.isfinite(self.boundary_soft_px)):
@@ -132,6 +136,8 @@ class FuseConfig:
     """Instances with fewer voxels after splitting become unassigned."""
     smooth_iterations: int = 1
     """Passes of the 3D majority hole filling (a voxel takes a label held by most observed neighbours and voted there)."""
+    grow_iterations: int = 4
+    """Passes extending objects into adjacent unassigned voxels that no view votes against and that continue their surface (``mapping.missed``: masks missed or eroded there); 0 off."""
     smooth_majority: float = 0.5
     """Neighbour share a label needs in the majority filter."""
     associate_overlap: float = 0.25
@@ -162,7 +168,7 @@ class FuseConfig:
             raise ValueError(f"FuseConfig.support_share must be in [0, 1], got {self.support_share}")
         if not 0.0 <= self.smooth_majority < 1.0:
             raise ValueError(f"FuseConfig.smooth_majority must be in [0, 1), got {self.smooth_majority}")
-        for name in ("split_gap_voxels", "min_object_voxels", "part_min_views", "smooth_iterations"):
+        for name in ("split_gap_voxels", "min_object_voxels", "part_min_views", "smooth_iterations", "grow_iterations"):
             v = getattr(self, name)
             if int(v) != v or v < 0:
                 raise ValueError(f"FuseConfig.{name} must be a non-negative integer, got {v}")

@@ -19,7 +19,9 @@ number of frames):
    segmented: a view that missed an object says nothing about it) and its share must be
    ``>= vote_threshold``; else -1 (kept as unassigned scene points). Then a 3D majority filter
    over the observed voxels (``smooth_iterations``) fills holes where most neighbours hold one
-   object and the voxel has votes for it.
+   object and the voxel has votes for it, and objects are extended over unassigned voxels of
+   their surface that no view opposes (``grow_iterations``, ``mapping.missed``: masks missed or
+   eroded there).
 5. **Parts**: a voxel can hold two surfaces (an object resting on the table). Minority
    instances with share ``>= part_share`` seen in ``>= part_min_views`` frames, or with share
    ``>= part_offset_share`` whose points lie ``>= part_offset_voxels`` off the plane of the
@@ -50,6 +52,7 @@ from mapping.associate import associate_masks, cooccurrence, overlap_scores, uni
 from mapping.config import FuseConfig, LiftConfig
 from mapping.instance_map import InstanceMap
 from mapping.lift import LiftedPoints, lift_frames
+from mapping.missed import against_label, extend_unopposed
 from samv3d.scene import Cameras, Frames, Geometry, Tracks
 
 __all__ = ["fuse", "fuse_points", "auto_voxel_size", "reduce_batch", "FrameVotes", "VoxelVotes", "pack_keys", "unpack_keys"]
@@ -166,6 +169,9 @@ class FrameVotes:
     pair_label: np.ndarray
     #: (9, P) float64 per pair: weight, sum x y z, sum r g b, points, views (1)
     pair_sums: np.ndarray
+    #: per entry of ``present``: the track index its background votes are a near miss of
+    #: (``LiftedPoints.near_track``), -1 none; None: all -1
+    near: list | None = None
 
 
 def _empty_votes() -> FrameVotes:
@@ -228,6 +234,19 @@ def _batch_frames(pts: LiftedPoints, K: int):
         counts = np.stack([uk // F, uk % F, c], axis=1)
     present = [np.unique(mt[mloc == i]).astype(np.int64) for i in range(len(ufr))]
     return counts, present, finv
+
+
+def _near_groups(pts: LiftedPoints, K: int, floc: np.ndarray | None, present: list):
+    """Background groups of a batch: its local frames, split by the near-miss track of the
+    points (``LiftedPoints.near_track``). Returns ``(group of every point or None, the track
+    set of each group, the near-miss track of each group or None)``; without near misses the
+    groups are the frames (unchanged)."""
+    nt = pts.near_track
+    if nt is None or not (nt >= 0).any():
+        return floc, present, None
+    fl = np.zeros(len(pts), np.int64) if floc is None else floc.astype(np.int64)
+    ug, ginv = np.unique(fl * (K + 1) + (nt.astype(np.int64) + 1), return_inverse=True)
+    return ginv, [present[int(g) // (K + 1)] for g in ug], [int(g) % (K + 1) - 1 for g in ug]
 
 
 def _local_voxels(xyz: np.ndarray, voxel_size: float):
@@ -304,6 +323,7 @@ def reduce_batch(pts: LiftedPoints, voxel_size: float, use_confidence: bool = Tr
     if M == 0:
         return _empty_votes()
     counts, present, floc = _batch_frames(pts, K)
+    floc, present, near = _near_groups(pts, K, floc, present)
     F = len(present)
     rp, prim, w, mrow = _vote_rows(pts, use_confidence, background_weight)
     mt = pts.mask_track
@@ -355,7 +375,7 @@ def reduce_batch(pts: LiftedPoints, voxel_size: float, use_confidence: bool = Tr
     gk = pack_keys(np.stack([vl >> (by + bz), (vl >> bz) & ((1 << by) - 1), vl & ((1 << bz) - 1)], axis=1) + lo)
     Sp[7] = Sp[8]
     Sp[8] = 1.0  # rows: weight, x y z, r g b, points, views
-    return FrameVotes(M, counts, present, gk, masked_v, Sv, pair_vox, label, Sp)
+    return FrameVotes(M, counts, present, gk, masked_v, Sv, pair_vox, label, Sp, near)
 
 
 class VoxelVotes:
@@ -386,6 +406,7 @@ class VoxelVotes:
         self.count = np.zeros(0, np.int32)
         self.sum_conf = np.zeros(0, np.float32)
         self.masked = np.zeros(0, np.int32)
+        self.near_vox = np.zeros(0, bool)  # voxels with a near-miss background row (never collapsed)
         self._vk: list[np.ndarray] = []
         self._vw: list[np.ndarray] = []
         self._buffered = 0
@@ -393,6 +414,7 @@ class VoxelVotes:
         self._tab_w = np.zeros((9, 0), np.float64)  # rows: weight, sum x y z, sum r g b, points, views
         self.track_frame_counts: list[np.ndarray] = []  # rows (track, frame, pixels)
         self.signatures: list[np.ndarray] = []  # per signature id: track indices present in its frames
+        self.signature_near: list[int] = []  # per signature id: the track its votes are a near miss of, -1
         self._sig_index: dict[tuple, int] = {}
         self.n_points = 0
         self.n_frames = 0
@@ -403,7 +425,7 @@ class VoxelVotes:
         if need <= self._cap:
             return
         cap = max(need, int(self._cap * 1.5) + 1024)
-        for name in ("vkey", "sum_xyz", "sum_rgb", "count", "sum_conf", "masked"):
+        for name in ("vkey", "sum_xyz", "sum_rgb", "count", "sum_conf", "masked", "near_vox"):
             a = getattr(self, name)
             b = np.zeros((cap,) + a.shape[1:], a.dtype)
             b[: self.n] = a[: self.n]
@@ -440,15 +462,17 @@ class VoxelVotes:
         return ids
 
     # -- one frame ---------------------------------------------------------------------------
-    def _signature(self, tracks_present: np.ndarray) -> int:
-        key = tuple(int(x) for x in tracks_present)
+    def _signature(self, tracks_present: np.ndarray, near: int = -1) -> int:
+        tp = np.ascontiguousarray(tracks_present, dtype=np.int64)
+        key = (tp.tobytes(), int(near))
         sid = self._sig_index.get(key)
         if sid is None:
             sid = len(self.signatures)
             if sid >= BG_FLAG:
                 raise ValueError("too many distinct per-frame mask sets")
             self._sig_index[key] = sid
-            self.signatures.append(np.asarray(key, dtype=np.int64))
+            self.signatures.append(tp.copy())
+            self.signature_near.append(int(near))
         return sid
 
     def add(self, pts: LiftedPoints) -> None:
@@ -470,10 +494,14 @@ class VoxelVotes:
         self.n_points += r.n_points
         if r.track_frame_counts is not None:
             self.track_frame_counts.append(r.track_frame_counts)
-        sids = np.array([self._signature(p) for p in r.present], np.int64)
+        near = r.near if r.near is not None else [-1] * len(r.present)
+        sids = np.array([self._signature(p, n) for p, n in zip(r.present, near)], np.int64)
         pcode = np.where(r.pair_label > 0, r.pair_label, BG_FLAG | sids[np.maximum(-1 - r.pair_label, 0)])
         Sv = r.voxel_sums
         ids = self._voxel_ids(r.voxel_keys)
+        if r.near is not None:
+            near_row = (r.pair_label < 0) & (np.asarray(near, np.int64)[np.maximum(-1 - r.pair_label, 0)] >= 0)
+            self.near_vox[ids[r.pair_voxel[near_row]]] = True
         if self.hash is not None:
             _kernels().scatter_add_rows(self.sum_xyz, ids, Sv[1:4])
             _kernels().scatter_add_rows(self.sum_rgb, ids, Sv[4:7])
@@ -503,18 +531,21 @@ class VoxelVotes:
         """Rows of the consolidated vote table (as of the last consolidation)."""
         return self.pairs.live if self.pairs is not None else len(self._tab_k)
 
-    def _consolidate(self) -> None:
+    def _consolidate(self, collapse: bool = True) -> None:
         """Fold the buffered per-frame rows into the sorted vote table.
 
         The buffered rows are sorted and summed on their own, then merged into the table
         (``searchsorted``: matching keys add, new keys are inserted), so the table is never
-        re-sorted. Voxels with no instance vote so far: their per-signature background rows are
-        collapsed into one "against any" row to bound the table; every row of such a voxel is a
-        background row, so the collapsed keys keep the table sorted. With numba kernels,
+        re-sorted. With ``collapse`` (while streaming), voxels with no instance vote so far and
+        no near-miss row (``mapping.missed``): their per-signature background rows are collapsed
+        into one "against any" row to bound the table; every row of such a voxel is a background
+        row, so the collapsed keys keep the table sorted. The last fold (:meth:`votes`) keeps
+        them: ``mapping.missed`` reads which frames voted background on voxels with no instance
+        vote (the table is at its largest then anyway). With numba kernels,
         :meth:`mapping.kernels.PairTable.consolidate` does the same (same bits).
         """
         if self.pairs is not None:
-            self.pairs.consolidate(self.n)
+            self.pairs.consolidate(self.n, collapse, self.near_vox[: self.n])
             self._buffered = 0
             return
         if not self._vk:
@@ -523,12 +554,18 @@ class VoxelVotes:
         self._vk, self._vw, self._buffered = [], [], 0
         if len(self._tab_k):
             k, w = _merge_sorted(self._tab_k, self._tab_w, k, w, self.kernel)
+        if not collapse:
+            self._tab_k, self._tab_w = k, w
+            return
         code = k & _CODE_MASK
         vid = k >> _CODE_BITS
         inst_vox = np.zeros(self.n, dtype=bool)
         inst_vox[vid[code < BG_FLAG]] = True
         any_code = BG_FLAG | ANY_SIG
         col = (code >= BG_FLAG) & (code != any_code) & ~inst_vox[vid]
+        # voxels with a near-miss row keep all their rows (mapping.missed reads them on voxels
+        # with no instance vote); they are few (mask rims), and the keys stay sorted
+        col &= ~self.near_vox[vid]
         if col.any():
             k[col] = (vid[col] << _CODE_BITS) | any_code
             st = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
@@ -541,7 +578,7 @@ class VoxelVotes:
         """Consolidated ``(voxel_id, code, payload)`` rows sorted by voxel then code; ``payload``
         is (9, R) float64: vote weight, sum of x, y, z, sum of r, g, b, point count, number of
         batches (frames) that voted it."""
-        self._consolidate()
+        self._consolidate(collapse=False)
         if self.pairs is not None:
             return self.pairs.rows(self.n, False)[:3]
         return self._tab_k >> _CODE_BITS, self._tab_k & _CODE_MASK, self._tab_w
@@ -662,7 +699,7 @@ class MapPoints(NamedTuple):
 
 def _split_rows(acc: "VoxelVotes") -> tuple[InstanceRows, BackgroundRows]:
     if acc.pairs is not None:  # split as the hash table is read out (no boolean passes over the table)
-        acc._consolidate()
+        acc._consolidate(collapse=False)  # the last fold, as votes()
         iv, ic, iW, bv, bs, bw = acc.pairs.rows(acc.n, True)
         return InstanceRows(iv, ic, iW), BackgroundRows(bv, bs, bw)
     vid, code, W = acc.votes()
@@ -1061,10 +1098,12 @@ def _merge(n_vox: int, inst: InstanceRows, bg: BackgroundRows, n_groups: int, cf
 
 
 def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_final_track: np.ndarray,
-           n_groups: int, cfg: FuseConfig, frep: dict) -> Winners:
+           n_groups: int, cfg: FuseConfig, frep: dict, vsum: np.ndarray) -> Winners:
     """Step 4: the winning instance of every voxel (:func:`_winners`), then the 3D majority
-    hole filling (:func:`_mode_filter`). ``group_of_final_track``: (K,) the (merged) group of
-    each track, to know which background votes count against which group."""
+    hole filling (:func:`_mode_filter`), then objects extended over unopposed voxels of their
+    surface (``mapping.missed``). ``group_of_final_track``: (K,) the (merged) group of each
+    track, to know which background votes count against which group; ``vsum``: (7, V)
+    per-voxel sums (x y z r g b points)."""
     n_sig = len(acc.signatures)
     member = np.ones((n_sig + 1, n_groups + 1), dtype=bool)  # last row: collapsed "any" votes
     if cfg.presence_aware_background:
@@ -1083,6 +1122,21 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
         win.weight[on] = inst.weight[r_on]
         win.denominator[on] = inst.weight[r_on] / np.maximum(win.row_share[r_on], 1e-12)
         win = win._replace(label=lab, row=row)
+    if cfg.grow_iterations > 0 and len(inst.vox):
+        opposed = np.zeros(acc.n, bool)
+        opposed[inst.vox] = True  # voted by some view: the winner rule decided it
+        opposed[bg.vox[(bg.sig == n_sig) & (bg.weight > 0)]] = True  # collapsed: against every object
+        # a near miss of an object's mask is no evidence against extending that object
+        member = member.copy()
+        for sidx, t in enumerate(acc.signature_near):
+            if t >= 0:
+                member[sidx, group_of_final_track[t] + 1] = False
+        lab, grown, frep["grown"] = extend_unopposed(
+            win.label, lambda v: _neighbour_ids(acc, v), _owner_centroids(inst.vox, inst.payload, win.row, vsum), opposed,
+            lambda v, c: against_label(bg.vox, bg.sig, bg.weight, member, v, c),
+            acc.voxel_size, int(cfg.grow_iterations))
+        win.score[grown] = 0.0
+        win = win._replace(label=lab)
     return win
 
 
@@ -1132,7 +1186,8 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
     frep["minority_parts"] = int(len(pr) - is_win.sum())
     return MapPoints(
         vox=np.concatenate([p_vox, rv]),
-        group=np.concatenate([p_grp, np.full(len(rv), -1, np.int64)]),
+        # the rest of a voxel grown into an object (no instance row: mapping.missed) is the object's
+        group=np.concatenate([p_grp, np.where((win.row[rv] < 0) & (win.label[rv] > 0), win.label[rv] - 1, -1)]),
         sums=np.concatenate([p_sum, rest[:, rv]], axis=1),
         score=np.concatenate([row_share[pr], win.score[rv]]),
         win_weight=np.concatenate([iw[pr], np.zeros(len(rv))]),
@@ -1300,9 +1355,9 @@ def fuse_points(
     for k in range(K):
         members[int(group_of_track[k])].append(k)
     merged_into, inst = _merge(n_vox, inst, bg, n_groups, cfg, frep, acc.kernel)
-    win = _label(acc, inst, bg, merged_into[group_of_track], n_groups, cfg, frep)
     vsum = np.concatenate([acc.sum_xyz[:n_vox].T, acc.sum_rgb[:n_vox].T.astype(np.float64),
                            acc.count[:n_vox][None].astype(np.float64)])
+    win = _label(acc, inst, bg, merged_into[group_of_track], n_groups, cfg, frep, vsum)
     pts = _parts(acc, inst, win, vsum, cfg, frep)
     pts, srep = _split(acc, pts, n_groups, cfg, frep)
     ids = _assign_ids(pts, n_groups, members, merged_into, track_ids, consistent, tf, srep)

@@ -711,11 +711,12 @@ def _voxel_rows(head, nxt, key, v, buf):
 
 
 @_njit
-def _pt_consolidate(ht, shift, key, T, nxt, head, cpos, cslot, C, nc, inst_vox, vmark):
+def _pt_consolidate(ht, shift, key, T, nxt, head, cpos, cslot, C, nc, inst_vox, vmark, collapse, keep_vox):
     # fold the chunk into the table (existing keys: table + chunk sum; new keys: the chunk sum),
-    # then collapse the background rows of every voxel with no instance row into one "any" row
-    # summed in code order as np.add.reduceat does (first row + pairwise sum of the rest).
-    # Returns the number of slots it freed (their keys become -1, their hash entries -2).
+    # then (``collapse``) collapse the background rows of every voxel with no instance row and
+    # not in ``keep_vox`` into one "any" row summed in code order as np.add.reduceat does (first
+    # row + pairwise sum of the rest). Returns the number of slots it freed (their keys become
+    # -1, their hash entries -2).
     for q in range(nc):
         p = cslot[q]
         if T[p, 0] != T[p, 0]:  # NaN marks a slot not in the table yet
@@ -730,12 +731,12 @@ def _pt_consolidate(ht, shift, key, T, nxt, head, cpos, cslot, C, nc, inst_vox, 
     buf = np.empty(64, np.int64)
     x = np.empty(64)
     freed = 0
-    for q in range(nc):
+    for q in range(nc if collapse else 0):
         k0 = key[cslot[q]]
         if k0 < 0:  # freed by its voxel's collapse above
             continue
         v = k0 >> _CODE_BITS
-        if inst_vox[v] or vmark[v]:
+        if inst_vox[v] or vmark[v] or keep_vox[v]:
             continue
         vmark[v] = True
         m, buf = _voxel_rows(head, nxt, key, v, buf)
@@ -934,13 +935,17 @@ class PairTable:
                                   np.ascontiguousarray(code, np.int64), np.ascontiguousarray(W, np.float64))
         self.used += self.n - n0
 
-    def consolidate(self, n_vox: int) -> None:
-        """Fold the chunk into the table and collapse background-only voxels (see ``VoxelVotes._consolidate``)."""
+    def consolidate(self, n_vox: int, collapse: bool = True, keep_vox: np.ndarray | None = None) -> None:
+        """Fold the chunk into the table and (``collapse``) collapse background-only voxels not in
+        ``keep_vox`` ((n_vox,) bool; see ``VoxelVotes._consolidate``)."""
         if self.nc == 0:
             return
         self._reserve(int(n_vox), 0)
+        kv = np.zeros(len(self.head), np.bool_)
+        if keep_vox is not None:
+            kv[: len(keep_vox)] = keep_vox
         freed = _pt_consolidate(self.ht, self.shift, self.key, self.T, self.nxt, self.head, self.cpos, self.cslot,
-                                self.C, self.nc, self.inst_vox, self.vmark)
+                                self.C, self.nc, self.inst_vox, self.vmark, bool(collapse), kv)
         _pt_unmark(self.vmark)
         self.nc = 0
         self.live = int(np.count_nonzero(self.key[: self.n] >= 0))

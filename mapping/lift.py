@@ -95,6 +95,9 @@ class LiftedPoints:
     track_ids: np.ndarray
     sizes: np.ndarray
     report: dict = field(default_factory=dict)
+    #: (M,) int32 track index of a mask within ``LiftConfig.mask_fit_px`` of a point
+    #: covered by no mask (a near miss, ``mapping.missed``), -1 none; None: not computed
+    near_track: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -196,6 +199,8 @@ class LiftedPoints:
             track_ids=parts[0].track_ids,
             sizes=parts[0].sizes,
             report=report,
+            near_track=None if all(p.near_track is None for p in parts) else np.concatenate(
+                [np.full(len(p), -1, np.int32) if p.near_track is None else p.near_track for p in parts]),
         )
 
 
@@ -487,6 +492,7 @@ class _FrameData:
         else:
             self.mpix, self.mk = np.zeros(0, np.int64), np.zeros(0, np.int32)
         self._code = None
+        self._fit = None
         self.surviving = self.valid  # pixels that passed the point filters (set by _apply_filters)
 
     @property
@@ -578,12 +584,109 @@ def _near_mask_boundary(fr: _FrameData):
     return _boundary(fr.code_map(), r) if r > 0 else None
 
 
+#: A mask looks eroded (dilated) when its silhouette steps outside (inside) it outnumber the
+#: other kinds this many times (:func:`_mask_fit`; at 1, exact masks of touching boxes were
+#: taken for dilated ones).
+FIT_MARGIN = 2.0
+
+
+def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Which masks look eroded or dilated, over the local mask codes of ``code`` (index 0
+    unused): ``(eroded (n + 1,) bool, dilation (n + 1,) int px, 0 when not dilated)``.
+
+    A silhouette is a depth step (4-neighbours more than ``jump`` apart relative to the nearer).
+    Each step near a mask is one of: across the mask's edge (an exact mask), within ``r`` px
+    inside it (of an uncovered pixel), both pixels in the mask (a dilated mask: the step is the
+    object's true edge), or within ``r`` px outside it, both pixels uncovered (an eroded mask:
+    the object goes on past the mask's edge). A mask looks eroded (dilated) when its steps
+    outside (inside) outnumber the other two kinds together ``FIT_MARGIN`` times; its dilation
+    is the median distance of its inside steps from the mask's edge. Contacts without a step
+    (an object on the table) count for none."""
+    import cv2
+
+    n = int(code.max()) if code.size else 0
+    ci = code.astype(np.int64)
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    near = cv2.dilate(code, k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(np.int64)
+    # Chebyshev distance of a covered pixel to the nearest uncovered one (1 on the mask's edge)
+    dist = np.minimum(cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3), r + 1).astype(np.int64)
+    dd = np.where(valid, d, np.nan).astype(np.float32)
+    outside, across = np.zeros(n + 1), np.zeros(n + 1)
+    depth_hist = np.zeros((n + 1) * (r + 2))
+    with np.errstate(invalid="ignore"):
+        for a, b, ca, cb, na, da, db in (
+            (dd[:, 1:], dd[:, :-1], ci[:, 1:], ci[:, :-1], near[:, 1:], dist[:, 1:], dist[:, :-1]),
+            (dd[1:, :], dd[:-1, :], ci[1:, :], ci[:-1, :], near[1:, :], dist[1:, :], dist[:-1, :]),
+        ):
+            step = np.abs(a - b) > jump * np.fmin(a, b)
+            sel = step & (ca == 0) & (cb == 0) & (na > 0)
+            outside += np.bincount(na[sel], minlength=n + 1)
+            sel = step & ((ca == 0) != (cb == 0))
+            across += np.bincount(np.maximum(ca, cb)[sel], minlength=n + 1)
+            e = np.minimum(da, db)
+            sel = step & (ca == cb) & (ca > 0) & (e <= r)
+            depth_hist += np.bincount(ca[sel] * (r + 2) + e[sel], minlength=len(depth_hist))
+    hist = depth_hist.reshape(n + 1, r + 2)
+    inside = hist.sum(axis=1)
+    dilated = inside > FIT_MARGIN * (across + outside)
+    width = np.argmax(np.cumsum(hist, axis=1) >= 0.5 * inside[:, None], axis=1)
+    return outside > FIT_MARGIN * (across + inside), np.where(dilated, width, 0)
+
+
+def _fit_radius(fr: _FrameData) -> int:
+    return int(fr.cfg.mask_fit_px)
+
+
+def _frame_mask_fit(fr: _FrameData):
+    """:func:`_mask_fit` of the frame's code map (cached on the frame), None when off."""
+    r = _fit_radius(fr)
+    if r <= 0 or not len(fr.mpix):
+        return None
+    if fr._fit is None:
+        slope = float(fr.cfg.mask_silhouette_slope) or 6.0
+        jump = fr.cfg.mask_silhouette_jump or slope / (0.5 * float(fr.K[0, 0] + fr.K[1, 1]))
+        fr._fit = _mask_fit(fr.code_map(), fr.d, fr.valid, float(jump), r)
+    return fr._fit
+
+
+def _dilated_rim(fr: _FrameData):
+    """Pixels of a mask that looks dilated (:func:`_mask_fit`) within its dilation of its edge
+    (towards uncovered pixels): they may be background, so they cast no vote for it."""
+    fit = _frame_mask_fit(fr)
+    if fit is None or not fit[1].any():
+        return None
+    import cv2
+
+    code = fr.code_map()
+    dist = cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3)
+    return (code > 0) & (dist <= fit[1][code.astype(np.int64)])
+
+
+def _near_masks(fr: _FrameData) -> np.ndarray | None:
+    """(H, W) int32: for a pixel covered by no mask, the track index of a mask within
+    ``mask_fit_px`` (Chebyshev; the best-scored on top wins, as in the code map) that
+    looks eroded (:func:`_eroded_masks`), else -1; None when off. Such a pixel is a *near miss*
+    of that mask: an eroded mask leaves a rim of its object uncovered (``mapping.missed``)."""
+    import cv2
+
+    fit = _frame_mask_fit(fr)
+    if fit is None or not fit[0].any():
+        return None
+    eroded, r, code = fit[0], _fit_radius(fr), fr.code_map()
+    near = cv2.dilate(code, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                      borderValue=0).astype(np.int64)
+    uk = np.unique(fr.mk)
+    sel = (code == 0) & (near > 0) & eroded[near]
+    return np.where(sel, uk[np.maximum(near - 1, 0)], -1).astype(np.int32)
+
+
 #: Filters that remove mask evidence, in the order they run (``boundary_mode="drop"`` also
 #: removes the points of ``mask_boundary``); a pixel is counted by the first that flags it.
 EVIDENCE_FILTERS = (
     ("mask_depth_edge", _bleeds_past_edge),
     ("mask_depth_edge", _bleeds_past_silhouette),
     ("mask_boundary", _near_mask_boundary),
+    ("mask_dilated_rim", _dilated_rim),
 )
 
 #: Filter names in the order they run; ``LiftedPoints.report`` has one count per name.
@@ -732,6 +835,12 @@ def _lift_one(
     else:
         labelled = np.ones(M, dtype=bool) if labelled_full is None else labelled_full.reshape(-1)[flat]
         rows = _mask_rows(fr, flat, labelled)
+    near_track = None
+    if masks is not None:
+        nm = _near_masks(fr)
+        if nm is not None:
+            near_track = nm.reshape(-1)[flat]
+            near_track[~labelled | (np.diff(rows.ptr) > 0)] = -1
     report["points"] = M
     return LiftedPoints(
         xyz=xyz,
@@ -750,6 +859,7 @@ def _lift_one(
         track_ids=track_ids,
         sizes=geometry.cameras.sizes,
         report=report,
+        near_track=near_track,
     )
 
 

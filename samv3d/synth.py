@@ -33,6 +33,7 @@ from samv3d.camera import pixel_rays
 from samv3d.scene import Cameras, Frames, Geometry, Scene, Tracks, check_shape, intrinsics_from_fov, look_at
 
 __all__ = [
+    "degrade_masks",
     "SynthObject",
     "SynthScene",
     "make_scene",
@@ -859,6 +860,32 @@ def make_scene(
 # --------------------------------------------------------------------------------------------
 # writing
 # --------------------------------------------------------------------------------------------
+
+
+def degrade_masks(labels: Sequence[np.ndarray], seed: int, drop: float = 0.1, radius: int = 3) -> Tracks:
+    """Imperfect masks from label maps, as a segmenter makes them: consistent ``Tracks`` where
+    each (object, view) mask is dropped with probability ``drop``, else dilated or eroded by
+    1..``radius`` px (uniform over the sign and the radius, square kernel), each mask on its own
+    (dilated masks may overlap). Deterministic in ``seed`` (two draws per object-view)."""
+    import cv2
+
+    rng = np.random.default_rng(seed * 1000 + 7)
+    ids = np.unique(np.concatenate([np.unique(m) for m in labels]))
+    ids = ids[ids > 0]
+    tr = Tracks([m.shape for m in labels], ids, None, consistent=True)
+    radii = np.r_[-radius:0, 1:radius + 1]
+    for f, lab in enumerate(labels):
+        for k, i in enumerate(ids.tolist()):
+            m = (lab == i).astype(np.uint8)
+            if not m.any():
+                continue
+            d, r = rng.random(), int(rng.choice(radii))
+            if d < drop:
+                continue
+            ker = np.ones((2 * abs(r) + 1, 2 * abs(r) + 1), np.uint8)
+            m = cv2.dilate(m, ker) if r > 0 else cv2.erode(m, ker)
+            tr.set_mask(k, f, m > 0)
+    return tr
 
 
 def write_synth(

@@ -46,6 +46,20 @@ def test_numba_fusion_is_bit_identical_to_numpy(synth_small, consistent):
 
 
 @needs_numba
+def test_numba_fusion_is_bit_identical_to_numpy_with_imperfect_masks(synth_small):
+    # eroded / dilated / dropped masks: near misses, dilated rims and the extension (mapping.missed)
+    from samv3d.synth import degrade_masks
+
+    sc = synth_small.scene
+    cfg = FuseConfig(voxel_size=0.01)
+    tr = degrade_masks(sc.labels, 3)
+    a = fuse(sc.geometry, tr, sc.frames, LiftConfig(), cfg.replace(kernel="numpy"))
+    b = fuse(sc.geometry, tr, sc.frames, LiftConfig(), cfg.replace(kernel="numba"))
+    assert a.meta["fuse"]["grown"]["grown"] > 0 and a.meta["lift"]["mask_dilated_rim"] > 0
+    _same_maps(a, b)
+
+
+@needs_numba
 def test_hash_ids_and_neighbours_match_sorted_lookup():
     rng = np.random.default_rng(0)
     from mapping.fuse import _OFFS26, pack_keys
@@ -232,6 +246,9 @@ def test_pair_table_matches_the_sorted_table_over_consolidations(flush):
         keep = ~drop[pts.mask_track] & ~(bgp[ent] & (f < 39))
         pts.mask_track, pts.mask_score = pts.mask_track[keep], pts.mask_score[keep]
         pts.mask_ptr = np.r_[0, np.cumsum(np.bincount(ent[keep], minlength=len(pts)))].astype(np.int64)
+        # near misses (mapping.missed) on some unmasked points: their voxels are never collapsed
+        i = np.arange(len(pts))
+        pts.near_track = np.where((i >= 300) & (i < 380) & (np.diff(pts.mask_ptr) == 0), f % 5, -1).astype(np.int32)
         r = reduce_batch(pts, 0.01, True, 0.5, "numpy")
         # full float64 mantissas (sums of a few float32 values are exact in any order)
         r.pair_sums[:8] *= 1.0 + 1e-3 * rng.random(r.pair_sums[:8].shape)

@@ -254,3 +254,44 @@ def test_silhouette_cut_ignores_depth_noise():
     p2 = lift(Geometry(d2[None].astype(np.float32), cams), tr, config=LiftConfig(flying_pixel_jump=0))
     idx = p2.pixel_index(0)
     assert not p2.labelled[idx[30:90, 101:120]].any() and p2.labelled[idx[30:90, 40:99]].all()
+
+
+@pytest.mark.parametrize("r, eroded, dilation", [(0, False, 0), (-2, True, 0), (2, False, 2), (-1, True, 0), (3, False, 3)])
+def test_mask_fit_finds_eroded_and_dilated_masks(r, eroded, dilation):
+    # a 10x12 box 1 m away on a wall 2 m away (a depth step all round it), masked exactly,
+    # eroded (r < 0) or dilated (r > 0) by |r| px
+    from mapping.lift import _mask_fit
+
+    d = np.full((H, W), 2.0, np.float32)
+    d[6:16, 10:22] = 1.0
+    m = np.zeros((H, W), np.uint16)
+    m[6 - r: 16 + r, 10 - r: 22 + r] = 1
+    er, dil = _mask_fit(m, d, np.ones((H, W), bool), 0.05, 3)
+    assert bool(er[1]) == eroded and int(dil[1]) == dilation, (er, dil)
+
+
+def test_eroded_mask_rim_is_a_near_miss_and_dilated_rim_casts_no_vote():
+    d = np.full((2, H, W), 2.0, np.float32)
+    d[:, 6:16, 10:22] = 1.0
+    tr = Tracks(np.tile([H, W], (2, 1)), [1, 2])
+    m = np.zeros((H, W), bool)
+    m[8:14, 12:20] = True  # frame 0: object 1 eroded by 2 px
+    tr.set_mask(0, 0, m)
+    m = np.zeros((H, W), bool)
+    m[5:17, 9:23] = True  # frame 1: object 2 dilated by 1 px
+    tr.set_mask(1, 1, m)
+    # (the silhouette cut off: it would take the dilated ring first, as a part behind the box)
+    pts = lift(_geometry(d), tr, config=LiftConfig(flying_pixel_jump=0, mask_silhouette_slope=0))
+    f0 = pts.frame == 0
+    u, v = pts.pixel[:, 0], pts.pixel[:, 1]
+    rim0 = f0 & (u >= 9) & (u < 23) & (v >= 5) & (v < 17) & ~((u >= 12) & (u < 20) & (v >= 8) & (v < 14))
+    rim0 &= (u >= 12 - 3) & (u < 20 + 3) & (v >= 8 - 3) & (v < 14 + 3)
+    assert (pts.near_track[rim0] == 0).all() and (pts.near_track[~rim0] == -1).all()
+    # the dilated mask's 1-px ring (on the wall) is unlabelled; its object pixels vote
+    f1 = pts.frame == 1
+    ring = f1 & (u >= 9) & (u < 23) & (v >= 5) & (v < 17) & ~((u >= 10) & (u < 22) & (v >= 6) & (v < 16))
+    assert not pts.labelled[ring].any() and pts.labelled[f1 & ~ring].all()
+    assert pts.report["mask_dilated_rim"] == int(ring.sum())
+    # off: no near misses, every pixel votes
+    off = lift(_geometry(d), tr, config=LiftConfig(flying_pixel_jump=0, mask_silhouette_slope=0, mask_fit_px=0))
+    assert off.near_track is None and off.labelled.all()

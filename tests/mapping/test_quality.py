@@ -122,9 +122,10 @@ def test_missing_masks_do_not_erase_objects():
 @pytest.mark.parametrize("seed", [1, 2])
 def test_degraded_masks(seed):
     # +-3 px boundary jitter, 10 % object-views dropped, 5 % of pixels flipped to a neighbour, at
-    # 640x480 with 8 views. Measured, seeds 0-5, defaults: every object >= 0.8 (worst 0.807, mean
-    # 0.914); without the silhouette cut (mask_silhouette_slope=0) the worst is 0.754 (a torus:
-    # dilated masks bleed past its tube onto the table behind). Seeds 1 and 2 hold the worst tori.
+    # 640x480 with 8 views. Measured, seeds 0-5, defaults: every object >= 0.85 (worst 0.857, mean
+    # 0.944; 0.807 / 0.914 before the mask-fit rule and mapping.missed); before those, without the
+    # silhouette cut (mask_silhouette_slope=0) the worst was 0.754 (a torus: dilated masks bleed
+    # past its tube onto the table behind). Seeds 1 and 2 held the worst tori.
     s = _scene(seed, size=(480, 640), views=8)
     sc = s.scene
     tr = Tracks.from_label_maps(degrade(sc.labels, seed))
@@ -135,15 +136,33 @@ def test_degraded_masks(seed):
 
 
 def test_degraded_masks_low_resolution():
-    # the same noise at 320x240 is twice as strong relative to the objects: the bar is NOT met
-    # there (seeds 0-5: mean 0.869, worst 0.720, a small sphere eroded in 5 of its 7 kept views);
-    # this pins what is achieved and that the silhouette cut helps
+    # the same noise at 320x240 is twice as strong relative to the objects. Seeds 0-2, 8 views,
+    # mean / worst: 0.932 / 0.889, 0.902 / 0.787, 0.889 / 0.749 with the mask-fit
+    # rule and the extension over unopposed voxels (mapping.missed); 0.873 / 0.782, 0.855 / 0.762,
+    # 0.845 / 0.720 without (LiftConfig.mask_fit_px=0, FuseConfig.grow_iterations=0)
     s = _scene(0, size=(240, 320), views=8)
     sc = s.scene
     tr = Tracks.from_label_maps(degrade(sc.labels, 0))
     m = fuse(sc.geometry, tr, sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
-    base = fuse(sc.geometry, tr, sc.frames, LiftConfig(mask_silhouette_slope=0), FuseConfig(voxel_size=VS))
+    base = fuse(sc.geometry, tr, sc.frames, LiftConfig(mask_fit_px=0), FuseConfig(voxel_size=VS, grow_iterations=0))
     iou, iou0 = best_ious(s, m), best_ious(s, base)
     v, v0 = np.array(list(iou.values())), np.array(list(iou0.values()))
-    assert v.mean() >= 0.85 and v.min() >= 0.7, iou
-    assert v.mean() > v0.mean() + 0.005 and v.min() > v0.min() + 0.02, (iou, iou0)
+    assert v.mean() >= 0.9 and v.min() >= 0.85, iou
+    assert v.mean() > v0.mean() + 0.02 and v.min() > v0.min() + 0.05, (iou, iou0)
+
+
+@pytest.mark.parametrize("seed", [6, 8])
+def test_eroded_and_missed_masks(seed):
+    # issue 16: masks per (object, view) 10 % dropped, else dilated or eroded by 1-3 px
+    # (samv3d.synth.degrade_masks), 320x240, 6 views. Seeds 6 / 8, mean / worst object: 0.935 /
+    # 0.876, 0.931 / 0.855; before the mask-fit rule and the extension over unopposed voxels
+    # 0.832 / 0.765, 0.814 / 0.733 (views that eroded a mask voted background on its rim, and
+    # voxels only such views saw were lost; dilated rims bled onto the table)
+    from samv3d.synth import degrade_masks, make_scene
+
+    s = make_scene(views=6, objects=5, seed=seed, size=(240, 320), touching=seed % 2 == 1)
+    sc = s.scene
+    m = fuse(sc.geometry, degrade_masks(sc.labels, seed), sc.frames, LiftConfig(), FuseConfig(voxel_size=VS))
+    iou = np.array(list(best_ious(s, m).values()))
+    assert iou.min() >= 0.82 and iou.mean() >= 0.9, iou
+    assert m.meta["fuse"]["grown"]["grown"] > 0 and m.meta["lift"]["mask_dilated_rim"] > 0
