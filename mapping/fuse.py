@@ -1170,7 +1170,7 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
         out = MapPoints(*_kernels().part_points(part, is_win, iv, ic, iP, vsum, row_share, win.score, win.denominator,
                                                 cfg.part_share is not None, frac))
         frep["minority_parts"] = int(np.count_nonzero(part) - is_win.sum())
-        return out
+        return _grown_rest(out, win)
     pr = np.flatnonzero(part)
     p_vox, p_grp = iv[pr], ic[pr] - 1
     p_sum = iP[1:8, pr]  # x y z r g b n
@@ -1184,16 +1184,24 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
     rest_ok = (rest[6] > 0.5) & (~has_part | ((cfg.part_share is not None) & (rest[6] >= frac * vsum[6])))
     rv = np.flatnonzero(rest_ok)
     frep["minority_parts"] = int(len(pr) - is_win.sum())
-    return MapPoints(
+    return _grown_rest(MapPoints(
         vox=np.concatenate([p_vox, rv]),
-        # the rest of a voxel grown into an object (no instance row: mapping.missed) is the object's
-        group=np.concatenate([p_grp, np.where((win.row[rv] < 0) & (win.label[rv] > 0), win.label[rv] - 1, -1)]),
+        group=np.concatenate([p_grp, np.full(len(rv), -1, np.int64)]),
         sums=np.concatenate([p_sum, rest[:, rv]], axis=1),
         score=np.concatenate([row_share[pr], win.score[rv]]),
         win_weight=np.concatenate([iw[pr], np.zeros(len(rv))]),
         denominator=np.concatenate([np.where(is_win[pr], win.denominator[p_vox], iw[pr] / np.maximum(row_share[pr], 1e-12)),
                                     np.zeros(len(rv))]),
-    )
+    ), win)
+
+
+def _grown_rest(pts: MapPoints, win: Winners) -> MapPoints:
+    """The rest point of a voxel that an object was extended over (a label with no winning
+    instance row, ``mapping.missed``) is that object's."""
+    g = (pts.group < 0) & (win.row[pts.vox] < 0) & (win.label[pts.vox] > 0)
+    if not g.any():
+        return pts
+    return pts._replace(group=np.where(g, win.label[pts.vox] - 1, pts.group))
 
 
 def _split(acc: "VoxelVotes", pts: MapPoints, n_groups: int, cfg: FuseConfig, frep: dict) -> tuple[MapPoints, dict]:
