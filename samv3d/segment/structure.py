@@ -350,7 +350,6 @@ def guess_roles(segments: list[dict], graph, seg: np.ndarray, up: np.ndarray, ca
                 horizontal_deg: float = 20.0) -> None:
     """Add ``"role"`` and ``"height"`` (mean height along ``up``) to every segment in place."""
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
-    cam_lo = float(np.min(camera_heights)) if len(camera_heights) else np.inf
     cam_hi = float(np.max(camera_heights)) if len(camera_heights) else -np.inf
     cos_h = np.cos(np.radians(horizontal_deg))
     heights = []
@@ -452,32 +451,6 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
             sel[np.nonzero(mem)[0][good & (np.abs(e) < 2.5 * s)]] = True
     e_out[sub], s_out[sub] = e, s
     return e_out, s_out
-    lo = uv[mem].min(0) - window * cell  # the fits reach ``window`` cells beyond the segment
-    uv = uv - lo
-    ij = np.floor(uv / cell).astype(np.int64)
-    shape = ij[mem].max(0) + 1 + window
-    inside = np.all((ij >= 0) & (ij < shape), 1)
-    flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
-    sel = mem & inside
-    for it in range(passes):
-        x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
-        M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
-        Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
-        Gm = _box_sum(Gm.reshape(shape[0], shape[1], 10), window).reshape(-1, 10)
-        A = Gm[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
-        b = Gm[:, 6:9]
-        ok = Gm[:, 0] >= min_voxels
-        A[~ok] = np.eye(3)
-        b = np.where(ok[:, None], b, 0.0)
-        coef = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
-        sse = Gm[:, 9] - 2 * np.einsum("ij,ij->i", coef, b) + np.einsum("ij,ijk,ik->i", coef, A, coef)
-        rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(Gm[:, 0], 1.0))
-        c = coef[flat]
-        good = inside & ok[flat]
-        e = np.where(good, r - (c[:, 0] + c[:, 1] * uv[:, 0] + c[:, 2] * uv[:, 1]), np.nan)
-        s = np.where(good, np.maximum(rms[flat], floor), np.nan)
-        sel = mem & good & (np.abs(e) < 2.5 * s)
-    return e, s
 
 
 def absorb_atoms(graph, seg: np.ndarray, segments: list[dict], voxels: np.ndarray, atom: np.ndarray, supports: list,
