@@ -83,6 +83,10 @@ def _interrupt_when_first_done(batch_json: Path, stop: threading.Event, log: dic
 
 
 def main(work: Path) -> None:
+    # Ctrl-C as in a terminal: a parent that ignores SIGINT (a CI step started with ``&`` by a
+    # non-interactive shell) passes SIG_IGN on, and Python then installs no KeyboardInterrupt
+    # handler, so the resume scenario's self-sent SIGINT would do nothing
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     spec = json.loads((work / "spec.json").read_text())
     res: dict = {"steps": {}}
     loopback_up()

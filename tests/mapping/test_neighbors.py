@@ -93,7 +93,8 @@ def test_frustum_cull_keeps_every_frame_that_sees_a_point():
 
 
 _CHILD = r"""
-import sys, numpy as np
+import signal, sys, numpy as np
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, whatever the parent ignores
 from samv3d.synth import make_scene
 from samv3d.scene import Tracks
 from mapping.fuse import fuse
