@@ -18,19 +18,10 @@ import threading
 
 import numpy as np
 
+from samv3d.jit import HAVE_NUMBA as _HAVE
+from samv3d.jit import njit as _njit
+
 __all__ = ["available", "VoxelHash", "neighbour_ids", "scatter_add_rows", "merge_sorted", "reduce_sorted"]
-
-try:  # pragma: no cover - exercised where numba is installed
-    import numba as _nb
-
-    _njit = _nb.njit(cache=True, nogil=True)
-    _HAVE = True
-except ImportError:  # pragma: no cover
-    _nb = None
-    _HAVE = False
-
-    def _njit(f):
-        return f
 
 
 _AX = (1 << 21) - 1

@@ -15,19 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from samv3d.jit import HAVE_NUMBA as _HAVE
+from samv3d.jit import njit as _njit
+
 __all__ = ["available", "project_cull", "splat_keys"]
-
-try:  # pragma: no cover - exercised where numba is installed
-    import numba as _nb
-
-    _njit = _nb.njit(cache=True, nogil=True)
-    _HAVE = True
-except ImportError:  # pragma: no cover
-    _nb = None
-    _HAVE = False
-
-    def _njit(f):
-        return f
 
 
 def available() -> bool:
