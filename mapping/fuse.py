@@ -553,7 +553,7 @@ class VoxelVotes:
         k, w = _reduce(np.concatenate(self._vk), np.concatenate(self._vw, axis=1), self.kernel)
         self._vk, self._vw, self._buffered = [], [], 0
         if len(self._tab_k):
-            k, w = _merge_sorted(self._tab_k, self._tab_w, k, w, self.kernel)
+            k, w = _merge_sorted(self._tab_k, self._tab_w, k, w)
         if not collapse:
             self._tab_k, self._tab_w = k, w
             return
@@ -604,12 +604,10 @@ class VoxelVotes:
         return np.clip(np.rint(c), 0, 255).astype(np.uint8)
 
 
-def _merge_sorted(ka: np.ndarray, wa: np.ndarray, kb: np.ndarray, wb: np.ndarray,
-                  kernel: str = "numpy") -> tuple[np.ndarray, np.ndarray]:
+def _merge_sorted(ka: np.ndarray, wa: np.ndarray, kb: np.ndarray, wb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Merge two sorted unique key tables with (C, R) payloads: equal keys add, new keys insert.
-    ``wa`` may be updated in place where keys match."""
-    if kernel == "numba":
-        return _kernels().merge_sorted(ka, wa, kb, wb)
+    ``wa`` may be updated in place where keys match. The numpy path's vote table only: with
+    numba kernels the table is a :class:`mapping.kernels.PairTable`."""
     pos = np.searchsorted(ka, kb)
     hit = np.zeros(len(kb), dtype=bool)
     inr = pos < len(ka)

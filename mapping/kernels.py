@@ -9,7 +9,8 @@ number of threads. ``available()`` says whether numba imports; ``FuseConfig.kern
   sorted key array that takes an ``np.insert`` per frame);
 - :func:`neighbour_ids`: the 26 grid neighbours of voxels through the hash;
 - :func:`scatter_add_rows`: per-voxel running sums;
-- :func:`merge_sorted` / :func:`reduce_sorted`: the vote table's consolidation.
+- :func:`reduce_sorted`: per-(voxel, code) sums when rows are relabelled
+  (``InstanceRows.remap``); the streaming vote table itself is :class:`PairTable`.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "VoxelHash", "neighbour_ids", "scatter_add_rows", "merge_sorted", "reduce_sorted"]
+__all__ = ["available", "VoxelHash", "neighbour_ids", "scatter_add_rows", "reduce_sorted"]
 
 
 _AX = (1 << 21) - 1
@@ -190,51 +191,6 @@ def scatter_add_rows(dst: np.ndarray, ids: np.ndarray, src: np.ndarray) -> None:
         _scatter_add(dst.reshape(-1, 1), ids, src.reshape(1, -1), True)
     else:
         _scatter_add(dst, ids, src, True)
-
-
-@_njit
-def _merge(ka, wa, kb, wb):
-    na, nb = len(ka), len(kb)
-    C = wa.shape[0]
-    n = 0
-    i = j = 0
-    while i < na and j < nb:  # count the union first
-        if ka[i] < kb[j]:
-            i += 1
-        elif ka[i] > kb[j]:
-            j += 1
-        else:
-            i += 1
-            j += 1
-        n += 1
-    n += (na - i) + (nb - j)
-    ko = np.empty(n, np.int64)
-    wo = np.empty((C, n), np.float64)
-    i = j = o = 0
-    while i < na or j < nb:
-        if j >= nb or (i < na and ka[i] < kb[j]):
-            ko[o] = ka[i]
-            for c in range(C):
-                wo[c, o] = wa[c, i]
-            i += 1
-        elif i >= na or ka[i] > kb[j]:
-            ko[o] = kb[j]
-            for c in range(C):
-                wo[c, o] = wb[c, j]
-            j += 1
-        else:
-            ko[o] = ka[i]
-            for c in range(C):
-                wo[c, o] = wa[c, i] + wb[c, j]
-            i += 1
-            j += 1
-        o += 1
-    return ko, wo
-
-
-def merge_sorted(ka: np.ndarray, wa: np.ndarray, kb: np.ndarray, wb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Merge two sorted unique key tables with (C, R) float64 payloads: equal keys add."""
-    return _merge(ka, np.ascontiguousarray(wa), kb, np.ascontiguousarray(wb))
 
 
 @_njit

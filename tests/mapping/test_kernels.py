@@ -86,8 +86,8 @@ def test_hash_ids_and_neighbours_match_sorted_lookup():
 
 
 @needs_numba
-def test_merge_and_reduce_match_numpy():
-    from mapping.fuse import _merge_sorted, _reduce
+def test_reduce_matches_numpy():
+    from mapping.fuse import _reduce
 
     rng = np.random.default_rng(1)
     k = rng.integers(0, 300, 2000)
@@ -96,11 +96,6 @@ def test_merge_and_reduce_match_numpy():
     kb, wb = _reduce(k, w, "numba")
     np.testing.assert_array_equal(ka, kb)
     np.testing.assert_array_equal(wa, wb)
-    k2, w2 = _reduce(rng.integers(200, 600, 500), rng.normal(size=(9, 500)))
-    ma, mwa = _merge_sorted(ka, wa.copy(), k2, w2, "numpy")
-    mb, mwb = _merge_sorted(kb, wb.copy(), k2, w2, "numba")
-    np.testing.assert_array_equal(ma, mb)
-    np.testing.assert_array_equal(mwa, mwb)
 
 
 def test_fusion_without_numba_takes_the_numpy_path():
