@@ -76,11 +76,15 @@ class VoxelGraph:
 
     @classmethod
     def build(cls, xyz: np.ndarray, lab: np.ndarray, sigma: np.ndarray, view: np.ndarray, size: float,
-              origin: np.ndarray | None = None) -> "VoxelGraph":
+              origin: np.ndarray | None = None, kernel: bool | None = None) -> "VoxelGraph":
         """Voxelise ``xyz`` (M, 3) with colours ``lab`` (M, 3), noise ``sigma`` (M,) and unit
-        point-to-camera directions ``view`` (M, 3)."""
-        from mapping.fuse import pack_keys
+        point-to-camera directions ``view`` (M, 3). ``kernel``: the compiled sums and neighbour
+        look-ups (``segment.kernels``, default where numba imports) or the numpy reference (the
+        same graph, bit for bit)."""
+        from mapping.fuse import pack_keys, unpack_keys
+        from samv3d.segment import kernels as K
 
+        use_kernel = K.HAVE_NUMBA if kernel is None else bool(kernel)
         xyz = np.asarray(xyz, np.float64)
         if xyz.ndim != 2 or xyz.shape[1] != 3:
             raise ValueError(f"xyz must have shape (M, 3), got {xyz.shape}")
@@ -90,36 +94,44 @@ class VoxelGraph:
         keys, inv = np.unique(keys_p, return_inverse=True)
         inv = inv.reshape(-1)
         V = len(keys)
-        first = np.full(V, len(keys_p), np.int64)
-        np.minimum.at(first, inv, np.arange(len(keys_p)))
-        ijk = ijk_p[first]
-        cnt = np.bincount(inv, minlength=V).astype(np.int64)
-
-        def vsum(a):
-            return np.bincount(inv, weights=a, minlength=V)
-
+        ijk = unpack_keys(keys)  # = the coordinates of each voxel's points
         c = xyz - origin  # raw moments about the origin (float64: exact enough at room scale)
-        S1 = np.stack([vsum(c[:, k]) for k in range(3)], 1)
         pairs = [(0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)]
-        S2 = np.stack([vsum(c[:, a] * c[:, b]) for a, b in pairs], 1)
+        if use_kernel:
+            cnt, Sk = K.voxel_sums(inv, c, lab, sigma, view, V)
+            S1, S2, lab_s, sig_s, vdir = Sk[:, 0:3], Sk[:, 3:9], Sk[:, 9:12], Sk[:, 12], Sk[:, 13:16]
+            e = K.half_neighbours(keys, HALF_OFFSETS) if V else np.zeros((0, 2), np.int64)
+        else:
+            cnt = np.bincount(inv, minlength=V).astype(np.int64)
+
+            def vsum(a):
+                return np.bincount(inv, weights=a, minlength=V)
+
+            S1 = np.stack([vsum(c[:, k]) for k in range(3)], 1)
+            S2 = np.stack([vsum(c[:, a] * c[:, b]) for a, b in pairs], 1)
+            lab_s = np.stack([vsum(lab[:, k]) for k in range(3)], 1)
+            sig_s = vsum(np.asarray(sigma, np.float64))
+            vdir = np.stack([vsum(view[:, k]) for k in range(3)], 1)
+            # edges over the 13 half offsets
+            rows, cols = [], []
+            for off in HALF_OFFSETS:
+                j = _lookup(keys, np.arange(V), pack_keys(ijk + off))
+                ok = j >= 0
+                rows.append(np.nonzero(ok)[0])
+                cols.append(j[ok])
+            e = np.stack([np.concatenate(rows), np.concatenate(cols)], 1) if V else np.zeros((0, 2), np.int64)
         mean = S1 / cnt[:, None] + origin
-        lab_m = np.stack([vsum(lab[:, k]) for k in range(3)], 1) / cnt[:, None]
-        sig = vsum(np.asarray(sigma, np.float64)) / cnt
-        vdir = np.stack([vsum(view[:, k]) for k in range(3)], 1)
-        # edges over the 13 half offsets
-        rows, cols = [], []
-        for off in HALF_OFFSETS:
-            j = _lookup(keys, np.arange(V), pack_keys(ijk + off))
-            ok = j >= 0
-            rows.append(np.nonzero(ok)[0])
-            cols.append(j[ok])
-        e = np.stack([np.concatenate(rows), np.concatenate(cols)], 1) if V else np.zeros((0, 2), np.int64)
+        lab_m = lab_s / cnt[:, None]
+        sig = sig_s / cnt
         # 3x3x3 patch moments: own + the neighbours' (raw moments simply add)
         W10 = np.concatenate([cnt[:, None], S1, S2], 1).astype(np.float64)
-        acc = W10.copy()
-        for a, b in ((e[:, 0], e[:, 1]), (e[:, 1], e[:, 0])):
-            for k in range(10):
-                acc[:, k] += np.bincount(a, weights=W10[b, k], minlength=V)
+        if use_kernel:
+            acc = K.patch_moments(W10, e)
+        else:
+            acc = W10.copy()
+            for a, b in ((e[:, 0], e[:, 1]), (e[:, 1], e[:, 0])):
+                for k in range(10):
+                    acc[:, k] += np.bincount(a, weights=W10[b, k], minlength=V)
         N, P1, P2 = acc[:, 0], acc[:, 1:4], acc[:, 4:]
         mu = P1 / N[:, None]
         C = np.empty((V, 3, 3))

@@ -1,0 +1,231 @@
+"""Compiled kernels of the geometric segmenter (numba through ``samv3d.jit``).
+
+Each kernel that replaces a numpy computation of the segmenter keeps that computation as its
+reference (used when numba does not import) and gives the same bits: the same float64 operations
+in the same order, integer results otherwise (tested in ``tests/segment/test_segment_kernels.py``).
+The kernels are serial, so results never depend on the number of threads.
+
+- :func:`frame_labels`: one frame's full-resolution label map by one voxel look-up per pixel
+  (unprojection, voxel key and hash probe fused), the stride fill, and each label's bounding box;
+- :func:`patch_moments`: the 3x3x3-patch raw moments of the voxel graph (edge sums in edge order);
+- :func:`half_neighbours`: the 13 forward grid neighbours of each voxel by a merge walk over
+  the sorted keys;
+- :func:`voxel_sums`: per-voxel sums of the lifted points' moments, colour, noise and view.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mapping.kernels import VoxelHash, _vslot
+from samv3d.jit import HAVE_NUMBA, njit
+
+__all__ = ["HAVE_NUMBA", "voxel_hash", "frame_labels", "patch_moments", "half_neighbours"]
+
+_OFF = 1 << 20  # mapping.fuse.pack_keys' offset (21 bits per axis)
+
+
+def voxel_hash(keys: np.ndarray) -> VoxelHash:
+    """Hash of unique packed keys: key -> its index in ``keys``."""
+    h = VoxelHash(2 * len(keys) + 2)
+    h.insert(np.ascontiguousarray(keys, np.int64))
+    return h
+
+
+@njit
+def _probe(tk, tv, shift, q):
+    mask = len(tk) - 1
+    h = _vslot(q, shift)
+    while True:
+        t = tk[h]
+        if t == -1:
+            return -1
+        if t == q:
+            return tv[h]
+        h = (h + 1) & mask
+
+
+@njit
+def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n_ids, labels, box):
+    H, W = depth.shape
+    lim = float(1 << 20)
+    for v in range(H):
+        for u in range(W):
+            d = depth[v, u]
+            lab = 0
+            if np.isfinite(d) and d > 0:
+                z = np.float64(d)
+                ok = True
+                q = 0
+                for i in range(3):
+                    # mapping.camera.unproject_pixels: ((R[i,0] xn) + (R[i,1] yn)) + R[i,2], * z, + t
+                    p = (R[i, 0] * xn[u] + R[i, 1] * yn[v]) + R[i, 2]
+                    p = p * z + t[i]
+                    f = np.floor((p - lo[i]) / vs)
+                    if not (f >= 0.0 and f < lim):
+                        ok = False
+                        break
+                    q = (q << 21) | (np.int64(f) + _OFF)
+                if ok:
+                    j = _probe(tk, tv, shift, q)
+                    if j >= 0:
+                        lab = voxel_id[j]
+            labels[v, u] = lab
+    if s > 1:
+        # pixels whose own voxel holds no lifted point take the label of their cell's lifted
+        # pixel (its first row and column) when the depths agree within 3 sigma (or one voxel);
+        # in place: a lifted pixel is its own fill source, so it never changes
+        for v in range(H):
+            for u in range(W):
+                if labels[v, u] != 0:
+                    continue
+                d = depth[v, u]
+                if not (np.isfinite(d) and d > 0):
+                    continue
+                cv, cu = (v // s) * s, (u // s) * s
+                ul = labels[cv, cu]
+                if ul <= 0:
+                    continue
+                tol = max(a3 * np.float64(d) * np.float64(d), vs)
+                if abs(d - depth[cv, cu]) < tol:
+                    labels[v, u] = ul
+    for i in range(n_ids + 1):
+        box[i, 0] = H
+        box[i, 1] = -1
+        box[i, 2] = W
+        box[i, 3] = -1
+    for v in range(H):
+        for u in range(W):
+            lab = labels[v, u]
+            if lab > 0:
+                if v < box[lab, 0]:
+                    box[lab, 0] = v
+                if v > box[lab, 1]:
+                    box[lab, 1] = v
+                if u < box[lab, 2]:
+                    box[lab, 2] = u
+                if u > box[lab, 3]:
+                    box[lab, 3] = u
+
+
+def frame_labels(depth, xn, yn, world_from_cam, lo, vs, h: VoxelHash, voxel_id, s: int, noise_f: float, n_ids: int):
+    """One frame's (H, W) int64 label map (``voxel_id`` of the voxel each valid pixel's world
+    point falls in, 0 where none; with ``s > 1`` unlabelled pixels take their ``s x s`` cell's
+    lifted pixel's label when the depths agree within ``max(3 noise_f z^2, vs)``) and the
+    (n_ids + 1, 4) inclusive bounding box ``(v0, v1, u0, u1)`` of each label (``v1 = -1``: absent).
+    Equals the numpy path of ``geometric._frame_masks`` bit for bit."""
+    depth = np.ascontiguousarray(depth)
+    H, W = depth.shape
+    labels = np.empty((H, W), np.int64)
+    box = np.empty((n_ids + 1, 4), np.int64)
+    wfc = np.asarray(world_from_cam, np.float64)
+    _frame_labels(depth, np.ascontiguousarray(xn, np.float64), np.ascontiguousarray(yn, np.float64),
+                  np.ascontiguousarray(wfc[:3, :3]), np.ascontiguousarray(wfc[:3, 3]), np.asarray(lo, np.float64),
+                  float(vs), h.tk, h.tv, h.shift, np.ascontiguousarray(voxel_id, np.int64), int(s),
+                  float(3 * np.float64(noise_f)), int(n_ids), labels, box)
+    return labels, box
+
+
+@njit
+def _voxel_sums(inv, c, lab, sigma, view, V):
+    # per-voxel sums in point order (np.bincount's order): count, S1 (3), S2 (6: xx xy xz yy yz zz),
+    # lab (3), sigma, view (3)
+    cnt = np.zeros(V, np.int64)
+    S = np.zeros((V, 16))
+    for i in range(len(inv)):
+        v = inv[i]
+        cnt[v] += 1
+        x, y, z = c[i, 0], c[i, 1], c[i, 2]
+        S[v, 0] += x
+        S[v, 1] += y
+        S[v, 2] += z
+        S[v, 3] += x * x
+        S[v, 4] += x * y
+        S[v, 5] += x * z
+        S[v, 6] += y * y
+        S[v, 7] += y * z
+        S[v, 8] += z * z
+        S[v, 9] += np.float64(lab[i, 0])
+        S[v, 10] += np.float64(lab[i, 1])
+        S[v, 11] += np.float64(lab[i, 2])
+        S[v, 12] += sigma[i]
+        S[v, 13] += view[i, 0]
+        S[v, 14] += view[i, 1]
+        S[v, 15] += view[i, 2]
+    return cnt, S
+
+
+def voxel_sums(inv, c, lab, sigma, view, V: int):
+    """(cnt (V,) int64, sums (V, 16)): per voxel ``inv`` the number of points and the sums of
+    ``c`` (3), its products xx xy xz yy yz zz (6), ``lab`` (3), ``sigma`` (1) and ``view`` (3),
+    each added in point order (``np.bincount``'s bits)."""
+    return _voxel_sums(np.ascontiguousarray(inv, np.int64), np.ascontiguousarray(c, np.float64),
+                       np.ascontiguousarray(lab), np.ascontiguousarray(sigma, np.float64),
+                       np.ascontiguousarray(view, np.float64), int(V))
+
+
+@njit
+def _half_neighbours(keys, offs):
+    # keys sorted and unique: within one offset, a neighbour's key keys[i] + delta grows with i
+    # (no field carries while every coordinate stays in range), so one forward walk finds them
+    V = len(keys)
+    O = len(offs)
+    nb = np.full((O, V), -1, np.int64)
+    n = 0
+    for o in range(O):
+        j = 0
+        for i in range(V):
+            k = keys[i]
+            qx = ((k >> 42) & 0x1FFFFF) + offs[o, 0]
+            qy = ((k >> 21) & 0x1FFFFF) + offs[o, 1]
+            qz = (k & 0x1FFFFF) + offs[o, 2]
+            if not (0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF):
+                continue
+            q = (qx << 42) | (qy << 21) | qz
+            while j < V and keys[j] < q:
+                j += 1
+            if j < V and keys[j] == q:
+                nb[o, i] = j
+                n += 1
+    e = np.empty((n, 2), np.int64)
+    t = 0
+    for o in range(O):  # offset by offset, voxels in order: the numpy path's edge order
+        for i in range(V):
+            j = nb[o, i]
+            if j >= 0:
+                e[t, 0] = i
+                e[t, 1] = j
+                t += 1
+    return e
+
+
+def half_neighbours(keys: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(E, 2) edges ``(i, j)`` of the sorted unique packed ``keys``: voxel ``j`` is voxel ``i``'s
+    grid neighbour at one of ``offsets`` (O, 3) (each offset's neighbour keys ascend with ``i``:
+    one merge walk per offset); offset by offset, ``i`` increasing within each."""
+    keys = np.ascontiguousarray(keys, np.int64)
+    if len(keys) > 1 and not (keys[1:] > keys[:-1]).all():
+        raise ValueError("half_neighbours: keys must be sorted and unique")
+    return _half_neighbours(keys, np.ascontiguousarray(offsets, np.int64))
+
+
+@njit
+def _patch_moments(W10, e):
+    V, C = W10.shape
+    acc = W10.copy()
+    for d in range(2):  # as np.bincount(a, W10[b, k]) added to acc, one direction then the other
+        T = np.zeros((V, C))
+        for t in range(len(e)):
+            a, b = e[t, d], e[t, 1 - d]
+            for k in range(C):
+                T[a, k] += W10[b, k]
+        for v in range(V):
+            for k in range(C):
+                acc[v, k] += T[v, k]
+    return acc
+
+
+def patch_moments(W10: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """``W10`` (V, C) plus the sums of its rows over each voxel's edge neighbours, first over
+    ``edges[:, 1]`` at ``edges[:, 0]``, then the other way (the numpy path's bits)."""
+    return _patch_moments(np.ascontiguousarray(W10, np.float64), np.ascontiguousarray(edges, np.int64))

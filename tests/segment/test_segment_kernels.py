@@ -1,0 +1,69 @@
+"""The geometric segmenter's compiled kernels give the numpy reference's bits."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from samv3d.segment import geometric as G
+from samv3d.segment import kernels as K
+from samv3d.segment.voxel_graph import VoxelGraph
+
+pytestmark = pytest.mark.skipif(not K.HAVE_NUMBA, reason="numba not installed: only the numpy path runs")
+
+
+@pytest.fixture(scope="module")
+def noisy_scene():
+    """A synthetic room with Kinect-like depth noise (ragged boundaries, scattered voxels)."""
+    from samv3d.synth import make_scene
+
+    s = make_scene(views=4, objects=4, seed=5, size=(96, 128)).scene
+    rng = np.random.default_rng(1)
+    d = s.geometry.depth
+    noisy = np.where(d > 0, d + rng.normal(size=d.shape).astype(np.float32) * 0.003 * d * d, d)
+    noisy[:, ::7, ::11] = 0.0  # holes
+    return dataclasses.replace(s.geometry, depth=noisy.astype(np.float32)), s.frames.images
+
+
+def _same(a, b, name=""):
+    a, b = np.asarray(a), np.asarray(b)
+    assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
+
+
+def test_voxel_graph_kernel_matches_numpy():
+    rng = np.random.default_rng(0)
+    M = 20000
+    xyz = np.concatenate([rng.uniform(0, 0.3, (M // 2, 3)), rng.normal(0.5, 0.05, (M // 2, 3))])
+    lab = rng.uniform(0, 100, (M, 3)).astype(np.float32)
+    sigma = rng.uniform(1e-3, 5e-3, M)
+    view = rng.normal(size=(M, 3))
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    a = VoxelGraph.build(xyz, lab, sigma, view, 0.02, kernel=False)
+    b = VoxelGraph.build(xyz, lab, sigma, view, 0.02, kernel=True)
+    assert len(a.edges) > 0
+    for f in dataclasses.fields(VoxelGraph):
+        _same(getattr(a, f.name), getattr(b, f.name), f.name)
+
+
+def test_half_neighbours_wants_sorted_keys():
+    with pytest.raises(ValueError):
+        K.half_neighbours(np.array([5, 3], np.int64), np.array([[0, 0, 1]]))
+
+
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_frame_masks_kernel_matches_numpy(noisy_scene, stride):
+    geometry, images = noisy_scene
+    cfg = G.GeometricConfig(stride=stride)
+    graph, noise, s, lo, vs = G._voxel_graph(geometry, cfg, images, None)
+    seg, segments, up = G._structure(graph, geometry, cfg, True, vs)
+    obj = G._objects(graph, seg, segments, up, cfg, True, vs, {})
+    ids = G._assign_ids(obj, seg, segments, cfg)
+    a = G._frame_masks(geometry, graph, ids, noise, s, lo, vs, False, kernel=False)
+    b = G._frame_masks(geometry, graph, ids, noise, s, lo, vs, False, kernel=True)
+    assert list(a._crops) == list(b._crops) and len(a._crops) > 0
+    for key, ca in a._crops.items():
+        cb = b._crops[key]
+        assert (ca.y0, ca.x0) == (cb.y0, cb.x0), key
+        _same(ca.mask, cb.mask, key)
