@@ -502,44 +502,72 @@ def _assign_ids(obj: np.ndarray, seg: np.ndarray, segments: list, config: Geomet
     return _Ids(voxel_id, kinds, n_obj, n_struct, sizes[order].astype(int).tolist(), dropped, capped)
 
 
-def _frame_masks(geometry: Geometry, graph, ids: _Ids, noise, s: int, lo, vs: float, progress: bool) -> Tracks:
+def _frame_masks(geometry: Geometry, graph, ids: _Ids, noise, s: int, lo, vs: float, progress: bool,
+                 kernel: bool | None = None) -> Tracks:
     """Step 5: every frame's own full-resolution pixels looked up in the voxels (its depth is the
-    z-buffer); with a stride, unlifted pixels take their cell's label where the depths agree."""
+    z-buffer); with a stride, unlifted pixels take their cell's label where the depths agree.
+
+    ``kernel``: the compiled per-pixel look-up (``segment.kernels.frame_labels``, default where
+    numba imports) or the numpy reference (same masks, bit for bit)."""
+    from samv3d.scene import _Crop
+    from samv3d.segment import kernels as K
+
     n, H, W = geometry.depth.shape
     n_obj = ids.n_objects
     all_ids = np.arange(1, n_obj + 1 + ids.n_structure)
     score = np.r_[np.ones(n_obj), np.full(ids.n_structure, 0.5)].astype(np.float32)
     tracks = Tracks(np.tile([H, W], (n, 1)), all_ids, score)
+    use_kernel = K.HAVE_NUMBA if kernel is None else bool(kernel)
+    h = K.voxel_hash(graph.keys) if use_kernel else None
     frames = range(n)
     if progress:
         from tqdm import tqdm
 
         frames = tqdm(frames, desc="geometric masks", unit="frame")
+    from samv3d.camera import RayTables
+
+    tables = RayTables()
     for f in frames:
-        pw = geometry.cameras.unproject_depth(geometry.depth[f], f).reshape(-1, 3)
-        ok = np.nonzero(np.isfinite(pw[:, 0]))[0]
-        fi = np.floor((pw[ok] - lo) / vs).astype(np.int64)
-        inb = np.all((fi >= 0) & (fi < (1 << 20)), axis=1)
-        vid = graph.lookup(np.where(inb[:, None], fi, 0))
-        vid[~inb] = -1
-        lab_px = np.zeros(H * W, np.int64)
-        hit = vid >= 0
-        lab_px[ok[hit]] = ids.voxel_id[vid[hit]]
-        labels = lab_px.reshape(H, W)
-        if s > 1:
-            # pixels whose own voxel holds no lifted point (noise scatters a ray's depth over
-            # several voxels): the label of the lifted pixel of their s x s cell, when its depth
-            # agrees within 3 sigma (or one voxel)
-            d = geometry.depth[f]
-            up_l = np.repeat(np.repeat(labels[::s, ::s], s, 0), s, 1)[:H, :W]
-            up_z = np.repeat(np.repeat(d[::s, ::s], s, 0), s, 1)[:H, :W]
-            tol = np.maximum(3 * noise[f] * d * d, vs)
-            fill = (labels == 0) & (up_l > 0) & np.isfinite(d) & (d > 0) & (np.abs(d - up_z) < tol)
-            labels = np.where(fill, up_l, labels)
-        present = np.unique(labels)
-        for o in present[present > 0]:
-            tracks.set_mask(int(o) - 1, f, labels == o)
+        cams = geometry.cameras
+        rays = tables.rays(cams.K[f], H, W) if use_kernel and tuple(cams.sizes[f]) == (H, W) else None
+        if rays is None:
+            labels = _frame_labels_numpy(geometry, graph, ids, noise, s, lo, vs, f)
+            present = np.unique(labels)
+            for o in present[present > 0]:
+                tracks.set_mask(int(o) - 1, f, labels == o)
+            continue
+        labels, box = K.frame_labels(geometry.depth[f], rays[0], rays[1], cams.world_from_cam[f], lo, vs, h,
+                                     ids.voxel_id, s, noise[f], len(all_ids))
+        for o in np.nonzero(box[:, 1] >= 0)[0]:  # the tight crop Tracks.set_mask would store
+            v0, v1, u0, u1 = (int(x) for x in box[o])
+            tracks._crops[(int(o) - 1, f)] = _Crop(v0, u0, labels[v0 : v1 + 1, u0 : u1 + 1] == o)
     return tracks
+
+
+def _frame_labels_numpy(geometry: Geometry, graph, ids: _Ids, noise, s: int, lo, vs: float, f: int) -> np.ndarray:
+    """The numpy reference of ``segment.kernels.frame_labels``: frame ``f``'s (H, W) labels."""
+    n, H, W = geometry.depth.shape
+    pw = geometry.cameras.unproject_depth(geometry.depth[f], f).reshape(-1, 3)
+    ok = np.nonzero(np.isfinite(pw[:, 0]))[0]
+    fi = np.floor((pw[ok] - lo) / vs).astype(np.int64)
+    inb = np.all((fi >= 0) & (fi < (1 << 20)), axis=1)
+    vid = graph.lookup(np.where(inb[:, None], fi, 0))
+    vid[~inb] = -1
+    lab_px = np.zeros(H * W, np.int64)
+    hit = vid >= 0
+    lab_px[ok[hit]] = ids.voxel_id[vid[hit]]
+    labels = lab_px.reshape(H, W)
+    if s > 1:
+        # pixels whose own voxel holds no lifted point (noise scatters a ray's depth over
+        # several voxels): the label of the lifted pixel of their s x s cell, when its depth
+        # agrees within 3 sigma (or one voxel)
+        d = geometry.depth[f]
+        up_l = np.repeat(np.repeat(labels[::s, ::s], s, 0), s, 1)[:H, :W]
+        up_z = np.repeat(np.repeat(d[::s, ::s], s, 0), s, 1)[:H, :W]
+        tol = np.maximum(3 * noise[f] * d * d, vs)
+        fill = (labels == 0) & (up_l > 0) & np.isfinite(d) & (d > 0) & (np.abs(d - up_z) < tol)
+        labels = np.where(fill, up_l, labels)
+    return labels
 
 
 class GeometricSegmenter:
