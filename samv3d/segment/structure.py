@@ -301,6 +301,17 @@ def absorb_fragments(graph, seg: np.ndarray, segments: list[dict], obj: np.ndarr
         return 0
     K = int(obj.max()) + 1
     e = graph.edges
+    # computed once: a candidate's voxel count, mean colour and its contacts with structure
+    # voxels only change when it is absorbed (then it is gone), and a segment's own voxels only
+    # change in its own turn
+    a2, b2 = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
+    m = (seg[a2] >= 0) & (obj[b2] >= 0)
+    contact_seg, contact_obj = seg[a2[m]], obj[b2[m]]
+    sel = obj >= 0
+    o = obj[sel]
+    cnt0 = np.bincount(o, minlength=K)
+    lab = np.stack([np.bincount(o, weights=graph.lab[sel, c], minlength=K) for c in range(3)], 1) / np.maximum(cnt0, 1)[:, None]
+    alive = np.ones(K, bool)
     absorbed = 0
     for k, sg in enumerate(segments):
         if "offset" not in sg or sg.get("role") == "leg":
@@ -313,13 +324,10 @@ def absorb_fragments(graph, seg: np.ndarray, segments: list[dict], obj: np.ndarr
         sel = obj >= 0
         o = obj[sel]
         close = np.abs(graph.mean[sel] @ n + d) < near * thr[sel]
-        cnt = np.bincount(o, minlength=K)
+        cnt = np.where(alive, cnt0, 0)
         frac = np.bincount(o, weights=close, minlength=K) / np.maximum(cnt, 1)
         touch = np.zeros(K, bool)
-        for a, b in ((e[:, 0], e[:, 1]), (e[:, 1], e[:, 0])):
-            m = smem[a] & (obj[b] >= 0)
-            touch[obj[b[m]]] = True
-        lab = np.stack([np.bincount(o, weights=graph.lab[sel, c], minlength=K) for c in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+        touch[contact_obj[contact_seg == k]] = True
         dl = lab - med
         dl[:, 0] *= lightness_weight
         same = np.sqrt((dl**2).sum(1)) < color_delta
@@ -328,6 +336,7 @@ def absorb_fragments(graph, seg: np.ndarray, segments: list[dict], obj: np.ndarr
             m = np.isin(obj, take)
             seg[m] = k
             obj[m] = -1
+            alive[take] = False
             absorbed += len(take)
             sg["n_voxels"] = int((seg == k).sum())
     return absorbed
