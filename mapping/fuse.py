@@ -4,7 +4,8 @@ Algorithm (all vectorised numpy; memory is bounded by the number of occupied vox
 number of frames):
 
 1. **Stream.** Each frame is lifted (``mapping.lift.lift_frames``) and reduced to its voxels
-   (``floor(p / voxel_size)``, world-origin grid) with one sort of packed int64 keys. Voxel keys
+   (``floor(p / voxel_size)``, world-origin grid) with one sort of packed int64 keys (with
+   numba, :func:`reduce_frame`: one compiled pass from the frame's kept pixels, same bits). Voxel keys
    map to voxel ids through a sorted key array (new keys are inserted per frame). Per voxel we
    accumulate the point sum (-> centroid), colour sum, point count, confidence sum and the number
    of masked points; per ``(voxel, label)`` the vote weight, point/colour sums and the number of
@@ -51,11 +52,11 @@ import numpy as np
 from mapping.associate import associate_masks, cooccurrence, overlap_scores, union_find_merge
 from mapping.config import FuseConfig, LiftConfig
 from mapping.instance_map import InstanceMap
-from mapping.lift import LiftedPoints, lift_frames
+from mapping.lift import FramePixels, LiftedPoints, lift_frames
 from mapping.missed import against_label, extend_unopposed
 from samv3d.scene import Cameras, Frames, Geometry, Tracks
 
-__all__ = ["fuse", "fuse_points", "auto_voxel_size", "reduce_batch", "FrameVotes", "VoxelVotes", "pack_keys", "unpack_keys"]
+__all__ = ["fuse", "fuse_points", "auto_voxel_size", "reduce_batch", "reduce_frame", "FrameVotes", "VoxelVotes", "pack_keys", "unpack_keys"]
 
 log = logging.getLogger("samv3d.mapping")
 
@@ -369,6 +370,14 @@ def reduce_batch(pts: LiftedPoints, voxel_size: float, use_confidence: bool = Tr
             Sv[i] = np.bincount(pair_vox, weights=Sp[i], minlength=len(vstart))
         is_inst = lc >= F
         masked_v = np.bincount(pair_vox[is_inst], weights=Sp[8, is_inst], minlength=len(vstart))
+    return _frame_votes(M, counts, present, near, F, tracks_in, cb, lo, bits, kv, lc, is_inst, Sp, pair_vox, vstart,
+                        Sv, masked_v)
+
+
+def _frame_votes(M, counts, present, near, F, tracks_in, cb, lo, bits, kv, lc, is_inst, Sp, pair_vox, vstart, Sv,
+                 masked_v) -> FrameVotes:
+    """The :class:`FrameVotes` of a batch's sorted local pair keys (``kv`` voxel part, ``lc``
+    label code) and sums: global labels and voxel keys."""
     label = np.where(is_inst, np.r_[np.zeros(F, np.int64), tracks_in + 1][lc], -1 - lc)
     bx, by, bz = bits
     vl = kv[vstart]
@@ -376,6 +385,38 @@ def reduce_batch(pts: LiftedPoints, voxel_size: float, use_confidence: bool = Tr
     Sp[7] = Sp[8]
     Sp[8] = 1.0  # rows: weight, x y z, r g b, points, views
     return FrameVotes(M, counts, present, gk, masked_v, Sv, pair_vox, label, Sp, near)
+
+
+def reduce_frame(px: FramePixels, voxel_size: float, use_confidence: bool = True, background_weight: float = 1.0,
+                 kernel: str = "numpy") -> FrameVotes:
+    """One frame after lifting's filters (``lift_frames(..., points=False)``) -> its
+    :class:`FrameVotes`: ``reduce_batch(px.points(), ...)``, which the numpy path runs. The
+    numba path runs :func:`mapping.kernels.frame_pairs` instead, one compiled pass from the
+    depth pixels and the frame's track map to the pairs (no per-point arrays; same bits), where
+    masks are exclusive and the intrinsics skew-free (else the reference)."""
+    fr = px.data
+    K = len(px.track_ids)
+    trk = px.track_map()
+    rays = px.cache.rays(fr.K, fr.H, fr.W)
+    if kernel != "numba" or rays is None or (px.has_masks and trk is None) or K >= BG_FLAG:
+        return reduce_batch(px.points(), voxel_size, use_confidence, background_weight, kernel)
+    out = _kernels().frame_pairs(px.keep, fr.d, rays[0], rays[1], px.world_from_cam, voxel_size, trk,
+                                 px.labelled, px.near, px.image, fr.conf, px.weight,
+                                 np.zeros(0, np.float32) if fr.scores is None else fr.scores, K,
+                                 use_confidence, background_weight)
+    if out is None:
+        return _empty_votes()
+    M, c, near_groups, tracks_in, cb, lo, bits, kp, Sp, pair_vox, vstart, Sv, masked_v = out
+    counts = None
+    if len(tracks_in):
+        counts = np.stack([tracks_in, np.full(len(tracks_in), px.frame), c[tracks_in]], axis=1).astype(np.int64)
+    F = len(near_groups)
+    near = None
+    if near_groups[-1] > 0:  # near misses: one background group per near-miss track (and frame)
+        near = [int(g) - 1 for g in near_groups]
+    lc = kp & ((1 << cb) - 1)
+    return _frame_votes(M, counts, [tracks_in.astype(np.int64)] * F, near, F, tracks_in, cb, lo, bits, kp >> cb, lc,
+                        lc >= F, Sp, pair_vox, vstart, Sv, masked_v)
 
 
 class VoxelVotes:
@@ -1037,9 +1078,10 @@ def _stream(batches: Iterable[LiftedPoints], cfg: FuseConfig, lrep: dict) -> tup
     acc = VoxelVotes(cfg.voxel_size, cfg.use_confidence, cfg.background_weight, cfg.kernel)
     ids_seen = None
 
-    def reduced(it):  # per-frame reduction in its own thread (pure numpy, releases the GIL)
+    def reduced(it):  # per-frame reduction in its own thread (numpy / nogil kernels, releases the GIL)
         for b in it:
-            yield b, reduce_batch(b, acc.voxel_size, acc.use_confidence, acc.background_weight, acc.kernel)
+            red = reduce_frame if isinstance(b, FramePixels) else reduce_batch
+            yield b, red(b, acc.voxel_size, acc.use_confidence, acc.background_weight, acc.kernel)
 
     for b, r in _prefetch(reduced(_prefetch(batches))):
         if ids_seen is None:
@@ -1299,7 +1341,7 @@ def _masked_report(acc: "VoxelVotes", pts: MapPoints, instance: np.ndarray, frep
 
 
 def fuse_points(
-    batches: Iterable[LiftedPoints],
+    batches: Iterable[LiftedPoints] | Iterable[FramePixels],
     config: FuseConfig,
     *,
     track_ids: np.ndarray | None = None,
@@ -1316,8 +1358,10 @@ def fuse_points(
 
     Parameters
     ----------
-    batches : iterable of LiftedPoints
-        Consumed once, streaming (one frame at a time keeps memory bounded).
+    batches : iterable of LiftedPoints or of FramePixels
+        Consumed once, streaming (one frame at a time keeps memory bounded). ``FramePixels``
+        (``lift_frames(..., points=False)``, what :func:`fuse` passes) are reduced by
+        :func:`reduce_frame` (same votes as their points).
     config : FuseConfig
         With ``voxel_size`` resolved (:func:`fuse` derives it from the geometry when None).
     track_ids : (K,) int, optional
@@ -1423,7 +1467,7 @@ def fuse(
     if cfg.voxel_size is None:
         cfg = cfg.replace(voxel_size=auto_voxel_size(geometry))
     names = list(frames.names) if frames is not None else [f"{i:06d}" for i in range(len(geometry))]
-    batches = lift_frames(geometry, tracks, frames, lift_config, frame_indices, progress)
+    batches = lift_frames(geometry, tracks, frames, lift_config, frame_indices, progress, points=False)
     m = fuse_points(
         batches, cfg,
         track_ids=tracks.ids if tracks is not None else np.zeros(0, np.int64),

@@ -9,6 +9,9 @@ number of threads. ``available()`` says whether numba imports; ``FuseConfig.kern
   sorted key array that takes an ``np.insert`` per frame);
 - :func:`neighbour_ids`: the 26 grid neighbours of voxels through the hash;
 - :func:`scatter_add_rows`: per-voxel running sums;
+- :func:`frame_pairs`: one frame's kept depth pixels + track map -> its (voxel, label) pair
+  sums in one compiled pass (``mapping.fuse.reduce_frame``; the reference is the frame's
+  lifted points through ``reduce_batch``);
 - :func:`reduce_sorted`: per-(voxel, code) sums when rows are relabelled
   (``InstanceRows.remap``); the streaming vote table itself is :class:`PairTable`.
 """
@@ -22,7 +25,7 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "VoxelHash", "neighbour_ids", "scatter_add_rows", "reduce_sorted"]
+__all__ = ["available", "VoxelHash", "neighbour_ids", "scatter_add_rows", "reduce_sorted", "frame_pairs"]
 
 
 _AX = (1 << 21) - 1
@@ -358,6 +361,217 @@ def reduce_pairs(key, w, xyz, rgb, conf, rp, prim, cb: int, F: int):
         order = np.argsort(uk[:n])  # unique keys: every sort gives this order (numpy's is the fast one)
         kp = uk[order]
         return (kp,) + _voxel_sums(kp, S, order, int(cb), int(F))
+    finally:
+        _reset(tk, us, S, n)
+
+
+# --------------------------------------------------------------------------------------------
+# one frame's pixels -> its (voxel, label) pairs (mapping.fuse.reduce_frame), no point arrays
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _frame_points(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, X, G, P, T, Nr, counts, near_seen):
+    # pass 1 over the kept pixels (raster order = lifting's point order): world point (float64
+    # arithmetic as camera.unproject_pixels, float32 result), its voxel floor(p / vs) (float32
+    # division as fuse._local_voxels), the track of its mask (T: k; -1 labelled, no mask; -2 not
+    # labelled) and its near-miss track (labelled pixels covered by no mask, else -1); per-track
+    # point counts, the near-miss tracks seen (+1). Returns the number of points and the per-axis
+    # voxel minimum / maximum
+    W = len(xn)
+    M = 0
+    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
+    has_lab = len(lab) > 0
+    has_near = len(near) > 0
+    for p in range(len(keep)):
+        if not keep[p]:
+            continue
+        v = p // W
+        u = p - v * W
+        z = np.float64(d[p])
+        P[M] = p
+        for i in range(3):
+            x = np.float32(((R[i, 0] * xn[u] + R[i, 1] * yn[v]) + R[i, 2]) * z + t[i])
+            X[M, i] = x
+            g = np.int64(np.floor(x / vs))
+            G[M, i] = g
+            if g < lo[i]:
+                lo[i] = g
+            if g > hi[i]:
+                hi[i] = g
+        ok = all_lab or (has_lab and lab[p])
+        k = trk[p] if ok else -2
+        T[M] = k
+        if k >= 0:
+            counts[k] += 1
+        nr = near[p] if (has_near and k == -1) else -1
+        Nr[M] = nr
+        near_seen[nr + 1] = True
+        M += 1
+    return M, lo, hi
+
+
+@_njit
+def _frame_slot(key, cb, by, bz, shift):
+    # slot of a local (voxel, code) key: 4x4x4 voxel blocks as _vslot (a frame's keys come in
+    # runs along its rows, probed in a few cache lines), a voxel's codes probed linearly
+    kv = key >> cb
+    x, y, z = kv >> (by + bz), (kv >> bz) & ((1 << by) - 1), kv & ((1 << bz) - 1)
+    b = ((x >> 2) << 42) | ((y >> 2) << 21) | (z >> 2)
+    loc = ((x & 3) << 4) | ((y & 3) << 2) | (z & 3)
+    return (np.int64((np.uint64(b) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift + 6)) << 6) | loc
+
+
+@_njit
+def _frame_group(M, W, G, lo, by, bz, cb, T, Nr, code_of_track, code_of_near, X, P, rgb, conf, weight, scores,
+                 use_conf, bgw, tk, tv, us, uk, S, ckey, cj):
+    # pass 2: each point's local (voxel, label code) key, grouped in point order (the key of the
+    # point to the left or above, else a hash); per key the sums of _group_rows (weight, x y z,
+    # r g b, conf, points), each key's points added in point order from 0.0. ``ckey`` / ``cj``
+    # (W,): the last key (all -1) and its id per image column. Returns the number of keys
+    # (uk[:n], S[:n])
+    lg = 0
+    while (1 << lg) < len(tk):
+        lg += 1
+    shift = 64 - lg
+    mask = len(tk) - 1
+    has_rgb = rgb.shape[0] > 0
+    has_w = len(weight) > 0
+    n = 0
+    j = 0
+    prev = np.int64(-1)
+    for r in range(M):
+        k = T[r]
+        c = code_of_track[k] if k >= 0 else code_of_near[Nr[r] + 1]
+        key = ((((G[r, 0] - lo[0]) << (by + bz)) | ((G[r, 1] - lo[1]) << bz) | (G[r, 2] - lo[2])) << cb) | c
+        p = P[r]
+        u = p % W
+        if r == 0 or key != prev:
+            if ckey[u] == key:
+                j = cj[u]
+            else:
+                h = _frame_slot(key, cb, by, bz, shift)
+                while True:
+                    e = tk[h]
+                    if e == -1:
+                        tk[h] = key
+                        tv[h] = n
+                        us[n] = h
+                        uk[n] = key
+                        j = n
+                        n += 1
+                        break
+                    if e == key:
+                        j = tv[h]
+                        break
+                    h = (h + 1) & mask
+            prev = key
+        ckey[u] = key
+        cj[u] = j
+        cf = np.float32(conf[p])
+        wt = weight[p] if has_w else np.float32(1.0)
+        cw = cf * wt if use_conf else wt
+        if k >= 0:
+            w = cw * scores[k]
+        elif k == -1:
+            w = bgw * cw
+        else:
+            w = np.float32(0.0) * cw
+        S[j, 0] += np.float64(w)
+        for i in range(3):
+            S[j, 1 + i] += np.float64(X[r, i])
+            S[j, 4 + i] += np.float64(rgb[p, i] if has_rgb else np.uint8(128))
+        S[j, 7] += np.float64(cf)
+        S[j, 8] += 1.0
+    return n
+
+
+class _FrameScratch(threading.local):
+    """Per-thread per-point scratch of :func:`frame_pairs`, reused from frame to frame."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def get(self, n: int):
+        if n > self.n:
+            self.X = np.empty((n, 3), np.float32)
+            self.G = np.empty((n, 3), np.int64)
+            self.P = np.empty(n, np.int64)
+            self.T = np.empty(n, np.int64)
+            self.Nr = np.empty(n, np.int64)
+            self.n = n
+        return self.X, self.G, self.P, self.T, self.Nr
+
+
+_FRAME = _FrameScratch()
+
+
+def _bits(x: int) -> int:
+    return max(1, int(x).bit_length())
+
+
+def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, labelled, near, rgb, conf, weight,
+                scores, n_tracks: int, use_confidence: bool, background_weight: float):
+    """One frame's kept pixels -> its ``(voxel, label)`` pairs, as ``mapping.fuse.reduce_batch``
+    computes them from the frame's lifted points (same bits), without making the points.
+
+    ``keep`` (H, W) bool; ``depth``, ``conf`` (H, W); ``xn`` (W,), ``yn`` (H,) the normalised
+    pixel coordinates (``camera.RayTables.rays``); ``trk`` (H * W,) int32 track of each pixel's
+    mask (exclusive masks; None: no mask evidence); ``labelled`` (H, W) bool or None (all, with
+    masks); ``near`` (H, W) int32 near-miss tracks or None; ``rgb`` (H, W, 3) uint8 or None
+    (grey); ``weight`` (H, W) float32 or None (1); ``scores`` (K,) float32.
+
+    Returns None for a frame with no kept pixel, else ``(M, counts, near_groups, tracks_in, cb,
+    lo, bits, kp, Sp, pair_vox, vstart, Sv, masked)``: the points, (K,) points per track, the
+    sorted near-miss tracks + 1 of the background groups, the tracks with points, the label
+    code bits, the lowest voxel and the per-axis bits of the local keys, then
+    :func:`reduce_pairs`' arrays.
+    """
+    H, W = keep.shape
+    keep = np.ascontiguousarray(keep).reshape(-1)
+    M = int(np.count_nonzero(keep))
+    if M == 0:
+        return None
+    X, G, P, T, Nr = _FRAME.get(M)
+    R = np.ascontiguousarray(world_from_cam[:3, :3], np.float64)
+    t = np.ascontiguousarray(world_from_cam[:3, 3], np.float64)
+    K = int(n_tracks)
+    counts = np.zeros(K, np.int64)
+    near_seen = np.zeros(K + 1, np.bool_)
+    e32 = np.zeros(0, np.int32)
+    has_masks = trk is not None
+    lab = np.zeros(0, np.bool_) if labelled is None else np.ascontiguousarray(labelled).reshape(-1)
+    nr = e32 if near is None else np.ascontiguousarray(near, np.int32).reshape(-1)
+    m, lo, hi = _frame_points(keep, np.ascontiguousarray(depth).reshape(-1), np.ascontiguousarray(xn, np.float64),
+                              np.ascontiguousarray(yn, np.float64), R, t, np.float32(voxel_size),
+                              e32 if trk is None else np.ascontiguousarray(trk, np.int32),
+                              has_masks and labelled is None, lab if has_masks else np.zeros(0, np.bool_), nr,
+                              X, G, P, T, Nr, counts, near_seen)
+    near_groups = np.flatnonzero(near_seen)
+    F = len(near_groups)
+    tracks_in = np.flatnonzero(counts)
+    code_of_near = np.zeros(K + 1, np.int64)
+    code_of_near[near_groups] = np.arange(F)
+    code_of_track = np.zeros(max(K, 1), np.int64)
+    code_of_track[tracks_in] = np.arange(F, F + len(tracks_in))
+    cb = _bits(F - 1 + len(tracks_in))
+    bits = tuple(_bits(int(e)) for e in hi - lo)
+    bx, by, bz = bits
+    if bx + by + bz + cb > 63:  # pragma: no cover
+        raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
+    rgb_f = np.zeros((0, 3), np.uint8) if rgb is None else np.ascontiguousarray(rgb, np.uint8).reshape(-1, 3)
+    w_f = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, np.float32).reshape(-1)
+    tk, tv, us, uk, S = _SCRATCH.get(max(M, 64))  # >= 128 slots: whole 64-slot blocks
+    n = 0
+    try:
+        n = _frame_group(M, W, G, lo, by, bz, cb, T, Nr, code_of_track, code_of_near, X, P, rgb_f,
+                         np.ascontiguousarray(conf).reshape(-1), w_f, np.ascontiguousarray(scores, np.float32),
+                         bool(use_confidence), np.float32(background_weight), tk, tv, us, uk, S,
+                         np.full(W, -1, np.int64), np.zeros(W, np.int64))
+        order = np.argsort(uk[:n])  # unique keys: every sort gives this order
+        kp = uk[order]
+        return (m, counts, near_groups, tracks_in, cb, lo, bits, kp) + _voxel_sums(kp, S, order, int(cb), int(F))
     finally:
         _reset(tk, us, S, n)
 

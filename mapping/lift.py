@@ -30,7 +30,7 @@ from mapping.config import LiftConfig
 from samv3d.camera import RayTables, unproject_pixels
 from samv3d.scene import Frames, Geometry, Tracks
 
-__all__ = ["LiftedPoints", "lift", "lift_frames", "FILTERS", "POINT_FILTERS", "EVIDENCE_FILTERS", "frame_masks_index"]
+__all__ = ["LiftedPoints", "FramePixels", "lift", "lift_frames", "FILTERS", "POINT_FILTERS", "EVIDENCE_FILTERS", "frame_masks_index"]
 
 
 @dataclass
@@ -493,6 +493,7 @@ class _FrameData:
             self.mpix, self.mk = np.zeros(0, np.int64), np.zeros(0, np.int32)
         self._code = None
         self._fit = None
+        self._trk = None
         self.surviving = self.valid  # pixels that passed the point filters (set by _apply_filters)
 
     @property
@@ -504,6 +505,14 @@ class _FrameData:
         flag = np.zeros(self.H * self.W, dtype=bool)
         flag[self.mpix[bad]] = True
         return flag.reshape(self.H, self.W)
+
+    def track_map(self) -> np.ndarray | None:
+        """(H * W,) int32 track index of each pixel's mask (-1: none), None where masks overlap."""
+        if self._trk is None:
+            trk = np.full(self.H * self.W, -1, dtype=np.int32)
+            trk[self.mpix] = self.mk
+            self._trk = (trk if np.count_nonzero(trk >= 0) == len(self.mpix) else None,)
+        return self._trk[0]
 
     def code_map(self) -> np.ndarray:
         """(H, W) exclusive mask code map, best score on top (as ``Tracks.label_map``), local
@@ -747,9 +756,8 @@ def _mask_rows(fr: _FrameData, flat: np.ndarray, labelled: np.ndarray) -> _MaskR
     """The (point, mask) rows of the kept pixels ``flat`` whose evidence stands (``labelled``)."""
     M = len(flat)
     mpix, mk, scores = fr.mpix, fr.mk, fr.scores
-    trk = np.full(fr.H * fr.W, -1, dtype=np.int32)
-    trk[mpix] = mk
-    if np.count_nonzero(trk >= 0) == len(mpix):
+    trk = fr.track_map()
+    if trk is not None:
         # exclusive masks (label maps, NMS'd SAM masks): at most one mask per pixel, so the
         # CSR rows are a cumulative count and the primary mask is the only one
         ptrack = trk[flat]
@@ -794,6 +802,89 @@ def _no_mask_rows(M: int) -> _MaskRows:
                      np.full(M, -1, np.int32), np.zeros(M, np.float32))
 
 
+@dataclass
+class FramePixels:
+    """One frame after lifting's filters, before any point is made (``lift_frames(...,
+    points=False)``): which pixels become points and the mask evidence of each, per pixel.
+
+    :meth:`points` makes the frame's :class:`LiftedPoints` (what ``points=True`` yields); fusion's
+    compiled per-frame pass (``mapping.kernels.frame_pairs``) reads the pixels directly instead.
+    """
+
+    frame: int
+    #: (H, W) bool: the pixels that become points
+    keep: np.ndarray
+    #: (H, W) bool: kept pixels whose mask evidence stands (None: all, with masks)
+    labelled: np.ndarray | None
+    #: (H, W) float32 evidence weight (None: 1)
+    weight: np.ndarray | None
+    #: (H, W) int32 track index of a mask within ``mask_fit_px`` of an uncovered pixel (None: none)
+    near: np.ndarray | None
+    #: (H, W, 3) colour at the depth's resolution (None: grey)
+    image: np.ndarray | None
+    report: dict
+    track_ids: np.ndarray
+    sizes: np.ndarray
+    #: the frame's inputs (depth, confidence, intrinsics, masks), its pose, the per-call tables
+    data: _FrameData
+    world_from_cam: np.ndarray
+    cache: "_LiftCache"
+
+    @property
+    def has_masks(self) -> bool:
+        return self.data.masks is not None
+
+    def track_map(self) -> np.ndarray | None:
+        """(H * W,) int32 track index of the mask covering each pixel, -1 none; None where masks
+        overlap (or without masks)."""
+        return self.data.track_map() if self.has_masks else None
+
+    def points(self) -> LiftedPoints:
+        """The frame's lifted points (world points, colours, mask rows, near misses)."""
+        fr, cfg = self.data, self.data.cfg
+        H, W = fr.H, fr.W
+        flat = np.flatnonzero(self.keep)
+        M = len(flat)
+        z = np.take(fr.d.reshape(-1), flat)
+        xyz = unproject_pixels(fr.K, self.world_from_cam, (H, W), flat, z, self.cache)
+        im = self.image
+        if im is None:
+            rgb = np.full((M, 3), 128, dtype=np.uint8)
+        else:
+            rgb = np.take(np.asarray(im).reshape(-1, 3), flat, axis=0)
+        if not self.has_masks:
+            labelled = np.zeros(M, dtype=bool)
+            rows = _no_mask_rows(M)
+        else:
+            labelled = np.ones(M, dtype=bool) if self.labelled is None else self.labelled.reshape(-1)[flat]
+            rows = _mask_rows(fr, flat, labelled)
+        near_track = None
+        if self.near is not None:
+            near_track = self.near.reshape(-1)[flat]
+            near_track[~labelled | (np.diff(rows.ptr) > 0)] = -1
+        report = dict(self.report)
+        report["points"] = M
+        return LiftedPoints(
+            xyz=xyz,
+            rgb=np.ascontiguousarray(rgb, dtype=np.uint8),
+            frame=np.full(M, self.frame, dtype=np.int32),
+            pixel=np.take(self.cache.pixels(H, W), flat).view(np.int32).reshape(M, 2),
+            depth=z.astype(np.float32, copy=False),
+            conf=fr.conf.reshape(-1)[flat].astype(np.float32),
+            weight=np.ones(M, np.float32) if self.weight is None else self.weight.reshape(-1)[flat],
+            labelled=labelled,
+            mask_ptr=rows.ptr,
+            mask_track=rows.track.astype(np.int32, copy=False),
+            mask_score=rows.score,
+            primary_track=rows.primary_track.astype(np.int32, copy=False),
+            primary_score=rows.primary_score,
+            track_ids=self.track_ids,
+            sizes=self.sizes,
+            report=report,
+            near_track=near_track,
+        )
+
+
 def _lift_one(
     geometry: Geometry,
     f: int,
@@ -804,8 +895,10 @@ def _lift_one(
     frames: Frames | None,
     cfg: LiftConfig,
     cache: _LiftCache | None = None,
-) -> LiftedPoints:
-    """Lift one frame: filters (:func:`_apply_filters`), world points, colours, mask rows.
+    points: bool = True,
+) -> LiftedPoints | FramePixels:
+    """Lift one frame: filters (:func:`_apply_filters`), then (``points``) world points, colours,
+    mask rows; ``points=False`` stops after the filters (:class:`FramePixels`).
 
     ``masks``: the frame's ``(k, y0, x0, crop)`` masks at ``mask_size`` (None: no mask
     evidence); ``scores``: (K,) float32 track scores.
@@ -819,48 +912,11 @@ def _lift_one(
     weight_full = None
     if masks is not None and cfg.boundary_soft_px > 0:
         weight_full = _boundary_weight(fr.code_map(), float(cfg.boundary_soft_px))
-
-    flat = np.flatnonzero(keep)
-    M = len(flat)
-    z = np.take(fr.d.reshape(-1), flat)
-    xyz = unproject_pixels(fr.K, cache.Twc[f], (H, W), flat, z, cache)
-    im = _frame_rgb(frames, f, H, W)
-    if im is None:
-        rgb = np.full((M, 3), 128, dtype=np.uint8)
-    else:
-        rgb = np.take(np.asarray(im).reshape(-1, 3), flat, axis=0)
-    if masks is None:
-        labelled = np.zeros(M, dtype=bool)
-        rows = _no_mask_rows(M)
-    else:
-        labelled = np.ones(M, dtype=bool) if labelled_full is None else labelled_full.reshape(-1)[flat]
-        rows = _mask_rows(fr, flat, labelled)
-    near_track = None
-    if masks is not None:
-        nm = _near_masks(fr)
-        if nm is not None:
-            near_track = nm.reshape(-1)[flat]
-            near_track[~labelled | (np.diff(rows.ptr) > 0)] = -1
-    report["points"] = M
-    return LiftedPoints(
-        xyz=xyz,
-        rgb=np.ascontiguousarray(rgb, dtype=np.uint8),
-        frame=np.full(M, f, dtype=np.int32),
-        pixel=np.take(cache.pixels(H, W), flat).view(np.int32).reshape(M, 2),
-        depth=z.astype(np.float32, copy=False),
-        conf=fr.conf.reshape(-1)[flat].astype(np.float32),
-        weight=np.ones(M, np.float32) if weight_full is None else weight_full.reshape(-1)[flat],
-        labelled=labelled,
-        mask_ptr=rows.ptr,
-        mask_track=rows.track.astype(np.int32, copy=False),
-        mask_score=rows.score,
-        primary_track=rows.primary_track.astype(np.int32, copy=False),
-        primary_score=rows.primary_score,
-        track_ids=track_ids,
-        sizes=geometry.cameras.sizes,
-        report=report,
-        near_track=near_track,
-    )
+    near = _near_masks(fr) if masks is not None else None
+    report["points"] = int(np.count_nonzero(keep))
+    px = FramePixels(f, keep, labelled_full, weight_full, near, _frame_rgb(frames, f, H, W), report, track_ids,
+                     geometry.cameras.sizes, fr, cache.Twc[f], cache)
+    return px.points() if points else px
 
 
 def lift_frames(
@@ -870,8 +926,11 @@ def lift_frames(
     config: LiftConfig = LiftConfig(),
     frame_indices: Sequence[int] | None = None,
     progress: bool = False,
-) -> Iterator[LiftedPoints]:
-    """Lift frame by frame (memory bounded by one frame): yields one ``LiftedPoints`` per frame.
+    points: bool = True,
+) -> Iterator[LiftedPoints] | Iterator[FramePixels]:
+    """Lift frame by frame (memory bounded by one frame): yields one ``LiftedPoints`` per frame
+    (``points=False``: one :class:`FramePixels`, the frame after the filters, whose
+    :meth:`FramePixels.points` are those points).
 
     Parameters
     ----------
@@ -914,7 +973,7 @@ def lift_frames(
         if tracks is not None:
             masks = index.get(f, [])
             msize = (int(tracks.frame_sizes[f][0]), int(tracks.frame_sizes[f][1]))
-        yield _lift_one(geometry, f, masks, msize, scores, track_ids, frames, config, cache)
+        yield _lift_one(geometry, f, masks, msize, scores, track_ids, frames, config, cache, points)
 
 
 def lift(

@@ -161,6 +161,56 @@ def test_reduce_batch_kernel_matches_numpy(overlap, frames):
     assert a.n_points == b.n_points and all((x == y).all() for x, y in zip(a.present, b.present))
 
 
+def _same_votes(a, b):
+    for f in ("voxel_keys", "masked", "voxel_sums", "pair_voxel", "pair_label", "pair_sums", "track_frame_counts"):
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+    assert a.n_points == b.n_points and len(a.present) == len(b.present)
+    assert all(x.dtype == y.dtype and np.array_equal(x, y) for x, y in zip(a.present, b.present))
+    assert a.near == b.near
+
+
+@needs_numba
+@pytest.mark.parametrize("case", ["exact", "imperfect", "soft", "no_conf", "stride", "no_masks", "noisy"])
+def test_frame_pass_matches_the_points_reduction(synth_small, case):
+    # the compiled per-frame pass (depth pixels + track map -> pairs) against the reference:
+    # the frame's lifted points reduced by reduce_batch on the numpy path
+    from mapping.fuse import reduce_batch, reduce_frame
+    from mapping.lift import lift_frames
+    from samv3d.scene import Tracks
+    from samv3d.synth import degrade_masks
+
+    sc = synth_small.scene
+    geo = sc.geometry
+    tracks = Tracks.from_label_maps(sc.labels, consistent=True)
+    lcfg = LiftConfig()
+    use_conf, frames = True, sc.frames
+    if case == "imperfect":
+        tracks = degrade_masks(sc.labels, 3)
+    elif case == "soft":
+        lcfg = LiftConfig(boundary_soft_px=3.0)
+    elif case == "no_conf":
+        use_conf, frames = False, None
+    elif case == "stride":
+        lcfg = LiftConfig(pixel_stride=2, boundary_mode="drop", boundary_erosion_px=1)
+    elif case == "no_masks":
+        tracks = None
+    elif case == "noisy":  # noisy depth with holes, a confidence map
+        import dataclasses
+
+        rng = np.random.default_rng(5)
+        d = geo.depth * (1 + rng.normal(scale=0.003, size=geo.depth.shape))
+        d[rng.random(d.shape) < 0.05] = 0
+        geo = dataclasses.replace(geo, depth=d, confidence=rng.uniform(0.2, 1.5, d.shape).astype(np.float32))
+    n_near = 0
+    for px in lift_frames(geo, tracks, frames, lcfg, points=False):
+        a = reduce_batch(px.points(), 0.01, use_conf, 0.5, "numpy")
+        b = reduce_frame(px, 0.01, use_conf, 0.5, "numba")
+        assert a.pair_sums.shape[1] > 100
+        _same_votes(a, b)
+        n_near += a.near is not None
+    assert n_near > 0 if case == "imperfect" else True
+
+
 def _random_rows(rng, n_vox=400, n_codes=7, n_sig=5):
     from mapping.fuse import BackgroundRows, InstanceRows
 
