@@ -2,8 +2,9 @@
 any point within ``r`` passes a per-point test.
 
 :class:`RadiusGrid` buckets points into cubic cells of side ``r`` (cell keys packed 21 bits per
-axis, an open-addressing hash table from key to bucket), so a query looks at the 27 cells
-around its own and only at points near it. Work per query is bounded by the points within
+axis; cells grouped in 4x4x4 blocks, an open-addressing hash table from block key to the block's
+64 cell ranges, points stored block by block), so a query looks at the 27 cells around its own
+and only at points near it, and cells near each other lie near each other in memory. Work per query is bounded by the points within
 about ``2 r`` of it, whatever the size of the indexed set: a frame's pixels touch only the part
 of the map they see. Answers equal ``scipy.spatial.cKDTree.query(k=1,
 distance_upper_bound=r)`` (a point counts when its squared distance is ``< r**2``, float64):
@@ -56,28 +57,29 @@ def _hash(key, mask):
 
 
 @_jit
-def _build_table(cell_keys, size):
+def _build_table(block_keys, size):
+    """Open-addressing table of the (sorted, unique) block keys: ``tab[h] = (key, block index)``
+    (key -1: empty), both in one row so a probe reads one cache line."""
     mask = size - 1
-    tk = np.full(size, -1, np.int64)
-    tv = np.zeros(size, np.int64)
-    for i in range(len(cell_keys)):
-        k = cell_keys[i]
+    tab = np.full((size, 2), -1, np.int64)
+    for i in range(len(block_keys)):
+        k = block_keys[i]
         h = _hash(k, mask)
-        while tk[h] != -1:
+        while tab[h, 0] != -1:
             h = (h + 1) & mask
-        tk[h] = k
-        tv[h] = i
-    return tk, tv
+        tab[h, 0] = k
+        tab[h, 1] = i
+    return tab
 
 
 @_jit
-def _lookup(tk, tv, key):
-    mask = len(tk) - 1
+def _lookup(tab, key):
+    mask = len(tab) - 1
     h = _hash(key, mask)
     while True:
-        k = tk[h]
+        k = tab[h, 0]
         if k == key:
-            return tv[h]
+            return tab[h, 1]
         if k == -1:
             return -1
         h = (h + 1) & mask
@@ -89,96 +91,125 @@ _ORDER = np.array(sorted(((x, y, z) for x in (-1, 0, 1) for y in (-1, 0, 1) for 
                          key=lambda o: (abs(o[0]) + abs(o[1]) + abs(o[2]), o)), dtype=np.int64)
 
 
-@_jit
-def _search(pts, x, y, z, cell, r2, tk, tv, starts, count, only, frame, mode, order, nb, cxyz):
-    """One query (see :func:`_query`); ``nb`` caches the bucket of each of the 27 cells around
-    cell ``cxyz`` (-2: not looked up yet), valid while the caller stays in that cell."""
-    fx = np.floor(x / cell)
-    fy = np.floor(y / cell)
-    fz = np.floor(z / cell)
-    cx = cxyz[0]
-    cy = cxyz[1]
-    cz = cxyz[2]
-    # distances from the query to the neighbouring slabs of cells (0 for its own)
-    dxl = x - fx * cell
-    dxh = (fx + 1.0) * cell - x
-    dyl = y - fy * cell
-    dyh = (fy + 1.0) * cell - y
-    dzl = z - fz * cell
-    dzh = (fz + 1.0) * cell - z
-    best = r2
-    bi = -1
-    for n in range(27):
-        ox = order[n, 0]
-        oy = order[n, 1]
-        oz = order[n, 2]
-        dx = dxl if ox == -1 else (dxh if ox == 1 else 0.0)
-        dy = dyl if oy == -1 else (dyh if oy == 1 else 0.0)
-        dz = dzl if oz == -1 else (dzh if oz == 1 else 0.0)
-        if dx * dx + dy * dy + dz * dz >= best:
-            continue
-        b = nb[n]
-        if b == -2:
-            gx = cx + ox
-            gy = cy + oy
-            gz = cz + oz
-            if gx < 0 or gx >= _LIM or gy < 0 or gy >= _LIM or gz < 0 or gz >= _LIM:
-                b = -1
-            else:
-                b = _lookup(tk, tv, (gx << 42) | (gy << 21) | gz)
-            nb[n] = b
-        if b < 0:
-            continue
-        for j in range(starts[b], starts[b + 1]):
-            ex = pts[j, 0] - x
-            ey = pts[j, 1] - y
-            ez = pts[j, 2] - z
-            d2 = ex * ex + ey * ey + ez * ez
-            if mode == 0:
-                if d2 < best or (d2 == best and bi >= 0 and j < bi):
-                    best = d2
-                    bi = j
-            elif d2 < r2 and (mode == 2 or count[j] >= 2 or only[j] != frame):
-                return j
-    return bi
-
-
-@_jit
-def _cell_of(x, y, z, cell, cxyz):
-    """Write the query's cell into ``cxyz``; False when the point is not finite."""
-    if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
-        return False
-    cxyz[0] = np.int64(np.floor(x / cell)) + _OFF
-    cxyz[1] = np.int64(np.floor(y / cell)) + _OFF
-    cxyz[2] = np.int64(np.floor(z / cell)) + _OFF
-    return True
-
-
 _CHUNK = 2048
 
 
 @_jit
-def _query(pts, q, cell, r2, tk, tv, starts, count, only, frame, mode, order):
+def _query(pts, orig, q, cell, r2, tab, cstart, count, only, frame, mode, order):
     """Per query point: mode 0, the index of the nearest point with d2 < r2 (-1 none); mode 1,
     the index of some point with d2 < r2 and ``count >= 2 or only != frame`` (-1 none); mode 2,
-    of some point with d2 < r2. Points are sorted by cell; bucket ``b`` holds
-    ``starts[b]:starts[b + 1]``. Consecutive queries in one cell (neighbouring pixels) reuse its
-    bucket look-ups; cells farther than the best distance so far are skipped. Each answer
-    depends on its query alone."""
+    of some point with d2 < r2.
+
+    Points are sorted by 4x4x4 block of cells, then by cell in the block: block ``b``'s cell
+    ``loc`` holds ``cstart[b, loc]:cstart[b, loc + 1]``, so cells near each other are near each
+    other in memory. The 27 cells around a query are visited own cell first, then faces, edges
+    and corners (``order``); a cell farther than the best distance so far is skipped, and ties
+    in distance go to the point first in (cell key, input index) order. Consecutive queries in
+    one cell (neighbouring pixels) reuse its cells' point ranges. Each answer depends on its
+    query alone. (One flat loop: numba passes arrays to a called function with reference
+    counting, which cost more than the search itself.)"""
     M = q.shape[0]
     out = np.full(M, -1, np.int64)
+    nbs = np.full(27, -2, np.int64)
+    nbe = np.full(27, -2, np.int64)
+    sq = np.zeros((3, 3), np.float64)
     n_chunks = (M + _CHUNK - 1) // _CHUNK
     for c in range(n_chunks):
-        nb = np.full(27, -2, np.int64)
-        cxyz = np.zeros(3, np.int64)
-        last = np.full(3, -1, np.int64)
+        nbs[:] = -2
+        lx = ly = lz = np.int64(-1)
+        lastbk = np.int64(-1)
+        lastbi = np.int64(-1)
         for i in range(c * _CHUNK, min(M, (c + 1) * _CHUNK)):
-            if not _cell_of(q[i, 0], q[i, 1], q[i, 2], cell, cxyz):
+            x = q[i, 0]
+            y = q[i, 1]
+            z = q[i, 2]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
                 continue
-            if cxyz[0] != last[0] or cxyz[1] != last[1] or cxyz[2] != last[2]:
-                nb[:] = -2
-                last[:] = cxyz
-            out[i] = _search(pts, q[i, 0], q[i, 1], q[i, 2], cell, r2, tk, tv, starts, count, only, frame, mode, order, nb, cxyz)
+            fx = np.floor(x / cell)
+            fy = np.floor(y / cell)
+            fz = np.floor(z / cell)
+            cx = np.int64(fx) + _OFF
+            cy = np.int64(fy) + _OFF
+            cz = np.int64(fz) + _OFF
+            if cx != lx or cy != ly or cz != lz:
+                nbs[:] = -2
+                lx = cx
+                ly = cy
+                lz = cz
+            # squared distances from the query to the neighbouring slabs of cells (0 for its own),
+            # per axis: sq[axis, o + 1] for offset o
+            dxl = x - fx * cell
+            dxh = (fx + 1.0) * cell - x
+            dyl = y - fy * cell
+            dyh = (fy + 1.0) * cell - y
+            dzl = z - fz * cell
+            dzh = (fz + 1.0) * cell - z
+            sq[0, 0] = dxl * dxl
+            sq[0, 2] = dxh * dxh
+            sq[1, 0] = dyl * dyl
+            sq[1, 2] = dyh * dyh
+            sq[2, 0] = dzl * dzl
+            sq[2, 2] = dzh * dzh
+            mx = min(sq[0, 0], sq[0, 2])
+            my = min(sq[1, 0], sq[1, 2])
+            mz = min(sq[2, 0], sq[2, 2])
+            # the nearest edge and corner cells: no edge (corner) is nearer, so when these are no
+            # nearer than the best so far, each of the group's own tests would skip it too
+            emin = min(mx + my, mx + mz, my + mz)
+            cmin = mx + my + mz
+            best = r2
+            bi = -1
+            bkey = np.int64(-1)
+            for n in range(27):
+                if n == 7 and emin >= best:
+                    break
+                if n == 19 and cmin >= best:
+                    break
+                ox = order[n, 0]
+                oy = order[n, 1]
+                oz = order[n, 2]
+                if (sq[0, ox + 1] + sq[1, oy + 1]) + sq[2, oz + 1] >= best:
+                    continue
+                gx = cx + ox
+                gy = cy + oy
+                gz = cz + oz
+                s = nbs[n]
+                if s == -2:
+                    s = 0
+                    e = 0
+                    if gx >= 0 and gx < _LIM and gy >= 0 and gy < _LIM and gz >= 0 and gz < _LIM:
+                        bk = ((gx >> 2) << 42) | ((gy >> 2) << 21) | (gz >> 2)
+                        if bk != lastbk:
+                            lastbk = bk
+                            lastbi = _lookup(tab, bk)
+                        if lastbi >= 0:
+                            loc = ((gx & 3) << 4) | ((gy & 3) << 2) | (gz & 3)
+                            s = cstart[lastbi, loc]
+                            e = cstart[lastbi, loc + 1]
+                    nbs[n] = s
+                    nbe[n] = e
+                e = nbe[n]
+                if s == e:
+                    continue
+                ckey = (gx << 42) | (gy << 21) | gz
+                found = False
+                for j in range(s, e):
+                    ex = pts[j, 0] - x
+                    ey = pts[j, 1] - y
+                    ez = pts[j, 2] - z
+                    d2 = ex * ex + ey * ey + ez * ez
+                    if mode == 0:
+                        if d2 < best or (d2 == best and bi >= 0 and (ckey < bkey or (ckey == bkey and orig[j] < orig[bi]))):
+                            best = d2
+                            bi = j
+                            bkey = ckey
+                    elif d2 < r2 and (mode == 2 or count[j] >= 2 or only[j] != frame):
+                        bi = j
+                        found = True
+                        break
+                if found:
+                    break
+            out[i] = bi
     return out
 
 
@@ -214,23 +245,32 @@ class RadiusGrid:
         g = np.floor(P / self.radius).astype(np.int64) + _OFF
         if self.n and (g.min() < 0 or g.max() >= _LIM):
             raise ValueError("RadiusGrid: points span more than 2^21 cells per axis; use a larger radius")
-        keys = (g[:, 0] << 42) | (g[:, 1] << 21) | g[:, 2]
+        # sort key: the cell's 4x4x4 block (19 bits per axis), then the cell's place in it
+        b = g >> 2
+        keys = (((b[:, 0] << 38) | (b[:, 1] << 19) | b[:, 2]) << 6) | ((g[:, 0] & 3) << 4) | ((g[:, 1] & 3) << 2) | (g[:, 2] & 3)
         order = np.argsort(keys, kind="stable")
         keys = keys[order]
         self.order = order
         self._pts = np.ascontiguousarray(P[order])
         self._count = np.ascontiguousarray(cnt[order])
         self._only = np.ascontiguousarray(onl[order])
+        bkeys = keys >> 6
         if self.n:
-            first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-            cell_keys = keys[first]
-            self._cell_keys = cell_keys
-            self._starts = np.r_[first, self.n].astype(np.int64)
+            first = np.flatnonzero(np.r_[True, bkeys[1:] != bkeys[:-1]])
+            ub = bkeys[first]
+            bid = np.repeat(np.arange(len(first)), np.diff(np.r_[first, self.n]))
+            # cstart[block, loc]: first point of the block's cell loc (or of the next non-empty one)
+            flat = bid * 65 + (keys & 63)
+            cs = np.zeros(len(first) * 65, np.int64)
+            np.cumsum(np.bincount(flat, minlength=len(first) * 65)[:-1], out=cs[1:])
+            self._cstart = cs.reshape(len(first), 65)  # [b, 64]: the block's end
+            bx, by, bz = (ub >> 38) & 0x7FFFF, (ub >> 19) & 0x7FFFF, ub & 0x7FFFF
+            block_keys = (bx << 42) | (by << 21) | bz
         else:
-            cell_keys = np.zeros(0, np.int64)
-            self._starts = np.zeros(1, np.int64)
-        size = 1 << max(4, int(2 * len(cell_keys)).bit_length())
-        self._tk, self._tv = _build_table(cell_keys, size)
+            self._cstart = np.zeros((0, 65), np.int64)
+            block_keys = np.zeros(0, np.int64)
+        size = 1 << max(4, int(2 * len(block_keys)).bit_length())
+        self._tab = _build_table(block_keys, size)
 
     def _q(self, q: np.ndarray) -> np.ndarray:
         Q = np.ascontiguousarray(q, dtype=np.float64)
@@ -249,7 +289,7 @@ class RadiusGrid:
             d, i = self._tree.query(Q[ok], k=1, distance_upper_bound=self.radius, workers=1)
             out[np.flatnonzero(ok)] = np.where(np.isfinite(d), i, -1)
             return out
-        j = _query(self._pts, Q, self.radius, self.radius**2, self._tk, self._tv, self._starts, self._count, self._only, -1, 0, _ORDER)
+        j = _query(self._pts, self.order, Q, self.radius, self.radius**2, self._tab, self._cstart, self._count, self._only, -1, 0, _ORDER)
         return np.where(j >= 0, self.order[np.maximum(j, 0)], -1)
 
     def any_other(self, q: np.ndarray, frame: int) -> np.ndarray:
@@ -268,7 +308,7 @@ class RadiusGrid:
                 d, _ = cKDTree(self._pts[keep]).query(Q[ok], k=1, distance_upper_bound=self.radius, workers=1)
                 out[np.flatnonzero(ok)] = np.isfinite(d)
             return out
-        r = _query(self._pts, Q, self.radius, self.radius**2, self._tk, self._tv, self._starts, self._count, self._only, int(frame), 1, _ORDER)
+        r = _query(self._pts, self.order, Q, self.radius, self.radius**2, self._tab, self._cstart, self._count, self._only, int(frame), 1, _ORDER)
         return r >= 0
 
     def nearest_label(self, q: np.ndarray, labels: np.ndarray) -> np.ndarray:
