@@ -236,7 +236,9 @@ def projection_labels(imap, geometry: Geometry, frame: int, match_voxels: float 
 
     Conventions: see module docstring.
     """
-    pw = geometry.cameras.unproject_depth(geometry.depth[frame], frame)
+    from mapping.consistency_kernels import lift_frame
+
+    pw = lift_frame(geometry.cameras, geometry.depth[frame], frame)
     if tree is None:
         tree = _map_grid(imap, match_voxels * float(imap.voxel_size))
     grid, labels = tree
@@ -343,6 +345,8 @@ def _frame_index(tracks: Tracks) -> dict[int, list[int]]:
 
 
 def _mask_support(geometry: Geometry, tracks: Tracks, obj_track: Mapping[int, int], voxel: float, by_frame=None) -> _MaskSupport:
+    from mapping.consistency_kernels import crop_voxel_keys, lift_frame
+
     sup = _MaskSupport(voxel)
     track_obj = {k: oid for oid, k in obj_track.items()}
     by_frame = _frame_index(tracks) if by_frame is None else by_frame
@@ -350,14 +354,12 @@ def _mask_support(geometry: Geometry, tracks: Tracks, obj_track: Mapping[int, in
         ks = [k for k in by_frame.get(f, []) if k in track_obj]
         if not ks:
             continue
-        pw = geometry.cameras.unproject_depth(geometry.depth[f], f)
+        pw = lift_frame(geometry.cameras, geometry.depth[f], f)
         for k in ks:
             y0, x0, c = tracks.crop(k, f)
-            h, w = c.shape
-            pts = pw[y0 : y0 + h, x0 : x0 + w][c]
-            pts = pts[np.isfinite(pts[:, 0])]
-            if len(pts):
-                sup.add(track_obj[k], f, np.unique(_pack(np.floor(pts / voxel).astype(np.int64))))
+            keys = crop_voxel_keys(pw, y0, x0, c, voxel)
+            if len(keys):
+                sup.add(track_obj[k], f, keys)
     sup.finish()
     return sup
 
