@@ -12,12 +12,14 @@ the same nearest point up to exact ties in distance. Ties go to the point listed
 duplicates share a cell, so the lower index wins); cKDTree's pick among ties depends on its tree
 layout.
 
-The kernels are compiled with numba and run on the calling thread; a compiled call never
-calls back into Python, so an interrupt (Ctrl-C, SIGTERM) is raised when it returns, and no
-worker thread is left using the arrays (the threaded ``cKDTree.query(workers=-1)`` this
-replaces could crash the process on Ctrl-C). On a machine shared by many processes, thread
-start-up cost more than it saved. Without numba the same
-queries run through ``cKDTree`` with one worker.
+The kernels are compiled with numba; a compiled call never calls back into Python, so an
+interrupt (Ctrl-C, SIGTERM) is raised when it returns (the threaded
+``cKDTree.query(workers=-1)`` this replaces could crash the process on Ctrl-C). A query of
+128 k points or more is cut into pieces answered by a few worker threads of a process-wide pool
+(``SAMV3D_THREADS``, default the usable CPUs up to 4); each answer depends on its query alone,
+so the result does not depend on the thread count, and the arrays stay referenced by the
+waiting call until every piece is done. Without numba the same queries run through
+``cKDTree`` with one worker.
 
 Conventions: world points (M, 3), metres (or scene units); NaN query points find nothing.
 """
@@ -213,6 +215,36 @@ def _query(pts, orig, q, cell, r2, tab, cstart, count, only, frame, mode, order)
     return out
 
 
+_MIN_PIECE = 32 * _CHUNK  # queries per thread at least
+_POOL: list = []
+
+
+def _threads() -> int:
+    """Query threads: ``SAMV3D_THREADS`` when set, else the CPUs this process may use, at most 4."""
+    import os
+
+    env = os.environ.get("SAMV3D_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
+def _pool():
+    """The process's query thread pool (None with one thread or without numba)."""
+    if not HAVE_NUMBA:
+        return None
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        n = _threads()
+        _POOL.append(ThreadPoolExecutor(max_workers=n, thread_name_prefix="radiusgrid") if n > 1 else None)
+    return _POOL[0]
+
+
 class RadiusGrid:
     """Points bucketed for queries within ``radius`` (see the module docstring).
 
@@ -272,6 +304,19 @@ class RadiusGrid:
         size = 1 << max(4, int(2 * len(block_keys)).bit_length())
         self._tab = _build_table(block_keys, size)
 
+    def _run(self, Q: np.ndarray, frame: int, mode: int) -> np.ndarray:
+        """``_query`` over ``Q``; a large query is cut into pieces (at multiples of the kernel's
+        chunk) answered by worker threads (the compiled kernel releases the GIL). Each answer
+        depends on its query alone, so the result is the same whatever the number of threads."""
+        args = (self.radius, self.radius**2, self._tab, self._cstart, self._count, self._only, int(frame), mode, _ORDER)
+        pool, n = _pool(), len(Q)
+        if pool is None or n < 2 * _MIN_PIECE:
+            return _query(self._pts, self.order, Q, *args)
+        k = min(pool._max_workers, n // _MIN_PIECE)
+        step = -(-n // k // _CHUNK) * _CHUNK
+        futs = [pool.submit(_query, self._pts, self.order, Q[a : a + step], *args) for a in range(0, n, step)]
+        return np.concatenate([f.result() for f in futs])
+
     def _q(self, q: np.ndarray) -> np.ndarray:
         Q = np.ascontiguousarray(q, dtype=np.float64)
         check_shape("query points", Q, (None, 3))
@@ -289,7 +334,7 @@ class RadiusGrid:
             d, i = self._tree.query(Q[ok], k=1, distance_upper_bound=self.radius, workers=1)
             out[np.flatnonzero(ok)] = np.where(np.isfinite(d), i, -1)
             return out
-        j = _query(self._pts, self.order, Q, self.radius, self.radius**2, self._tab, self._cstart, self._count, self._only, -1, 0, _ORDER)
+        j = self._run(Q, -1, 0)
         return np.where(j >= 0, self.order[np.maximum(j, 0)], -1)
 
     def any_other(self, q: np.ndarray, frame: int) -> np.ndarray:
@@ -308,7 +353,7 @@ class RadiusGrid:
                 d, _ = cKDTree(self._pts[keep]).query(Q[ok], k=1, distance_upper_bound=self.radius, workers=1)
                 out[np.flatnonzero(ok)] = np.isfinite(d)
             return out
-        r = _query(self._pts, self.order, Q, self.radius, self.radius**2, self._tab, self._cstart, self._count, self._only, int(frame), 1, _ORDER)
+        r = self._run(Q, frame, 1)
         return r >= 0
 
     def nearest_label(self, q: np.ndarray, labels: np.ndarray) -> np.ndarray:

@@ -125,3 +125,29 @@ def test_interrupt_during_consistency_never_crashes(tmp_path):
                 p.kill()
         # Python ends an uncaught KeyboardInterrupt by re-raising SIGINT (-2); a crash is -11 / -6
         assert p.returncode in (1, -signal.SIGINT) and "KeyboardInterrupt" in err, (delay, p.returncode, err[-500:])
+
+
+def test_threaded_queries_equal_one_thread(monkeypatch):
+    """A large query is cut into pieces for worker threads: the same answers as one kernel call."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import mapping.neighbors as nb
+
+    if not nb.HAVE_NUMBA:
+        pytest.skip("threads only on the numba path")
+    rng = np.random.default_rng(5)
+    P = _cloud(rng, 20000)
+    Q = np.concatenate([P + 0.01 * rng.normal(size=P.shape)] * 12)[: 5 * nb._MIN_PIECE + 123]
+    Q[::101] = np.nan
+    count = rng.integers(1, 3, len(P))
+    only = np.where(count == 1, rng.integers(0, 4, len(P)), -1)
+    g = RadiusGrid(P, 0.03, count, only)
+    lab = rng.integers(-1, 9, len(P))
+    with ThreadPoolExecutor(3) as pool:
+        monkeypatch.setattr(nb, "_POOL", [pool])
+        many = g.nearest(Q), g.any_other(Q, 1), g.nearest_label(Q, lab)
+    monkeypatch.setattr(nb, "_POOL", [None])
+    one = g.nearest(Q), g.any_other(Q, 1), g.nearest_label(Q, lab)
+    for a, b in zip(many, one):
+        np.testing.assert_array_equal(a, b)
+    assert (one[0] >= 0).sum() > len(Q) // 2
