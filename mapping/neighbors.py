@@ -219,20 +219,6 @@ _MIN_PIECE = 32 * _CHUNK  # queries per thread at least
 _POOL: list = []
 
 
-def _threads() -> int:
-    """Query threads: ``SAMV3D_THREADS`` when set, else the CPUs this process may use, at most 4."""
-    import os
-
-    env = os.environ.get("SAMV3D_THREADS")
-    if env:
-        return max(1, int(env))
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        n = os.cpu_count() or 1
-    return max(1, min(4, n))
-
-
 def _pool():
     """The process's query thread pool (None with one thread or without numba)."""
     if not HAVE_NUMBA:
@@ -240,7 +226,9 @@ def _pool():
     if not _POOL:
         from concurrent.futures import ThreadPoolExecutor
 
-        n = _threads()
+        from samv3d.threads import n_threads
+
+        n = n_threads()
         _POOL.append(ThreadPoolExecutor(max_workers=n, thread_name_prefix="radiusgrid") if n > 1 else None)
     return _POOL[0]
 

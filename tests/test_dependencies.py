@@ -48,10 +48,11 @@ def test_mapping_and_viz_never_import_model_code():
     assert _hits(_py("mapping", "viz"), MODEL_CODE + ("samv3d.cli", "samv3d.pipeline")) == []
 
 
-# The ground floor: the data model, errors, config helpers and atomic IO. It imports nothing of
-# samv3d above it, and it is all of samv3d that mapping/ and viz/ may import.
+# The ground floor: the data model, errors, config helpers, atomic IO, the numba switch and the
+# worker threads. It imports nothing of samv3d above it, and it is all of samv3d that mapping/
+# and viz/ may import.
 GROUND_FLOOR = ("samv3d.scene", "samv3d.camera", "samv3d.errors", "samv3d.config", "samv3d.atomic", "samv3d.bundle",
-                "samv3d._version", "samv3d.jit")
+                "samv3d._version", "samv3d.jit", "samv3d.threads")
 
 
 def _project_imports(path: Path) -> set[str]:

@@ -390,19 +390,26 @@ def _near_clipped(imap, cam_from_world: np.ndarray, box: tuple[np.ndarray, np.nd
 
 
 def _views(imap, cams, frames, clip_box=None, **kw):
-    """Renders of ``frames`` one by one (so progress shows), or in one batch for "open3d".
+    """Renders of ``frames`` in order, one by one (so progress shows; a few ahead on worker
+    threads, :func:`samv3d.threads.ordered_map`), or in one batch for "open3d".
     ``clip_box`` (lo, hi): leave out, per view, the points nearer than the box (points backend)."""
     if kw.get("backend") == "open3d":
         yield from render_views(imap, cams, list(frames), **kw)
         return
-    for f in frames:
+    from samv3d.threads import ordered_map
+
+    def one(f):
         src = imap
         fkw = kw
         if clip_box is not None and kw.get("backend", "points") == "points":
             src = _near_clipped(imap, cams.cam_from_world[f], clip_box)
             if src is not imap and kw.get("colors") is not None:
                 fkw = {**kw, "colors": np.asarray(kw["colors"])[src.keep]}
-        yield render_instance_map(src, cams, f, **fkw)
+        return render_instance_map(src, cams, f, **fkw)
+
+    # a few views render at once on worker threads (the kernels, numpy and OpenCV release the
+    # GIL), handed back in order
+    yield from ordered_map(one, frames)
 
 
 #: Frames rendered by default (``samv3d map``): an evenly spaced sample of at most this many.
@@ -450,11 +457,11 @@ def _sheet_picks(rendered: list[int]) -> set[int]:
     return {rendered[i] for i in sample_frames(len(rendered), SHEET_MAX)}
 
 
-def _write_orbit(imap, out: Path, views: int, size, gif: bool, bar, framing, **kw) -> list[Path]:
+def _write_orbit(imap, out: Path, views: int, size, gif: bool, bar, framing, pngs: "_PngWrites", **kw) -> list[Path]:
     """``orbit_000.png`` ... (and with ``gif`` ``orbit.gif``, streamed from the same renders) for
     :func:`write_renders`; ``framing`` is :func:`_framing` of ``imap``; ``kw`` goes to
     :func:`render_instance_map`."""
-    from viz.image_io import save_gif, save_png
+    from viz.image_io import save_gif
 
     cams = orbit_for_map(imap, views, size, framing=framing)
     vkw = {"splat_scale": VIEW_SPLAT_SCALE, **kw}
@@ -462,7 +469,7 @@ def _write_orbit(imap, out: Path, views: int, size, gif: bool, bar, framing, **k
 
     def orbit():
         for i, r in enumerate(_views(imap, cams, range(views), clip_box=framing[1], **vkw)):
-            written.append(save_png(out / f"orbit_{i:03d}.png", r.rgb))
+            written.append(pngs.save(out / f"orbit_{i:03d}.png", r.rgb))
             bar.update(1)
             yield r.rgb
 
@@ -471,6 +478,110 @@ def _write_orbit(imap, out: Path, views: int, size, gif: bool, bar, framing, **k
     else:
         for _ in orbit():
             pass
+    return written
+
+
+class _PngWrites:
+    """PNG files encoded and written on worker threads (pillow's zlib releases the GIL) while
+    the next views render; the bytes are those of :func:`viz.image_io.save_png`. At most a few
+    images wait; :meth:`finish` waits for all and raises the first failure, in the order the
+    files were asked for."""
+
+    def __init__(self, workers: int) -> None:
+        from collections import deque
+
+        self.pool = None
+        self.workers = workers
+        self.pending: deque = deque()
+        if workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="samv3d-png")
+
+    def save(self, path: Path, image: np.ndarray) -> Path:
+        from viz.image_io import save_png
+
+        if self.pool is None:
+            return save_png(path, image)
+        while len(self.pending) >= 2 * self.workers:  # bounded memory: wait for the oldest
+            self.pending.popleft().result()
+        self.pending.append(self.pool.submit(save_png, path, image))
+        return Path(path)
+
+    def finish(self) -> None:
+        """Wait for every file; the first failure (in order) raises."""
+        while self.pending:
+            self.pending.popleft().result()
+
+    def close(self) -> None:
+        """Drop the files not started yet, wait for those being written."""
+        for f in self.pending:
+            f.cancel()
+        self.pending.clear()
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+
+
+def _write_frames(imap, out: Path, todo, frame_idx, over_idx, photos, backend: str, color: str, mode: str, kw: dict,
+                  pngs: _PngWrites, bar) -> list[Path]:
+    """``frames/``, ``overlays/`` and their contact sheets for :func:`write_renders`."""
+    from samv3d.threads import ordered_map
+    from viz.overlay import contact_sheet, overlay_labels, reprojection_overlay
+
+    written: list[Path] = []
+    stems = _frame_stems(imap)
+    names = list(getattr(imap, "frame_names", None) or stems)
+    if callable(photos):
+        def get_photo(nm, st):
+            return photos(nm)
+    else:
+        def get_photo(nm, st):
+            return photos.get(nm, photos.get(st))
+    want_f, want_o = set(frame_idx), set(over_idx)
+    sheet_f, sheet_o = _sheet_picks(frame_idx), _sheet_picks(over_idx)
+    f_thumbs, f_names, o_thumbs, o_names = [], [], [], []
+    # ids of a frame render are the overlay's (not with open3d's colours other than ids)
+    ids_ok = backend != "open3d" or color == "instance"
+    okw = {k: v for k, v in kw.items() if k != "colors"}
+    # open3d renders the frames in one batch (its own process): those come in order from
+    # one generator, on this thread; the points backend renders each frame (and builds its
+    # overlay) on a worker thread, a few frames ahead, handed back in order
+    batch = backend == "open3d"
+    renders = _views(imap, imap.cameras, (f for f in todo if f in want_f), color=color, mode=mode, **kw) if batch else None
+
+    def frame_work(i):
+        r = None
+        if i in want_f:
+            r = next(renders) if batch else render_instance_map(imap, imap.cameras, i, color=color, mode=mode, **kw)
+        over = None
+        if i in want_o:
+            nm = names[i] if i < len(names) else stems[i]
+            photo = get_photo(nm, stems[i])
+            if photo is not None:
+                if r is not None and ids_ok and tuple(photo.shape[:2]) == tuple(r.ids.shape):
+                    over = overlay_labels(photo, r.ids, 0.5)
+                else:
+                    over, _ = reprojection_overlay(imap, i, photo, **okw)
+        return i, r, over
+
+    for i, r, over in ordered_map(frame_work, todo, 1 if batch else None):
+        if r is not None:
+            written.append(pngs.save(out / "frames" / f"{stems[i]}.png", r.rgb))
+            if i in sheet_f:
+                f_thumbs.append(_thumb(r.rgb))
+                f_names.append(stems[i])
+        if over is not None:
+            written.append(pngs.save(out / "overlays" / f"{stems[i]}.png", over))
+            if i in sheet_o:
+                o_thumbs.append(_thumb(over))
+                o_names.append(stems[i])
+        bar.update(1)
+    if f_thumbs:
+        written.append(pngs.save(out / "frames_sheet.png", contact_sheet(f_thumbs, f_names)))
+    if o_thumbs:
+        written.append(pngs.save(out / "overlays_sheet.png", contact_sheet(o_thumbs, o_names)))
+    elif over_idx:
+        log.warning("no photo matched the map's frame names %s...: no overlays written", names[:3])
     return written
 
 
@@ -504,15 +615,15 @@ def write_renders(
       ``frames`` is False); frames without a photo are skipped. An overlay is built from the
       frame's render when both are made (same ids), not rendered again.
 
-    Frames are rendered and written one at a time: memory holds one render (plus sheet
-    thumbnails), whatever the number of frames. Point colours are computed once for all views.
-    Every file is written atomically. ``kw`` goes to :func:`viz.render.render_instance_map`
+    Views are rendered a few at a time on worker threads and their PNGs encoded on others
+    (:func:`samv3d.threads.n_threads`; the files do not depend on the number): memory holds a
+    few renders (plus sheet thumbnails), whatever the number of frames. Point colours are
+    computed once for all views. Every file is written atomically. ``kw`` goes to :func:`viz.render.render_instance_map`
     (``backend``, ``point_size``, ``meshes``, ``scores``).
     """
     from tqdm import tqdm
 
-    from viz.image_io import save_png
-    from viz.overlay import contact_sheet, overlay_labels, reprojection_overlay
+    from samv3d.threads import n_threads
     from viz.render import point_colors
 
     out = Path(out_dir)
@@ -529,56 +640,18 @@ def write_renders(
         kw["colors"] = point_colors(imap, color, kw.get("scores"))  # the palette, once
     framing = _framing(imap) if views > 0 or topdown else None  # once for the orbit and the top-down view
     bar = tqdm(total=n_total, desc="render", unit="view", disable=not progress)
+    pngs = _PngWrites(n_threads())
     try:
         if views > 0:
-            written += _write_orbit(imap, out, views, size, gif, bar, framing, color=color, mode=mode, **kw)
+            written += _write_orbit(imap, out, views, size, gif, bar, framing, pngs, color=color, mode=mode, **kw)
         if topdown:
             r, _ = render_topdown(imap, size=max(size), color=color, mode=mode, framing=framing, **kw)
-            written.append(save_png(out / "topdown.png", r.rgb))
+            written.append(pngs.save(out / "topdown.png", r.rgb))
             bar.update(1)
         if todo:
-            stems = _frame_stems(imap)
-            names = list(getattr(imap, "frame_names", None) or stems)
-            if callable(photos):
-                def get_photo(nm, st):
-                    return photos(nm)
-            else:
-                def get_photo(nm, st):
-                    return photos.get(nm, photos.get(st))
-            want_f, want_o = set(frame_idx), set(over_idx)
-            sheet_f, sheet_o = _sheet_picks(frame_idx), _sheet_picks(over_idx)
-            f_thumbs, f_names, o_thumbs, o_names = [], [], [], []
-            # ids of a frame render are the overlay's (not with open3d's colours other than ids)
-            ids_ok = backend != "open3d" or color == "instance"
-            okw = {k: v for k, v in kw.items() if k != "colors"}
-            fr = (f for f in todo if f in want_f)
-            renders = _views(imap, imap.cameras, fr, color=color, mode=mode, **kw)
-            for i in todo:
-                r = next(renders) if i in want_f else None
-                if r is not None:
-                    written.append(save_png(out / "frames" / f"{stems[i]}.png", r.rgb))
-                    if i in sheet_f:
-                        f_thumbs.append(_thumb(r.rgb))
-                        f_names.append(stems[i])
-                if i in want_o:
-                    nm = names[i] if i < len(names) else stems[i]
-                    photo = get_photo(nm, stems[i])
-                    if photo is not None:
-                        if r is not None and ids_ok and tuple(photo.shape[:2]) == tuple(r.ids.shape):
-                            over = overlay_labels(photo, r.ids, 0.5)
-                        else:
-                            over, _ = reprojection_overlay(imap, i, photo, **okw)
-                        written.append(save_png(out / "overlays" / f"{stems[i]}.png", over))
-                        if i in sheet_o:
-                            o_thumbs.append(_thumb(over))
-                            o_names.append(stems[i])
-                bar.update(1)
-            if f_thumbs:
-                written.append(save_png(out / "frames_sheet.png", contact_sheet(f_thumbs, f_names)))
-            if o_thumbs:
-                written.append(save_png(out / "overlays_sheet.png", contact_sheet(o_thumbs, o_names)))
-            elif over_idx:
-                log.warning("no photo matched the map's frame names %s...: no overlays written", names[:3])
+            written += _write_frames(imap, out, todo, frame_idx, over_idx, photos, backend, color, mode, kw, pngs, bar)
+        pngs.finish()
     finally:
+        pngs.close()
         bar.close()
     return written

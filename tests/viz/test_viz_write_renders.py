@@ -116,3 +116,16 @@ def _l_shaped(m):
     out = InstanceMap.from_points(xyz, np.asarray(m.rgb), inst, voxel_size=m.voxel_size)
     out.cameras = m.cameras
     return out
+
+
+def test_files_do_not_depend_on_the_thread_count(fused, tmp_path, monkeypatch):
+    """Views render and PNGs encode on worker threads: the same files, listed in the same order,
+    with one thread and with three."""
+    m, photos = fused
+    got = {}
+    for t in ("1", "3"):
+        monkeypatch.setenv("SAMV3D_THREADS", t)
+        paths = write_renders(m, tmp_path / t, views=3, frames="all", topdown=True, gif=True, photos=photos, progress=False)
+        got[t] = ([p.relative_to(tmp_path / t) for p in paths], {p.relative_to(tmp_path / t): p.read_bytes() for p in paths})
+    assert got["1"][0] == got["3"][0] and len(got["1"][0]) > 10
+    assert got["1"][1] == got["3"][1]
