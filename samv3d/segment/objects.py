@@ -16,6 +16,12 @@ local convexity.
    two touching objects of different colours never merge) or when it is hardly concave (a concave share below
    ``concave_share``) and their mean colours agree within ``color_merge`` (one object split by
    noisy normals). A concave crease or a colour change with no convex evidence keeps them apart.
+   A colour change (mean colours beyond ``color_merge``) is crossed by convexity only where the
+   two regions it separates (the atoms joined on either side without crossing a colour change)
+   meet along a boundary that is hardly concave as a whole (``group_convex``: concave share below
+   ``concave_share`` over all edges between the two regions): the differently shaded faces of a
+   box meet along a convex edge, while a white mug and a dark pen cup standing side by side meet
+   in a crease and touch convexly only at a rim.
    On noisy (far) surfaces (both atoms' mean depth-noise std above ``noisy_sigma`` voxels), whose
    normals scatter so that half of any boundary reads concave, a boundary of at least ``noise_boundary`` edges between same-coloured atoms also merges when its
    mean convexity is above ``-noise_merge`` x the std of the convexity inside the two atoms (a curved
@@ -123,6 +129,7 @@ def segment_objects(
     noise_merge: float = 0.5,
     noise_boundary: int = 20,
     noisy_sigma: float = 0.2,
+    group_convex: bool = True,
     atom_filter=None,
 ) -> np.ndarray:
     """(V,) int64 object segment per voxel (0..K-1, numbered by first voxel), -1 where not free.
@@ -182,7 +189,8 @@ def segment_objects(
         dl[:, 0] *= lightness_weight
         dmean = np.sqrt((dl**2).sum(1))
         small_a, small_b = nvox[pa] < min_atom, nvox[pb] < min_atom
-        merge = ((mconv > convex_merge) & (ne >= min_boundary) & (dmean < convex_color)) | ((ncc / ne < concave_share) & (dmean < color_merge))
+        convex = (mconv > convex_merge) & (ne >= min_boundary) & (dmean < convex_color)
+        merge = (convex & (dmean < color_merge)) | ((ncc / ne < concave_share) & (dmean < color_merge))
         if noise_merge > 0:
             # noisy far surfaces: their normals scatter so much that half of any boundary reads
             # concave; there a boundary only separates when its mean convexity is clearly below
@@ -213,6 +221,26 @@ def segment_objects(
         sm = np.nonzero(best >= 0)[0]
         ma = np.r_[ma, sm]
         mb = np.r_[mb, best[sm]]
+        # a colour change is crossed at a convex boundary only where the regions on its two sides
+        # (the atoms joined without crossing a colour change) meet along a boundary that is hardly
+        # concave as a whole (concave share below ``concave_share``), not merely touch at a convex
+        # spot: a white mug and a dark pen cup standing side by side meet in a crease with a convex
+        # contact at their rims; a box's differently shaded faces meet along a convex edge
+        cross_col = convex & (dmean >= color_merge) & ~small_a & ~small_b
+        if cross_col.any():
+            if group_convex:
+                grp = _cc(na, ma, mb)
+                ga, gb = grp[pa], grp[pb]
+                diff = ga != gb
+                glo, ghi = np.minimum(ga, gb)[diff], np.maximum(ga, gb)[diff]
+                gpair, ginv = np.unique(glo * na + ghi, return_inverse=True)
+                ginv = ginv.reshape(-1)
+                gshare = np.bincount(ginv, weights=ncc[diff], minlength=len(gpair)) / np.maximum(
+                    np.bincount(ginv, weights=ne[diff], minlength=len(gpair)), 1)
+                if len(gpair):
+                    pos = np.searchsorted(gpair, np.minimum(ga, gb) * na + np.maximum(ga, gb))
+                    cross_col &= ~diff | (gshare[np.minimum(pos, len(gpair) - 1)] < concave_share)
+            ma, mb = np.r_[ma, pa[cross_col]], np.r_[mb, pb[cross_col]]
         if len(ma) == 0:
             break
         atom = _cc(na, ma, mb)[atom]

@@ -144,3 +144,29 @@ def test_floor_left_among_the_objects_becomes_structure():
     assert [s["role"] for s in two.meta["structure"]] == ["wall", "floor"] and "floor_from_objects" not in two.meta["fragments"]
     f1, f2 = one.meta["structure"][1], two.meta["structure"][1]
     assert abs(f1["height"] - f2["height"]) < 0.01 and f1["n_voxels"] > 0.8 * f2["n_voxels"]
+
+
+def test_colour_change_crossed_only_where_the_regions_meet_convexly():
+    """A 40 x 24 voxel slab, light on the left (x < 20, L 80) and dark on the right (L 50: a
+    colour change beyond ``color_merge``, within ``convex_color``); each half is two atoms (rows
+    y < 6 and y >= 6 with normals tilted 30 degrees apart, joined across a convex fold). The two
+    halves meet convexly along the first 6 rows only (a rim contact) and in a concave crease along
+    the other 18 (normals set by hand). The convex spot alone used to join the halves; the whole
+    boundary between the two same-coloured regions is mostly a crease, so they stay apart, and
+    each half stays whole."""
+    ijk = np.array([(i, j, 0) for i in range(40) for j in range(24)])
+    V = len(ijk)
+    left = ijk[:, 0] < 20
+    lab = np.where(left[:, None], [80.0, 0.0, 0.0], [50.0, 0.0, 0.0])
+    g = VoxelGraph.build((ijk + 0.5) * 0.01, lab.astype(np.float32), np.full(V, 0.001), np.tile([0, 0, 1.0], (V, 1)),
+                         0.01, origin=np.zeros(3))
+    vox = g.lookup(ijk)
+    low = ijk[:, 1] < 6
+    s, t = 0.26, np.where(low, -0.26, 0.26)  # x tilt (towards / away from the other half), y tilt (the fold)
+    sx = np.where(low, np.where(left, -s, s), np.where(left, s, -s))  # convex at the low rows, concave above
+    n = np.c_[sx, t, np.ones(V)]
+    g.normal[vox] = n / np.linalg.norm(n, axis=1, keepdims=True)
+    old = segment_objects(g, np.ones(V, bool), group_convex=False)[vox]
+    new = segment_objects(g, np.ones(V, bool))[vox]
+    assert len(set(old)) == 1  # the convex spot joined light and dark
+    assert len(set(new[left])) == 1 and len(set(new[~left])) == 1 and new[left][0] != new[~left][0]
