@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import os
 import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -261,7 +260,9 @@ def assemble_scene(
     disable = (not progress) if progress is not None else (n < 64 or None)
     # decoding (cv2, numpy IO) releases the GIL: a few threads read frames in parallel; results
     # come back in order, and the first bad frame in order raises
-    workers = max(1, min(4, os.cpu_count() or 1, n))
+    from samv3d.threads import n_threads
+
+    workers = max(1, min(n_threads(), n))
     pool = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
     try:
         results = pool.map(read_one, records) if pool is not None else map(read_one, records)

@@ -107,9 +107,12 @@ def read_depth_png(path: str | Path, depth_scale: float, invalid: Iterable[int] 
         raise InputError(f"{path}: depth_scale must be a positive number, got {depth_scale}")
     raw = _read_single_channel_u16(path, "depth", allow_u8=False)
     depth = raw.astype(np.float32) / np.float32(depth_scale)
-    inv = list(invalid)
+    inv = [int(v) for v in invalid]
     if inv:
-        depth[np.isin(raw, np.asarray(inv, dtype=np.uint16))] = 0.0
+        bad = raw == np.uint16(inv[0])  # (one comparison per value: np.isin sorts)
+        for v in inv[1:]:
+            bad |= raw == np.uint16(v)
+        depth[bad] = 0.0
     return depth
 
 

@@ -157,3 +157,25 @@ def test_scannet_native_resolutions_register_depth_into_color(tmp_path):
     assert (np.abs(naive - want) > 1e-3).sum() > 4 * wrong.sum()  # measured 4410
     sd = load_scene(tmp_path)  # default: colour resized to the depth size, depth as stored
     assert sd.depth_sensor is None and sd.geometry.depth.shape == (1, 480, 640)
+
+
+@pytest.mark.parametrize("skew", [0.0, 0.7])
+def test_register_depth_kernel_equals_numpy(skew):
+    """The numba lift + z-buffered splat of register_depth gives the numpy path's bits."""
+    from samv3d.io.register import register_depth
+
+    rng = np.random.default_rng(7)
+    d = rng.uniform(0.3, 5.0, (48, 64)).astype(np.float32)
+    d[rng.random(d.shape) < 0.15] = 0
+    d[0, :2] = [np.nan, np.inf]
+    Kd = np.array([[58.0, skew, 31.2], [0.0, 57.1, 24.3], [0.0, 0.0, 1.0]])
+    for Kc, size in ((np.array([[52.0, 0.0, 35.0], [0.0, 52.5, 27.0], [0.0, 0.0, 1.0]]), (60, 72)),
+                     (np.array([[150.0, 0.0, 80.0], [0.0, 149.0, 60.0], [0.0, 0.0, 1.0]]), (120, 160))):
+        T = np.eye(4)
+        c, s_ = np.cos(0.05), np.sin(0.05)
+        T[:3, :3] = [[c, 0, s_], [0, 1, 0], [-s_, 0, c]]
+        T[:3, 3] = [0.025, -0.004, 0.01]
+        a = register_depth(d, Kd, Kc, T, size)
+        b = register_depth(d, Kd, Kc, T, size, kernel=False)
+        assert (a > 0).sum() > 100
+        np.testing.assert_array_equal(a.view(np.int32), b.view(np.int32))
