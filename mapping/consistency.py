@@ -512,8 +512,15 @@ def check_consistency(
         from tqdm import tqdm
 
         frames = tqdm(frames, desc="consistency", unit="frame")
-    for f in frames:
-        proj, pw = projection_labels(imap, geometry, f, config.match_voxels, tree)
+    from samv3d.threads import n_threads, ordered_map
+
+    def project(f):
+        return projection_labels(imap, geometry, f, config.match_voxels, tree)
+
+    # the next frame's projection is computed on a worker thread (compiled, GIL released) while
+    # this one's records are made; frames come back in order, at most two in memory
+    projections = ordered_map(project, frames, min(2, n_threads()), ahead=1)
+    for f, (proj, pw) in zip(range(n), projections):
         proj_flat = proj.reshape(-1)
         if len(structure_ids):
             proj_flat = np.where(np.isin(proj_flat, structure_ids), 0, proj_flat)
