@@ -276,6 +276,8 @@ def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6, tol
 def _landing_pixels(uv: np.ndarray, z: np.ndarray, D: np.ndarray, abs_tol: float = 0.0, rel_tol: float = 0.0) -> np.ndarray:
     """(H, W) bool: pixels that a point lands in (column ``floor(u + 0.5)``, row likewise) at the
     depth drawn there: ``|z - D| <= abs_tol + rel_tol * |z|`` (``D`` (H, W), inf = nothing drawn)."""
+    if _KERNELS and _kernels.available():
+        return _kernels.landing_pixels(uv, z, D, abs_tol, rel_tol)
     H, W = D.shape
     uv = np.asarray(uv, dtype=np.float64)
     z = np.asarray(z, dtype=np.float64)
@@ -624,19 +626,23 @@ def render_points(
         index = _clean_footprints(index, uv, z, s_px, float(voxel_size), fill_holes, edge_trim)
     elif fill_holes:
         index = fill_pinholes(index, z)
-    hit = index >= 0
-    hi = index[hit]
-    src = hi if keep is None else keep[hi]  # the drawn points' indices in the whole cloud
-    rgb = np.empty((H, W, 3), dtype=np.uint8)
-    rgb[...] = np.asarray(background, dtype=np.uint8)
-    rgb[hit] = colors[src]
-    id_img = np.zeros((H, W), dtype=np.int32)
-    if ids is not None:
-        id_img[hit] = ids[src]
+    if _KERNELS and _kernels.available():
+        rgb, id_img, depth = _kernels.compose(index, keep, colors, ids, z, background)
+        hi = index[index >= 0] if mode == "shaded" else None
     else:
-        id_img[hit] = -1
-    depth = np.zeros((H, W), dtype=np.float32)
-    depth[hit] = z[hi]
+        hit = index >= 0
+        hi = index[hit]
+        src = hi if keep is None else keep[hi]  # the drawn points' indices in the whole cloud
+        rgb = np.empty((H, W, 3), dtype=np.uint8)
+        rgb[...] = np.asarray(background, dtype=np.uint8)
+        rgb[hit] = colors[src]
+        id_img = np.zeros((H, W), dtype=np.int32)
+        if ids is not None:
+            id_img[hit] = ids[src]
+        else:
+            id_img[hit] = -1
+        depth = np.zeros((H, W), dtype=np.float32)
+        depth[hit] = z[hi]
     if mode == "shaded":
         side = k if fp is None else float(np.median(np.minimum(np.broadcast_to(fp, z.shape)[hi], max_splat))) if len(hi) else 1
         rgb = shade(rgb, depth, cam, smooth=int(2 * np.ceil(side) + 1))

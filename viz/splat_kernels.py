@@ -18,7 +18,7 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "project_cull", "splat_keys"]
+__all__ = ["available", "project_cull", "splat_keys", "landing_pixels", "compose"]
 
 
 def available() -> bool:
@@ -194,3 +194,61 @@ def splat_keys(uv: np.ndarray, z: np.ndarray, size: tuple[int, int], side, footp
     s = np.ascontiguousarray(s.reshape(-1)[:1] if scalar else s.reshape(-1))
     ok, x0, y0, wx, wy = _extents(uv, z, s, scalar, footprint, H, W, float(near), int(max_splat))
     return _scatter(uv, z, ok, x0, y0, wx, wy, H, W, int(ibits), footprint)
+
+
+@_njit
+def _landing(uv, z, D, abs_tol, rel_tol, land):
+    H, W = D.shape
+    for i in range(len(z)):
+        zi = z[i]
+        cx = np.floor(uv[i, 0] + 0.5)
+        cy = np.floor(uv[i, 1] + 0.5)
+        if not (np.isfinite(zi) and cx >= 0 and cx < W and cy >= 0 and cy < H):
+            continue
+        y = np.int64(cy)
+        x = np.int64(cx)
+        if np.abs(zi - D[y, x]) <= abs_tol + rel_tol * np.abs(zi):
+            land[y, x] = True
+    return land
+
+
+def landing_pixels(uv: np.ndarray, z: np.ndarray, D: np.ndarray, abs_tol: float, rel_tol: float) -> np.ndarray:
+    """:func:`viz.splat._landing_pixels` in one pass over the points (same answers)."""
+    D = np.ascontiguousarray(D, dtype=np.float64)
+    land = np.zeros(D.shape, dtype=np.bool_)
+    return _landing(np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(z, dtype=np.float64), D,
+                    float(abs_tol), float(rel_tol), land)
+
+
+@_njit
+def _compose(index, keep, colors, ids, z, bg, rgb, id_img, depth):
+    H, W = index.shape
+    for y in range(H):
+        for x in range(W):
+            i = index[y, x]
+            if i < 0:
+                rgb[y, x, 0] = bg[0]
+                rgb[y, x, 1] = bg[1]
+                rgb[y, x, 2] = bg[2]
+                continue
+            s = keep[i] if len(keep) else i
+            rgb[y, x, 0] = colors[s, 0]
+            rgb[y, x, 1] = colors[s, 1]
+            rgb[y, x, 2] = colors[s, 2]
+            id_img[y, x] = ids[s] if len(ids) else -1
+            depth[y, x] = np.float32(z[i])
+
+
+def compose(index: np.ndarray, keep, colors: np.ndarray, ids, z: np.ndarray, background) -> tuple:
+    """The render's (rgb, ids, depth) images from a splat index image, as
+    :func:`viz.splat.render_points` composes them (``keep``: the kept points' indices in the
+    whole cloud, None = all; ``ids`` None: -1 where drawn; depth float32, 0 where empty)."""
+    H, W = index.shape
+    rgb = np.empty((H, W, 3), np.uint8)
+    id_img = np.zeros((H, W), np.int32)
+    depth = np.zeros((H, W), np.float32)
+    kp = np.zeros(0, np.int64) if keep is None else np.ascontiguousarray(keep, dtype=np.int64)
+    ii = np.zeros(0, np.int32) if ids is None else np.asarray(ids)
+    _compose(np.ascontiguousarray(index, dtype=np.int64), kp, np.ascontiguousarray(colors), ii,
+             np.ascontiguousarray(z), np.asarray(background, dtype=np.uint8), rgb, id_img, depth)
+    return rgb, id_img, depth

@@ -76,3 +76,36 @@ def test_render_points_same_with_and_without_kernels(monkeypatch):
         assert (a.ids != 0).mean() > 0.3
         for x, y in zip(a, b):
             np.testing.assert_array_equal(x, y)
+    # no ids (-1 where drawn), colours given, every point in view (nothing culled)
+    cols = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    near = xyz[(np.abs(xyz[:, 0]) < 0.5) & (np.abs(xyz[:, 1]) < 0.4) & (xyz[:, 2] > 2)]
+    for pts, c in ((xyz, cols), (near, cols[: len(near)]), (near, None)):
+        monkeypatch.setattr(S, "_KERNELS", True)
+        a = S.render_points(pts, cams, 0, colors=c, voxel_size=0.03)
+        monkeypatch.setattr(S, "_KERNELS", False)
+        b = S.render_points(pts, cams, 0, colors=c, voxel_size=0.03)
+        assert (a.ids == -1).mean() > 0.05
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_landing_pixels_kernel_equals_numpy(monkeypatch):
+    rng = np.random.default_rng(11)
+    H, W, M = 40, 60, 5000
+    uv = rng.uniform(-3, 63, (M, 2))
+    uv[::50] = np.nan
+    z = rng.uniform(0.5, 3.0, M)
+    z[::77] = np.inf
+    D = np.full((H, W), np.inf)
+    cx = np.floor(uv[:, 0] + 0.5)
+    cy = np.floor(uv[:, 1] + 0.5)
+    ok = np.isfinite(cx) & (cx >= 0) & (cx < W) & (cy >= 0) & (cy < H)
+    D[cy[ok][::2].astype(int), cx[ok][::2].astype(int)] = z[ok][::2]  # some points at the drawn depth
+    D[rng.random((H, W)) < 0.1] = 1.0
+    got = {}
+    for k in (True, False):
+        monkeypatch.setattr(S, "_KERNELS", k)
+        got[k] = [S._landing_pixels(uv, z, D, a, r) for a, r in ((0.0, 1e-6), (0.01, 0.0), (0.0, 0.0))]
+    for a, b in zip(got[True], got[False]):
+        np.testing.assert_array_equal(a, b)
+    assert got[False][0].sum() > 100
