@@ -371,103 +371,95 @@ def reduce_pairs(key, w, xyz, rgb, conf, rp, prim, cb: int, F: int):
 
 
 @_njit
-def _frame_points(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, X, G, P, T, Nr, counts, near_seen):
-    # pass 1 over the kept pixels (raster order = lifting's point order): world point (float64
-    # arithmetic as camera.unproject_pixels, float32 result), its voxel floor(p / vs) (float32
-    # division as fuse._local_voxels), the track of its mask (T: k; -1 labelled, no mask; -2 not
-    # labelled) and its near-miss track (labelled pixels covered by no mask, else -1); per-track
-    # point counts, the near-miss tracks seen (+1). Returns the number of points and the per-axis
-    # voxel minimum / maximum
+def _frame_group(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, rgb, conf, weight, scores, use_conf, bgw,
+                 ht, us, uk, ug, S, ckey, cgc, cj, counts, near_seen, lo, hi):
+    # one pass over the kept pixels (raster order = lifting's point order): the world point
+    # (float64 arithmetic as camera.unproject_pixels, float32 result), its voxel floor(p / vs)
+    # (float32 division as fuse._local_voxels), its label (a mask's track k -> K + 1 + k for
+    # labelled pixels, else the near-miss track + 1 of a labelled uncovered pixel, else 0), its
+    # vote weight (fuse._vote_rows), grouped by (voxel, label) in point order (the key of the
+    # point to the left or above, else a hash probed by 4x4x4 voxel blocks as _vslot); per key
+    # the sums of _group_rows (weight, x y z, r g b, conf, points), each key's points added in
+    # point order from 0.0. ``ckey`` / ``cgc`` / ``cj`` (W,) the last key (all -1) per image
+    # column; ``ht`` (C, 2) the hash (key, label << 32 | id; key -1: empty). Also per-track
+    # point counts, the near-miss labels seen, the voxel range (lo, hi). Returns the number of
+    # keys (uk[:n] packed voxel, ug[:n] label, S[:n] sums), or -1 - n when the hash reached
+    # half full (the caller grows it and runs the frame again)
     W = len(xn)
-    M = 0
-    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
-    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
+    K = len(counts)
+    C = len(ht)
+    lg = 0
+    while (1 << lg) < C:
+        lg += 1
+    shift = np.uint64(64 - lg + 6)
+    mask = C - 1
+    full = C // 2
+    l0, l1, l2 = lo[0], lo[1], lo[2]
+    h0, h1, h2 = hi[0], hi[1], hi[2]
     has_lab = len(lab) > 0
     has_near = len(near) > 0
+    has_rgb = rgb.shape[0] > 0
+    has_w = len(weight) > 0
+    n = 0
+    j = 0
+    pk = np.int64(-1)
+    pg = np.int64(-1)
     for p in range(len(keep)):
         if not keep[p]:
             continue
         v = p // W
         u = p - v * W
         z = np.float64(d[p])
-        P[M] = p
-        for i in range(3):
-            x = np.float32(((R[i, 0] * xn[u] + R[i, 1] * yn[v]) + R[i, 2]) * z + t[i])
-            X[M, i] = x
-            g = np.int64(np.floor(x / vs))
-            G[M, i] = g
-            if g < lo[i]:
-                lo[i] = g
-            if g > hi[i]:
-                hi[i] = g
+        x0 = np.float32(((R[0, 0] * xn[u] + R[0, 1] * yn[v]) + R[0, 2]) * z + t[0])
+        x1 = np.float32(((R[1, 0] * xn[u] + R[1, 1] * yn[v]) + R[1, 2]) * z + t[1])
+        x2 = np.float32(((R[2, 0] * xn[u] + R[2, 1] * yn[v]) + R[2, 2]) * z + t[2])
+        g0 = np.int64(np.floor(x0 / vs))
+        g1 = np.int64(np.floor(x1 / vs))
+        g2 = np.int64(np.floor(x2 / vs))
+        l0, l1, l2 = min(l0, g0), min(l1, g1), min(l2, g2)
+        h0, h1, h2 = max(h0, g0), max(h1, g1), max(h2, g2)
         ok = all_lab or (has_lab and lab[p])
         k = trk[p] if ok else -2
-        T[M] = k
         if k >= 0:
             counts[k] += 1
-        nr = near[p] if (has_near and k == -1) else -1
-        Nr[M] = nr
-        near_seen[nr + 1] = True
-        M += 1
-    return M, lo, hi
-
-
-@_njit
-def _frame_slot(key, cb, by, bz, shift):
-    # slot of a local (voxel, code) key: 4x4x4 voxel blocks as _vslot (a frame's keys come in
-    # runs along its rows, probed in a few cache lines), a voxel's codes probed linearly
-    kv = key >> cb
-    x, y, z = kv >> (by + bz), (kv >> bz) & ((1 << by) - 1), kv & ((1 << bz) - 1)
-    b = ((x >> 2) << 42) | ((y >> 2) << 21) | (z >> 2)
-    loc = ((x & 3) << 4) | ((y & 3) << 2) | (z & 3)
-    return (np.int64((np.uint64(b) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift + 6)) << 6) | loc
-
-
-@_njit
-def _frame_group(M, W, G, lo, by, bz, cb, T, Nr, code_of_track, code_of_near, X, P, rgb, conf, weight, scores,
-                 use_conf, bgw, tk, tv, us, uk, S, ckey, cj):
-    # pass 2: each point's local (voxel, label code) key, grouped in point order (the key of the
-    # point to the left or above, else a hash); per key the sums of _group_rows (weight, x y z,
-    # r g b, conf, points), each key's points added in point order from 0.0. ``ckey`` / ``cj``
-    # (W,): the last key (all -1) and its id per image column. Returns the number of keys
-    # (uk[:n], S[:n])
-    lg = 0
-    while (1 << lg) < len(tk):
-        lg += 1
-    shift = 64 - lg
-    mask = len(tk) - 1
-    has_rgb = rgb.shape[0] > 0
-    has_w = len(weight) > 0
-    n = 0
-    j = 0
-    prev = np.int64(-1)
-    for r in range(M):
-        k = T[r]
-        c = code_of_track[k] if k >= 0 else code_of_near[Nr[r] + 1]
-        key = ((((G[r, 0] - lo[0]) << (by + bz)) | ((G[r, 1] - lo[1]) << bz) | (G[r, 2] - lo[2])) << cb) | c
-        p = P[r]
-        u = p % W
-        if r == 0 or key != prev:
-            if ckey[u] == key:
+            near_seen[0] = True  # (the near-miss groups are over every point, as fuse._near_groups)
+            gc = np.int64(K + 1 + k)
+        else:
+            nr = near[p] if (has_near and k == -1) else -1
+            near_seen[nr + 1] = True
+            gc = np.int64(nr + 1)
+        # voxel key of the (offset) coordinates: 21 bits per axis as fuse.pack_keys (range
+        # checked there); the hash slot by 4x4x4 blocks
+        a0, a1, a2 = (g0 + 1048576) & 0x1FFFFF, (g1 + 1048576) & 0x1FFFFF, (g2 + 1048576) & 0x1FFFFF
+        key = (a0 << 42) | (a1 << 21) | a2
+        if key != pk or gc != pg:
+            if ckey[u] == key and cgc[u] == gc:
                 j = cj[u]
             else:
-                h = _frame_slot(key, cb, by, bz, shift)
+                blk = ((a0 >> 2) << 42) | ((a1 >> 2) << 21) | (a2 >> 2)
+                h = (np.int64((np.uint64(blk) * np.uint64(0x9E3779B97F4A7C15)) >> shift) << 6) | (
+                    ((a0 & 3) << 4) | ((a1 & 3) << 2) | (a2 & 3))
                 while True:
-                    e = tk[h]
+                    e = ht[h, 0]
                     if e == -1:
-                        tk[h] = key
-                        tv[h] = n
+                        if n == full:
+                            return -1 - n
+                        ht[h, 0] = key
+                        ht[h, 1] = (gc << 32) | n
                         us[n] = h
                         uk[n] = key
+                        ug[n] = gc
                         j = n
                         n += 1
                         break
-                    if e == key:
-                        j = tv[h]
+                    if e == key and (ht[h, 1] >> 32) == gc:
+                        j = ht[h, 1] & 0xFFFFFFFF
                         break
                     h = (h + 1) & mask
-            prev = key
+            pk = key
+            pg = gc
         ckey[u] = key
+        cgc[u] = gc
         cj[u] = j
         cf = np.float32(conf[p])
         wt = weight[p] if has_w else np.float32(1.0)
@@ -479,29 +471,72 @@ def _frame_group(M, W, G, lo, by, bz, cb, T, Nr, code_of_track, code_of_near, X,
         else:
             w = np.float32(0.0) * cw
         S[j, 0] += np.float64(w)
-        for i in range(3):
-            S[j, 1 + i] += np.float64(X[r, i])
-            S[j, 4 + i] += np.float64(rgb[p, i] if has_rgb else np.uint8(128))
+        S[j, 1] += np.float64(x0)
+        S[j, 2] += np.float64(x1)
+        S[j, 3] += np.float64(x2)
+        if has_rgb:
+            S[j, 4] += np.float64(rgb[p, 0])
+            S[j, 5] += np.float64(rgb[p, 1])
+            S[j, 6] += np.float64(rgb[p, 2])
+        else:
+            S[j, 4] += 128.0
+            S[j, 5] += 128.0
+            S[j, 6] += 128.0
         S[j, 7] += np.float64(cf)
         S[j, 8] += 1.0
+    lo[0], lo[1], lo[2] = l0, l1, l2
+    hi[0], hi[1], hi[2] = h0, h1, h2
     return n
 
 
+@_njit
+def _frame_keys(uk, ug, n, lo, by, bz, cb, code, out):
+    # the local sortable key of each of the frame's (voxel, label) pairs, as fuse.reduce_batch
+    # packs it: voxel relative to the frame's lowest, x major, then the local label code
+    for i in range(n):
+        k = uk[i]
+        x = ((k >> 42) & 0x1FFFFF) - 1048576 - lo[0]
+        y = ((k >> 21) & 0x1FFFFF) - 1048576 - lo[1]
+        z = (k & 0x1FFFFF) - 1048576 - lo[2]
+        out[i] = ((((x << (by + bz)) | (y << bz) | z)) << cb) | code[ug[i]]
+
+
+@_njit
+def _frame_reset(ht, us, S, n):
+    for i in range(n):
+        ht[us[i], 0] = -1
+        for c in range(9):
+            S[i, c] = 0.0
+
+
 class _FrameScratch(threading.local):
-    """Per-thread per-point scratch of :func:`frame_pairs`, reused from frame to frame."""
+    """Per-thread scratch of :func:`frame_pairs`, reused from frame to frame (fresh pages of
+    several MB per frame cost more than the arithmetic): the sums of up to one pair per point and
+    a hash sized by the pairs of the frames so far (about 8 slots per pair, so that a frame's
+    4x4x4 voxel blocks rarely share slots; grown when a frame fills half of it). The hash is left
+    empty (keys -1) and the sums zero after each frame."""
 
     def __init__(self) -> None:
-        self.n = 0
+        self.R = 0
+        self.ht = np.full((0, 2), -1, np.int64)
+        self.pairs = 0
 
-    def get(self, n: int):
-        if n > self.n:
-            self.X = np.empty((n, 3), np.float32)
-            self.G = np.empty((n, 3), np.int64)
-            self.P = np.empty(n, np.int64)
-            self.T = np.empty(n, np.int64)
-            self.Nr = np.empty(n, np.int64)
-            self.n = n
-        return self.X, self.G, self.P, self.T, self.Nr
+    def sums(self, R: int):
+        if R > self.R:
+            self.R = R = max(R, 2 * self.R, 64)
+            self.us = np.empty(R, np.int64)
+            self.uk = np.empty(R, np.int64)
+            self.ug = np.empty(R, np.int64)
+            self.S = np.zeros((R, 9), np.float64)
+        return self.us, self.uk, self.ug, self.S
+
+    def table(self, pairs: int):
+        cap = 128
+        while cap < 8 * pairs:
+            cap *= 2
+        if cap > len(self.ht):
+            self.ht = np.full((cap, 2), -1, np.int64)
+        return self.ht
 
 
 _FRAME = _FrameScratch()
@@ -514,7 +549,8 @@ def _bits(x: int) -> int:
 def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, labelled, near, rgb, conf, weight,
                 scores, n_tracks: int, use_confidence: bool, background_weight: float):
     """One frame's kept pixels -> its ``(voxel, label)`` pairs, as ``mapping.fuse.reduce_batch``
-    computes them from the frame's lifted points (same bits), without making the points.
+    computes them from the frame's lifted points (same bits), in one compiled pass over the
+    pixels without making the points.
 
     ``keep`` (H, W) bool; ``depth``, ``conf`` (H, W); ``xn`` (W,), ``yn`` (H,) the normalised
     pixel coordinates (``camera.RayTables.rays``); ``trk`` (H * W,) int32 track of each pixel's
@@ -533,47 +569,57 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
     M = int(np.count_nonzero(keep))
     if M == 0:
         return None
-    X, G, P, T, Nr = _FRAME.get(M)
-    R = np.ascontiguousarray(world_from_cam[:3, :3], np.float64)
-    t = np.ascontiguousarray(world_from_cam[:3, 3], np.float64)
     K = int(n_tracks)
     counts = np.zeros(K, np.int64)
     near_seen = np.zeros(K + 1, np.bool_)
+    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
     e32 = np.zeros(0, np.int32)
     has_masks = trk is not None
-    lab = np.zeros(0, np.bool_) if labelled is None else np.ascontiguousarray(labelled).reshape(-1)
-    nr = e32 if near is None else np.ascontiguousarray(near, np.int32).reshape(-1)
-    m, lo, hi = _frame_points(keep, np.ascontiguousarray(depth).reshape(-1), np.ascontiguousarray(xn, np.float64),
-                              np.ascontiguousarray(yn, np.float64), R, t, np.float32(voxel_size),
-                              e32 if trk is None else np.ascontiguousarray(trk, np.int32),
-                              has_masks and labelled is None, lab if has_masks else np.zeros(0, np.bool_), nr,
-                              X, G, P, T, Nr, counts, near_seen)
-    near_groups = np.flatnonzero(near_seen)
-    F = len(near_groups)
-    tracks_in = np.flatnonzero(counts)
-    code_of_near = np.zeros(K + 1, np.int64)
-    code_of_near[near_groups] = np.arange(F)
-    code_of_track = np.zeros(max(K, 1), np.int64)
-    code_of_track[tracks_in] = np.arange(F, F + len(tracks_in))
-    cb = _bits(F - 1 + len(tracks_in))
-    bits = tuple(_bits(int(e)) for e in hi - lo)
-    bx, by, bz = bits
-    if bx + by + bz + cb > 63:  # pragma: no cover
-        raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
-    rgb_f = np.zeros((0, 3), np.uint8) if rgb is None else np.ascontiguousarray(rgb, np.uint8).reshape(-1, 3)
-    w_f = np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, np.float32).reshape(-1)
-    tk, tv, us, uk, S = _SCRATCH.get(max(M, 64))  # >= 128 slots: whole 64-slot blocks
+    lab = np.zeros(0, np.bool_) if labelled is None or not has_masks else np.ascontiguousarray(labelled).reshape(-1)
+    us, uk, ug, S = _FRAME.sums(M)
+    ht = _FRAME.table(_FRAME.pairs or M // 4)
     n = 0
     try:
-        n = _frame_group(M, W, G, lo, by, bz, cb, T, Nr, code_of_track, code_of_near, X, P, rgb_f,
-                         np.ascontiguousarray(conf).reshape(-1), w_f, np.ascontiguousarray(scores, np.float32),
-                         bool(use_confidence), np.float32(background_weight), tk, tv, us, uk, S,
-                         np.full(W, -1, np.int64), np.zeros(W, np.int64))
-        order = np.argsort(uk[:n])  # unique keys: every sort gives this order
-        kp = uk[order]
-        return (m, counts, near_groups, tracks_in, cb, lo, bits, kp) + _voxel_sums(kp, S, order, int(cb), int(F))
+        args = (keep, np.ascontiguousarray(depth).reshape(-1), np.ascontiguousarray(xn, np.float64),
+                np.ascontiguousarray(yn, np.float64), np.ascontiguousarray(world_from_cam[:3, :3], np.float64),
+                np.ascontiguousarray(world_from_cam[:3, 3], np.float64), np.float32(voxel_size),
+                e32 if trk is None else np.ascontiguousarray(trk, np.int32), has_masks and labelled is None, lab,
+                e32 if near is None else np.ascontiguousarray(near, np.int32).reshape(-1),
+                np.zeros((0, 3), np.uint8) if rgb is None else np.ascontiguousarray(rgb, np.uint8).reshape(-1, 3),
+                np.ascontiguousarray(conf).reshape(-1),
+                np.zeros(0, np.float32) if weight is None else np.ascontiguousarray(weight, np.float32).reshape(-1),
+                np.ascontiguousarray(scores, np.float32), bool(use_confidence), np.float32(background_weight))
+        while True:
+            n = _frame_group(*args, ht, us, uk, ug, S, np.full(W, -1, np.int64), np.full(W, -1, np.int64),
+                             np.zeros(W, np.int64), counts, near_seen, lo, hi)
+            if n >= 0:
+                break
+            _frame_reset(ht, us, S, -1 - n)  # half full: a bigger hash, the frame again
+            n = 0
+            ht = _FRAME.table(len(ht) // 4)  # twice the slots
+            counts[:], near_seen[:] = 0, False
+            lo[:], hi[:] = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+        _FRAME.pairs = max(_FRAME.pairs, n)
+        near_groups = np.flatnonzero(near_seen)
+        F = len(near_groups)
+        tracks_in = np.flatnonzero(counts)
+        # local label codes: the background groups (near-miss label order), then the tracks
+        code = np.zeros(2 * K + 1, np.int64)
+        code[near_groups] = np.arange(F)
+        code[K + 1 + tracks_in] = np.arange(F, F + len(tracks_in))
+        cb = _bits(F - 1 + len(tracks_in))
+        bits = tuple(_bits(int(e)) for e in hi - lo)
+        bx, by, bz = bits
+        if bx + by + bz + cb > 63:  # pragma: no cover
+            raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
+        key = np.empty(n, np.int64)
+        _frame_keys(uk, ug, n, lo, by, bz, cb, code, key)
+        order = np.argsort(key)  # unique keys: every sort gives this order
+        kp = key[order]
+        return (M, counts, near_groups, tracks_in, cb, lo, bits, kp) + _voxel_sums(kp, S, order, int(cb), int(F))
     finally:
-        _reset(tk, us, S, n)
+        _frame_reset(ht, us, S, n)
 
 
 @_njit
