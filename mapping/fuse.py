@@ -723,6 +723,14 @@ class Winners(NamedTuple):
     denominator: np.ndarray  #: (V,) float64 the winner's share denominator
     row: np.ndarray  #: (V,) int64 the winning instance row, -1
     row_share: np.ndarray  #: (R,) float64 every instance row's share of its voxel
+    #: (V, 3) :func:`_owner_centroids` of ``row`` once computed (the growth and the parts read it), else None
+    owner_centroids: np.ndarray | None = None
+
+    def owners(self, inst: "InstanceRows", vsum: np.ndarray) -> "Winners":
+        """These winners with their owners' centroids (computed once per ``row``)."""
+        if self.owner_centroids is not None:
+            return self
+        return self._replace(owner_centroids=_owner_centroids(inst.vox, inst.payload, self.row, vsum))
 
 
 class MapPoints(NamedTuple):
@@ -1171,8 +1179,9 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
         for sidx, t in enumerate(acc.signature_near):
             if t >= 0:
                 member[sidx, group_of_final_track[t] + 1] = False
+        win = win.owners(inst, vsum)
         lab, grown, frep["grown"] = extend_unopposed(
-            win.label, lambda v: _neighbour_ids(acc, v), _owner_centroids(inst.vox, inst.payload, win.row, vsum), opposed,
+            win.label, lambda v: _neighbour_ids(acc, v), win.owner_centroids, opposed,
             lambda v, c: against_label(bg.vox, bg.sig, bg.weight, member, v, c),
             acc.voxel_size, int(cfg.grow_iterations))
         win.score[grown] = 0.0
@@ -1199,7 +1208,8 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
         # minority parts that lie off the surface owning the voxel (an object's lowest points
         # above the table it rests on) need neither part_share nor part_min_views
         cand = np.flatnonzero(~part & (row_share >= cfg.part_offset_share) & (iP[7] > 0))
-        own_c = _owner_centroids(iv, iP, win_row, vsum)
+        win = win.owners(inst, vsum)  # (the growth changes labels, not the winning rows)
+        own_c = win.owner_centroids
         cv = iv[cand]
         d = _plane_offsets(acc, own_c, win.label, cv, win.label[cv], (iP[1:4, cand] / iP[7, cand]).T)
         off = cand[d >= cfg.part_offset_voxels * float(acc.voxel_size)]

@@ -386,8 +386,10 @@ def _behind_silhouette(d, valid, mpix, mk, W, jump, kernel: str = "auto"):
 
         if kernels.available():
             kmap = np.full(df.shape[0], -1, np.int64)
-            uk, local = np.unique(mk, return_inverse=True)
-            kmap[mpix] = local
+            uk = np.flatnonzero(np.bincount(mk))  # (track indices: small, so no sort)
+            local = np.full(int(uk[-1]) + 1, -1, np.int64)
+            local[uk] = np.arange(len(uk))
+            kmap[mpix] = local[mk]
             if np.count_nonzero(kmap >= 0) == len(mpix):  # exclusive masks
                 return kernels.silhouette_parts(kmap, ~ef, df, W, len(uk), behind)[mpix]
     order = np.argsort(mk, kind="stable")
@@ -494,6 +496,7 @@ class _FrameData:
         self._code = None
         self._fit = None
         self._trk = None
+        self._tracks = None
         self.surviving = self.valid  # pixels that passed the point filters (set by _apply_filters)
 
     @property
@@ -505,6 +508,12 @@ class _FrameData:
         flag = np.zeros(self.H * self.W, dtype=bool)
         flag[self.mpix[bad]] = True
         return flag.reshape(self.H, self.W)
+
+    def mask_tracks(self) -> np.ndarray:
+        """The sorted track indices with a mask in the frame (the local codes' order)."""
+        if self._tracks is None:
+            self._tracks = np.flatnonzero(np.bincount(self.mk)) if len(self.mk) else np.zeros(0, np.int64)
+        return self._tracks
 
     def track_map(self) -> np.ndarray | None:
         """(H * W,) int32 track index of each pixel's mask (-1: none), None where masks overlap."""
@@ -520,7 +529,13 @@ class _FrameData:
         if self._code is None:
             H, W, mpix, mk = self.H, self.W, self.mpix, self.mk
             code = np.zeros(H * W, dtype=np.uint16 if len(self.masks) < 65535 else np.int32)
-            if len(mpix):
+            trk = self.track_map()
+            if len(mpix) and trk is not None:  # exclusive masks: no priorities to settle
+                uk = self.mask_tracks()
+                local = np.zeros(int(uk[-1]) + 2, code.dtype)
+                local[uk + 1] = np.arange(1, len(uk) + 1)
+                code = local[trk + 1]
+            elif len(mpix):
                 prio = np.lexsort((-mk, self.scores[mk]))  # ascending score, then higher index first
                 _uk, local = np.unique(mk, return_inverse=True)
                 code[mpix[prio]] = (local[prio] + 1).astype(code.dtype)
@@ -684,7 +699,7 @@ def _near_masks(fr: _FrameData) -> np.ndarray | None:
     eroded, r, code = fit[0], _fit_radius(fr), fr.code_map()
     near = cv2.dilate(code, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
                       borderValue=0).astype(np.int64)
-    uk = np.unique(fr.mk)
+    uk = fr.mask_tracks()
     sel = (code == 0) & (near > 0) & eroded[near]
     return np.where(sel, uk[np.maximum(near - 1, 0)], -1).astype(np.int32)
 
@@ -833,6 +848,12 @@ class FramePixels:
     @property
     def has_masks(self) -> bool:
         return self.data.masks is not None
+
+    def mask_tracks(self) -> np.ndarray:
+        """The sorted track indices with a mask in the frame (the local codes' order)."""
+        if self._tracks is None:
+            self._tracks = np.flatnonzero(np.bincount(self.mk)) if len(self.mk) else np.zeros(0, np.int64)
+        return self._tracks
 
     def track_map(self) -> np.ndarray | None:
         """(H * W,) int32 track index of the mask covering each pixel, -1 none; None where masks
