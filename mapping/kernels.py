@@ -1316,6 +1316,54 @@ def silhouette_parts(kmap: np.ndarray, core: np.ndarray, z: np.ndarray, W: int, 
 
 
 # --------------------------------------------------------------------------------------------
+# lifting: the silhouette steps near each mask (mapping.lift._mask_fit), one pass per frame
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _fit_counts(code, near, dist, d, valid, jump, r, n):
+    # every 4-neighbour pair (a right of / below b) with a depth step (float32 |a - b| >
+    # jump x min(a, b), both valid): outside (both uncovered, a within r px of a mask: a's
+    # dilated code), across (one covered), inside (same mask, histogram of the nearer one's
+    # distance to the mask's edge); counts as mapping.lift._mask_fit's bincounts
+    H, W = code.shape
+    outside = np.zeros(n + 1)
+    across = np.zeros(n + 1)
+    hist = np.zeros((n + 1) * (r + 2))
+    for y in range(H):
+        for x in range(W):
+            if not valid[y, x]:
+                continue
+            for k in range(2):
+                yb, xb = (y, x - 1) if k == 0 else (y - 1, x)
+                if xb < 0 or yb < 0 or not valid[yb, xb]:
+                    continue
+                a, b = d[y, x], d[yb, xb]
+                if not abs(a - b) > jump * min(a, b):
+                    continue
+                ca, cb = np.int64(code[y, x]), np.int64(code[yb, xb])
+                if ca == 0 and cb == 0:
+                    na = np.int64(near[y, x])
+                    if na > 0:
+                        outside[na] += 1.0
+                elif (ca == 0) != (cb == 0):
+                    across[max(ca, cb)] += 1.0
+                elif ca == cb:
+                    e = min(np.int64(dist[y, x]), np.int64(dist[yb, xb]))
+                    if e <= r:
+                        hist[ca * (r + 2) + e] += 1.0
+    return outside, across, hist
+
+
+def fit_counts(code, near, dist, d, valid, jump: float, r: int, n: int):
+    """``mapping.lift._mask_fit``'s step counts per mask code (outside, across, the (n + 1) x
+    (r + 2) inside-distance histogram flattened); ``d`` float32 depth, ``valid`` its pixels."""
+    return _fit_counts(np.ascontiguousarray(code), np.ascontiguousarray(near), np.ascontiguousarray(dist),
+                       np.ascontiguousarray(d, np.float32), np.ascontiguousarray(valid, np.bool_),
+                       np.float32(jump), int(r), int(n))
+
+
+# --------------------------------------------------------------------------------------------
 # labelling: the 3D majority filter (mapping.fuse._mode_filter)
 # --------------------------------------------------------------------------------------------
 

@@ -614,7 +614,8 @@ def _near_mask_boundary(fr: _FrameData):
 FIT_MARGIN = 2.0
 
 
-def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r: int) -> tuple[np.ndarray, np.ndarray]:
+def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r: int,
+              kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
     """Which masks look eroded or dilated, over the local mask codes of ``code`` (index 0
     unused): ``(eroded (n + 1,) bool, dilation (n + 1,) int px, 0 when not dilated)``.
 
@@ -625,15 +626,34 @@ def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r
     the object goes on past the mask's edge). A mask looks eroded (dilated) when its steps
     outside (inside) outnumber the other two kinds together ``FIT_MARGIN`` times; its dilation
     is the median distance of its inside steps from the mask's edge. Contacts without a step
-    (an object on the table) count for none."""
+    (an object on the table) count for none.
+
+    ``kernel``: ``"numpy"`` (the reference), ``"numba"`` (:func:`mapping.kernels.fit_counts`:
+    the counts in one pass over the pixel pairs, same numbers) or ``"auto"``."""
     import cv2
 
+    jump = float(jump)  # (a Python float: float32 arithmetic with the float32 depth)
     n = int(code.max()) if code.size else 0
-    ci = code.astype(np.int64)
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    near = cv2.dilate(code, k, borderType=cv2.BORDER_CONSTANT, borderValue=0).astype(np.int64)
+    near = cv2.dilate(code, k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
     # Chebyshev distance of a covered pixel to the nearest uncovered one (1 on the mask's edge)
-    dist = np.minimum(cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3), r + 1).astype(np.int64)
+    dist = np.minimum(cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3), r + 1)
+    from mapping import kernels
+
+    if kernel != "numpy" and kernels.available():
+        outside, across, depth_hist = kernels.fit_counts(code, near, dist, d, valid, jump, r, n)
+    else:
+        outside, across, depth_hist = _fit_counts(code.astype(np.int64), near.astype(np.int64), dist.astype(np.int64),
+                                                  d, valid, jump, r, n)
+    hist = depth_hist.reshape(n + 1, r + 2)
+    inside = hist.sum(axis=1)
+    dilated = inside > FIT_MARGIN * (across + outside)
+    width = np.argmax(np.cumsum(hist, axis=1) >= 0.5 * inside[:, None], axis=1)
+    return outside > FIT_MARGIN * (across + inside), np.where(dilated, width, 0)
+
+
+def _fit_counts(ci, near, dist, d, valid, jump, r, n):
+    """:func:`_mask_fit`'s step counts, the numpy reference of ``mapping.kernels.fit_counts``."""
     dd = np.where(valid, d, np.nan).astype(np.float32)
     outside, across = np.zeros(n + 1), np.zeros(n + 1)
     depth_hist = np.zeros((n + 1) * (r + 2))
@@ -650,11 +670,7 @@ def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r
             e = np.minimum(da, db)
             sel = step & (ca == cb) & (ca > 0) & (e <= r)
             depth_hist += np.bincount(ca[sel] * (r + 2) + e[sel], minlength=len(depth_hist))
-    hist = depth_hist.reshape(n + 1, r + 2)
-    inside = hist.sum(axis=1)
-    dilated = inside > FIT_MARGIN * (across + outside)
-    width = np.argmax(np.cumsum(hist, axis=1) >= 0.5 * inside[:, None], axis=1)
-    return outside > FIT_MARGIN * (across + inside), np.where(dilated, width, 0)
+    return outside, across, depth_hist
 
 
 def _fit_radius(fr: _FrameData) -> int:

@@ -211,6 +211,34 @@ def test_frame_pass_matches_the_points_reduction(synth_small, case):
     assert n_near > 0 if case == "imperfect" else True
 
 
+@needs_numba
+@pytest.mark.parametrize("seed", [0, 1])
+def test_mask_fit_kernel_matches_numpy(synth_small, seed):
+    # the silhouette step counts of exact and degraded (eroded / dilated / dropped) masks, with
+    # invalid depth; the code map as uint16 and as float32 (many masks)
+    import cv2
+
+    from mapping.lift import _fit_counts
+    from samv3d.synth import degrade_masks
+
+    sc = synth_small.scene
+    rng = np.random.default_rng(seed)
+    tr = degrade_masks(sc.labels, 3 + seed)
+    for f in range(len(sc.geometry)):
+        code = tr.label_map(f).astype(np.uint16)
+        d = sc.geometry.depth[f] * (1 + rng.normal(scale=0.01, size=code.shape)).astype(np.float32)
+        valid = rng.random(code.shape) > 0.05
+        for c in (code, code.astype(np.float32)):
+            n = int(c.max())
+            near = cv2.dilate(c, np.ones((7, 7), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
+            dist = np.minimum(cv2.distanceTransform((c > 0).astype(np.uint8), cv2.DIST_C, 3), 4)
+            a = kernels.fit_counts(c, near, dist, d, valid, 0.02, 3, n)
+            b = _fit_counts(c.astype(np.int64), near.astype(np.int64), dist.astype(np.int64), d, valid, 0.02, 3, n)
+            assert a[0].sum() + a[1].sum() + a[2].sum() > 50
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y)
+
+
 def _random_rows(rng, n_vox=400, n_codes=7, n_sig=5):
     from mapping.fuse import BackgroundRows, InstanceRows
 
