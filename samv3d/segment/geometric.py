@@ -449,7 +449,13 @@ def _objects(graph, seg, segments, up, config: GeometricConfig, use_color: bool,
         from samv3d.segment.objects import merge_small
 
         n_before = int(obj.max()) + 1
-        obj, dropped = merge_small(graph, obj, config.min_object_voxels)
+        raised = None
+        if supports:  # standing on a support: above its local surface beyond its noise band
+            raised = np.full(len(graph), np.nan)
+            for _, e, sd in supports:
+                r = np.where(np.isfinite(e), (e > config.support_band * np.nan_to_num(sd)).astype(np.float64), np.nan)
+                raised = np.fmax(raised, r)
+        obj, dropped = merge_small(graph, obj, config.min_object_voxels, raised=raised)
         stats["fragments_dropped"] = dropped
         stats["fragments_merged"] = n_before - dropped - (int(obj.max()) + 1)
     return obj

@@ -250,15 +250,25 @@ def segment_objects(
 
 
 def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.0, enclosed: float = 0.5,
-                lightness_weight: float = 0.5, rounds: int = 4) -> tuple[np.ndarray, int]:
+                lightness_weight: float = 0.5, rounds: int = 4, raised: np.ndarray | None = None,
+                raised_share: float = 0.5) -> tuple[np.ndarray, int]:
     """Fragments join their neighbours or go: every object (``obj`` labels, -1 none) of fewer than
     ``min_voxels`` voxels that touches a larger object joins the one of them it shares most edges
     with, when that one holds at least ``enclosed`` of the fragment's whole boundary (a piece of it,
     not clutter between things) and their mean colours are within ``color_gate`` (CIE Lab,
     lightness weighted), for ``rounds`` rounds (a chain of fragments ends in the largest). A fragment that touches larger
     objects but none of its colour is clutter between them (a brochure under a toy, cables): it is
-    dropped (-1). Small objects touching no larger object (a mug alone on a table) stay. Returns
-    (new labels numbered 0..K-1 by first voxel, number of fragments dropped)."""
+    dropped (-1). Small objects touching no larger object (a mug alone on a table) stay.
+
+    ``raised`` (V,) float, optional: 1 where a voxel stands above a support's local surface by more
+    than its noise band, 0 within the band or below it, NaN out of every support's reach. An
+    object with at least ``raised_share`` of its voxels within reach raised stands on the support
+    (a toy, a cup; a tall one's upper part is out of reach), unlike what lies in it (papers,
+    cables, the brochure under a toy). Such a fragment is not part of what lies flat around it:
+    objects that are not raised leave its boundary (the support itself stays in it), it joins and
+    is clutter between raised objects only, and a raised neighbour holding ``enclosed`` of its
+    boundary takes it whatever its colour (the red body and the blue disc of one toy). Returns (new
+    labels numbered 0..K-1 by first voxel, number of fragments dropped)."""
     obj = obj.copy()
     e = graph.edges
     dropped = 0
@@ -271,10 +281,19 @@ def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.
         lab = np.stack([np.bincount(obj[sel], weights=graph.lab[sel, q], minlength=K) for q in range(3)], 1) / np.maximum(sz, 1)[:, None]
         A, B = obj[e[:, 0]], obj[e[:, 1]]
         bd = A != B
-        border = np.bincount(A[bd & (A >= 0)], minlength=K) + np.bincount(B[bd & (B >= 0)], minlength=K)
+        up = np.zeros(K + 1, bool)  # up[K] (index -1): no object
+        if raised is not None:
+            known = np.isfinite(raised[sel])
+            n_known = np.bincount(obj[sel][known], minlength=K)
+            n_up = np.bincount(obj[sel][known], weights=raised[sel][known], minlength=K)
+            up[:K] = (n_known > 0) & (n_up >= raised_share * n_known)
+        # a raised object's boundary leaves out its edges to objects that are not raised
+        cA = bd & (A >= 0) & (~up[A] | up[B] | (B < 0))
+        cB = bd & (B >= 0) & (~up[B] | up[A] | (A < 0))
+        border = np.bincount(A[cA], minlength=K) + np.bincount(B[cB], minlength=K)
         m = (A >= 0) & (B >= 0) & bd
         src, dst = np.r_[A[m], B[m]], np.r_[B[m], A[m]]
-        ok = (sz[src] < min_voxels) & ((sz[dst] > sz[src]) | ((sz[dst] == sz[src]) & (dst < src)))
+        ok = (sz[src] < min_voxels) & ((sz[dst] > sz[src]) | ((sz[dst] == sz[src]) & (dst < src))) & (~up[src] | up[dst])
         if not ok.any():
             break
         src, dst = src[ok], dst[ok]
@@ -282,7 +301,7 @@ def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.
         ps, pd = pair // K, pair % K
         dl = lab[ps] - lab[pd]
         dl[:, 0] *= lightness_weight
-        near = (np.sqrt((dl**2).sum(1)) < color_gate) & (ne >= enclosed * border[ps])
+        near = ((np.sqrt((dl**2).sum(1)) < color_gate) | (up[ps] & up[pd])) & (ne >= enclosed * border[ps])
         has_bigger = np.zeros(K, bool)
         has_bigger[ps] = True
         fits = np.zeros(K, bool)

@@ -170,3 +170,33 @@ def test_colour_change_crossed_only_where_the_regions_meet_convexly():
     new = segment_objects(g, np.ones(V, bool))[vox]
     assert len(set(old)) == 1  # the convex spot joined light and dark
     assert len(set(new[left])) == 1 and len(set(new[~left])) == 1 and new[left][0] != new[~left][0]
+
+
+def test_raised_pieces_of_one_toy_join_each_other_not_the_paper_under_it():
+    """A grey sheet of paper (40 x 20 x 1 voxels, one object) and on it a two-coloured toy two
+    voxels tall (a red and a blue half, 80 voxels each: two fragments). Each half shares more edges
+    with the paper than with the other half and none of them has the paper's colour: as clutter
+    they used to be dropped. The toy stands above the support (raised), the paper lies in it: the
+    paper leaves the halves' boundary, so each half is enclosed by the other and they join,
+    whatever their colours, into one object apart from the paper."""
+    paper = [(i, j, 0) for i in range(40) for j in range(20)]
+    toy = [(i, j, k) for i in range(10, 20) for j in range(5, 13) for k in (1, 2)]
+    ijk = np.array(paper + toy)
+    V = len(ijk)
+    is_toy = np.arange(V) >= len(paper)
+    red = is_toy & (ijk[:, 0] < 15)
+    lab = np.tile([70.0, 0.0, 0.0], (V, 1))
+    lab[red] = [45.0, 60.0, 40.0]
+    lab[is_toy & ~red] = [40.0, 10.0, -50.0]
+    g = VoxelGraph.build((ijk + 0.5) * 0.01, lab.astype(np.float32), np.full(V, 0.001), np.tile([0, 0, 1.0], (V, 1)),
+                         0.01, origin=np.zeros(3))
+    vox = g.lookup(ijk)
+    o = np.full(len(g), -1)
+    o[vox] = np.where(is_toy, np.where(red, 1, 2), 0)
+    raised = np.zeros(len(g))
+    raised[vox[is_toy]] = 1.0
+    before, dropped = merge_small(g, o, min_voxels=200)
+    assert dropped == 2 and np.all(before[vox[is_toy]] == -1)
+    after, dropped = merge_small(g, o, min_voxels=200, raised=raised)
+    t = after[vox[is_toy]]
+    assert dropped == 0 and len(set(t)) == 1 and t[0] >= 0 and t[0] != after[vox[0]]
