@@ -270,9 +270,10 @@ def _mask_pixels(masks, mask_size: tuple[int, int], H: int, W: int):
             full = np.zeros((Hm, Wm), dtype=bool)
             full[y0 : y0 + crop.shape[0], x0 : x0 + crop.shape[1]] = crop
             flat = np.flatnonzero(full[ri][:, ci])
-        else:
-            yy, xx = np.nonzero(crop)
-            flat = (yy + y0).astype(np.int64) * W + (xx + x0)
+        else:  # (one flat pass: np.nonzero of a 2-D crop costs twice as much)
+            fc = np.flatnonzero(crop)
+            cw = crop.shape[1]
+            flat = (fc // cw + y0) * W + (fc % cw + x0)
         flats.append(flat)
         ks.append(np.full(len(flat), k, dtype=np.int32))
     if not flats:
