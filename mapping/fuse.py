@@ -539,6 +539,13 @@ class VoxelVotes:
         sids = np.array([self._signature(p, n) for p, n in zip(r.present, near)], np.int64)
         pcode = np.where(r.pair_label > 0, r.pair_label, BG_FLAG | sids[np.maximum(-1 - r.pair_label, 0)])
         Sv = r.voxel_sums
+        if self.pairs is not None and self.n_frames == 1:
+            # the chunk fills up to flush_rows before its first fold whatever the scene: room
+            # for that (and as many voxels) at once, not by doublings (copies, fresh pages)
+            rows = min(self.flush_rows, 16 * r.pair_sums.shape[1]) + r.pair_sums.shape[1]
+            self.hash.reserve(rows)
+            self.pairs.reserve(rows, rows)
+            self._grow(rows)
         ids = self._voxel_ids(r.voxel_keys)
         if r.near is not None:
             near_row = (r.pair_label < 0) & (np.asarray(near, np.int64)[np.maximum(-1 - r.pair_label, 0)] >= 0)

@@ -146,17 +146,14 @@ class VoxelHash:
         self.tv = np.zeros(cap, np.int64)
         self.shift = 64 - (cap.bit_length() - 1)
 
+    def reserve(self, n: int) -> None:
+        """Room for ``n`` keys in all without rehashing (ids unchanged)."""
+        self._make_room(2 * int(n))
+
     def insert(self, keys: np.ndarray) -> np.ndarray:
         """Ids of unique ``keys`` (int64 >= 0), inserting the new ones (ids in key order)."""
         keys = np.ascontiguousarray(keys, dtype=np.int64)
-        need = 2 * (self.n + len(keys))
-        if need > len(self.tk):
-            cap = len(self.tk)
-            while cap < need:
-                cap *= 2
-            old = self._order[: self.n]
-            self._alloc(cap)
-            _insert(self.tk, self.tv, self.shift, old, 0)
+        self._make_room(2 * (self.n + len(keys)))
         ids, n = _insert(self.tk, self.tv, self.shift, keys, self.n)
         if n > self.n:
             new = ids >= self.n
@@ -167,6 +164,15 @@ class VoxelHash:
             self._order[ids[new]] = keys[new]
             self.n = int(n)
         return ids
+
+    def _make_room(self, need: int) -> None:
+        if need > len(self.tk):
+            cap = len(self.tk)
+            while cap < need:
+                cap *= 2
+            old = self._order[: self.n]
+            self._alloc(cap)
+            _insert(self.tk, self.tv, self.shift, old, 0)
 
     def lookup(self, keys: np.ndarray) -> np.ndarray:
         """Ids of ``keys``, -1 where absent."""
@@ -1131,6 +1137,10 @@ class PairTable:
             ht = np.zeros((h, 2), np.int64)
             self.used = _pt_rehash(self.ht, ht, self.shift)
             self.ht = ht
+
+    def reserve(self, n_vox: int, rows: int) -> None:
+        """Room for ``n_vox`` voxels and ``rows`` more rows (slots and chunk) without regrowing."""
+        self._reserve(int(n_vox), int(rows))
 
     def add(self, vid: np.ndarray, code: np.ndarray, W: np.ndarray, n_vox: int) -> None:
         """Rows ``(vid, code)`` (unique within the call) with (9, P) payloads ``W``."""
