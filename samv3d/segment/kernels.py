@@ -229,3 +229,142 @@ def patch_moments(W10: np.ndarray, edges: np.ndarray) -> np.ndarray:
     """``W10`` (V, C) plus the sums of its rows over each voxel's edge neighbours, first over
     ``edges[:, 1]`` at ``edges[:, 0]``, then the other way (the numpy path's bits)."""
     return _patch_moments(np.ascontiguousarray(W10, np.float64), np.ascontiguousarray(edges, np.int64))
+
+
+@njit
+def _plane_scores(D, A, d_h, t, near_share, cos_n, count):
+    n, H = D.shape
+    score = np.zeros(H, np.int64)
+    for i in range(n):
+        ti = t[i]
+        tn = near_share * ti
+        c = count[i]
+        for h in range(H):
+            dist = abs(D[i, h] + d_h[h])
+            if dist < ti and (dist < tn or abs(A[i, h]) > cos_n):
+                score[h] += c
+    return score
+
+
+def plane_scores(D, A, d_h, t, near_share: float, cos_n: float, count):
+    """(H,) int64 RANSAC score of each plane hypothesis ``h``: the point count of the voxels ``i``
+    with ``|D[i, h] + d_h[h]| < t[i]`` and (that distance ``< near_share t[i]`` or
+    ``|A[i, h]| > cos_n``), ``D`` / ``A`` the voxels' positions / normals dotted with the
+    hypotheses' normals (the numpy expression's bits: the same comparisons, an exact integer sum)."""
+    return _plane_scores(np.ascontiguousarray(D, np.float64), np.ascontiguousarray(A, np.float64),
+                         np.ascontiguousarray(d_h, np.float64), np.ascontiguousarray(t, np.float64),
+                         float(near_share), float(cos_n), np.ascontiguousarray(count, np.int64))
+
+
+@njit
+def _find(parent, x):
+    r = x
+    while parent[r] != r:
+        r = parent[r]
+    while parent[x] != r:
+        nx = parent[x]
+        parent[x] = r
+        x = nx
+    return r
+
+
+@njit
+def _union(parent, a, b):
+    ra, rb = _find(parent, a), _find(parent, b)
+    if ra != rb:
+        if ra < rb:
+            parent[rb] = ra
+        else:
+            parent[ra] = rb
+
+
+@njit
+def _label_roots(parent, nodes):
+    # components numbered by their smallest node (scipy.sparse.csgraph.connected_components' order)
+    lab = np.full(len(parent), -1, np.int64)
+    out = np.empty(len(nodes), np.int64)
+    n = 0
+    for t in range(len(nodes)):
+        r = _find(parent, nodes[t])
+        if lab[r] < 0:
+            lab[r] = n
+            n += 1
+        out[t] = lab[r]
+    return out, n
+
+
+@njit
+def _grid_components(skeys, order, offs):
+    M = len(skeys)
+    parent = np.arange(M)
+    for o in range(len(offs)):
+        j = 0
+        for p in range(M):
+            k = skeys[p]
+            qx = ((k >> 42) & 0x1FFFFF) + offs[o, 0]
+            qy = ((k >> 21) & 0x1FFFFF) + offs[o, 1]
+            qz = (k & 0x1FFFFF) + offs[o, 2]
+            if not (0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF):
+                continue
+            q = (qx << 42) | (qy << 21) | qz
+            while j < M and skeys[j] < q:
+                j += 1
+            if j < M and skeys[j] == q:  # the first of the sorted voxels with that key
+                _union(parent, order[p], order[j])
+    return _label_roots(parent, np.arange(M))
+
+
+def grid_components(skeys: np.ndarray, order: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, int]:
+    """Components of voxels with packed keys ``keys`` (``skeys = keys[order]`` sorted): voxel
+    ``i`` joins the first voxel (in ``order``) of each key ``key_i + offset`` (a merge walk per
+    offset: the keys searchsorted would find), labels numbered by smallest voxel index as
+    ``scipy.sparse.csgraph.connected_components`` numbers them. Returns (labels, count)."""
+    lab, n = _grid_components(np.ascontiguousarray(skeys, np.int64), np.ascontiguousarray(order, np.int64),
+                              np.ascontiguousarray(offsets, np.int64))
+    return lab, int(n)
+
+
+@njit
+def _csr(edges, n):
+    deg = np.zeros(n + 1, np.int64)
+    for t in range(len(edges)):
+        deg[edges[t, 0] + 1] += 1
+        deg[edges[t, 1] + 1] += 1
+    for i in range(n):
+        deg[i + 1] += deg[i]
+    nbr = np.empty(deg[n], np.int64)
+    fill = deg[:n].copy()
+    for t in range(len(edges)):
+        a, b = edges[t, 0], edges[t, 1]
+        nbr[fill[a]] = b
+        fill[a] += 1
+        nbr[fill[b]] = a
+        fill[b] += 1
+    return deg, nbr
+
+
+def csr(edges: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Adjacency of ``n`` nodes from undirected ``edges``: (row starts (n + 1,), neighbours)."""
+    return _csr(np.ascontiguousarray(edges, np.int64), int(n))
+
+
+@njit
+def _sub_components(start, nbr, sel, idx):
+    parent = np.arange(len(sel))
+    for t in range(len(idx)):
+        i = idx[t]
+        for p in range(start[i], start[i + 1]):
+            j = nbr[p]
+            if sel[j]:
+                _union(parent, i, j)
+    return _label_roots(parent, idx)
+
+
+def sub_components(start: np.ndarray, nbr: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(n,) connected components of the sub-graph of the ``sel`` nodes (CSR ``start``, ``nbr``),
+    numbered by smallest node as scipy numbers them; -1 for unselected."""
+    sel = np.ascontiguousarray(sel, np.bool_)
+    idx = np.nonzero(sel)[0]
+    lab = np.full(len(sel), -1, np.int64)
+    lab[idx] = _sub_components(start, nbr, sel, idx)[0]
+    return lab

@@ -97,11 +97,13 @@ def felzenszwalb(n: int, a: np.ndarray, b: np.ndarray, w: np.ndarray, k: float) 
                np.ascontiguousarray(w[o], np.float64), float(k))
 
 
-def edge_features(graph, edges: np.ndarray, lightness_weight: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """(convexity, colour distance) of each edge; convexity > 0 is convex, < 0 concave."""
+def edge_features(graph, edges: np.ndarray, lightness_weight: float = 0.5, normals=None) -> tuple[np.ndarray, np.ndarray]:
+    """(convexity, colour distance) of each edge; convexity > 0 is convex, < 0 concave.
+    ``normals``: the edges' end normals ``(normal[i], normal[j])`` when the caller has them."""
     i, j = edges[:, 0], edges[:, 1]
     d = graph.mean[j] - graph.mean[i]
-    conv = np.einsum("ij,ij->i", graph.normal[j] - graph.normal[i], d) / (np.linalg.norm(d, axis=1) + 1e-12)
+    ni, nj = normals if normals is not None else (graph.normal[i], graph.normal[j])
+    conv = np.einsum("ij,ij->i", nj - ni, d) / (np.linalg.norm(d, axis=1) + 1e-12)
     dl = (graph.lab[j] - graph.lab[i]).astype(np.float64)
     dl[:, 0] *= lightness_weight
     return conv, np.sqrt((dl**2).sum(1))
@@ -145,12 +147,13 @@ def segment_objects(
     remap = np.full(V, -1, np.int64)
     remap[idx] = np.arange(len(idx))
     e = graph.edges[free[graph.edges[:, 0]] & free[graph.edges[:, 1]]]
-    conv, dcol = edge_features(graph, e, lightness_weight)
+    ni, nj = graph.normal[e[:, 0]], graph.normal[e[:, 1]]
+    conv, dcol = edge_features(graph, e, lightness_weight, normals=(ni, nj))
     a, b = remap[e[:, 0]], remap[e[:, 1]]
     n = len(idx)
     concave = conv < -concave_tol
     keep = ~concave & (dcol <= color_tol)
-    dn = 1.0 - np.clip(np.einsum("ij,ij->i", graph.normal[e[:, 0]], graph.normal[e[:, 1]]), -1.0, 1.0)
+    dn = 1.0 - np.clip(np.einsum("ij,ij->i", ni, nj), -1.0, 1.0)
     dn = np.where(conv > 0, dn * dn, dn)
     w = dn + (dcol / color_scale if np.isfinite(color_scale) else 0.0)
     atom = felzenszwalb(n, a[keep], b[keep], w[keep], fh_k)

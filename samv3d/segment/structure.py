@@ -34,8 +34,14 @@ def inlier_threshold(graph, k_sigma: float, slack: float) -> np.ndarray:
     return k_sigma * graph.sigma / np.sqrt(np.maximum(graph.count, 1)) + slack
 
 
-def _components(n: int, edges: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """Connected components of the sub-graph of selected voxels; -1 for unselected."""
+def _components(n: int, edges: np.ndarray, sel: np.ndarray, graph=None) -> np.ndarray:
+    """Connected components of the sub-graph of selected voxels; -1 for unselected. With the
+    ``graph`` of ``edges`` and numba: through its adjacency, visiting only the selected voxels
+    (the same labels)."""
+    from samv3d.segment import kernels as K
+
+    if graph is not None and K.HAVE_NUMBA:
+        return K.sub_components(*graph.adjacency(), sel)
     idx = np.nonzero(sel)[0]
     lab = np.full(n, -1, np.int64)
     if len(idx) == 0:
@@ -116,8 +122,9 @@ def find_structure(
     tried = np.zeros(V, bool)  # voxels of rejected hypotheses' inlier sets: sampled no more
     failures = 0
     ea, eb = graph.edges[:, 0], graph.edges[:, 1]
-    dvec = P[eb] - P[ea]
-    conv_e = np.einsum("ij,ij->i", graph.normal[eb] - graph.normal[ea], dvec) / (np.linalg.norm(dvec, axis=1) + 1e-12)
+    if grow_steps > 0:  # the edges' convexity, for growing only
+        dvec = P[eb] - P[ea]
+        convex = np.einsum("ij,ij->i", graph.normal[eb] - graph.normal[ea], dvec) / (np.linalg.norm(dvec, axis=1) + 1e-12) > convex_tol
     while len(segments) < max_planes and failures < max_failures:
         free = seg < 0
         cand = np.nonzero(free & planar & ~tried)[0]
@@ -129,7 +136,7 @@ def find_structure(
         inl_all = free & (dist_all < thr) & ((dist_all < near_share * thr) | (np.abs(graph.normal @ n) > cos_n))
         first_new = len(segments)
         comp = _inlier_patches(graph, inl_all, connect_voxels)
-        grow = (conv_e > convex_tol, ea, eb, dist_all < 3 * thr + 0.01, grow_steps)
+        grow = (convex, ea, eb, dist_all < 3 * thr + 0.01, grow_steps) if grow_steps > 0 else None
         _accept_patches(graph, comp, seg, segments, n, d, min_area, min_extent, grow)
         if len(segments) > first_new:
             failures = 0
@@ -154,14 +161,23 @@ def _best_plane(graph, rng, cand, pool, thr, cos_n: float, near_share: float, hy
     n_h = Nv[h]
     d_h = -np.einsum("ij,ij->i", n_h, P[h])
     sub = pool if len(pool) <= 6000 else pool[rng.choice(len(pool), 6000, replace=False)]
-    dist = np.abs(P[sub] @ n_h.T + d_h)
-    agree = np.abs(Nv[sub] @ n_h.T) > cos_n
-    inl = (dist < thr[sub, None]) & ((dist < near_share * thr[sub, None]) | agree)
-    b = int(np.argmax((inl * graph.count[sub, None]).sum(0)))
+    from samv3d.segment import kernels as K
+
+    if K.HAVE_NUMBA:
+        score = K.plane_scores(P[sub] @ n_h.T, Nv[sub] @ n_h.T, d_h, thr[sub], near_share, cos_n, graph.count[sub])
+    else:
+        dist = np.abs(P[sub] @ n_h.T + d_h)
+        agree = np.abs(Nv[sub] @ n_h.T) > cos_n
+        inl = (dist < thr[sub, None]) & ((dist < near_share * thr[sub, None]) | agree)
+        score = (inl * graph.count[sub, None]).sum(0)
+    b = int(np.argmax(score))
     n, d = n_h[b], d_h[b]
+    tp = thr[pool]
     for _ in range(2):  # refine on the inliers (least squares), recount
-        dist = np.abs(P[pool] @ n + d)
-        ok = (dist < thr[pool]) & ((dist < near_share * thr[pool]) | (np.abs(Nv[pool] @ n) > cos_n))
+        dist = np.abs((P @ n)[pool] + d)  # a row's product does not depend on the other rows
+        ok = dist < tp
+        far = ok & ~(dist < near_share * tp)  # the normal decides only there
+        ok[far] = np.abs(Nv[pool[far]] @ n) > cos_n
         if ok.sum() < 3:
             break
         Q = P[pool[ok]]
@@ -192,7 +208,7 @@ def _accept_patches(graph, comp, seg, segments: list, n, d, min_area: float, min
     rings across convex edges near the plane (rims); ``seg`` and ``segments`` are updated."""
     if not (comp >= 0).any():
         return
-    convex, ea, eb, near, grow_steps = grow
+    convex, ea, eb, near, grow_steps = grow if grow is not None else (None, None, None, None, 0)
     area_vox = graph.size**2
     sizes = np.bincount(comp[comp >= 0])
     for ci in np.argsort(-sizes, kind="stable"):
@@ -278,7 +294,7 @@ def release_by_color(graph, seg: np.ndarray, segments: list[dict], min_voxels: i
             continue
         sel = np.zeros(len(graph), bool)
         sel[mem[off]] = True
-        comp = _components(len(graph), graph.edges, sel)
+        comp = _components(len(graph), graph.edges, sel, graph)
         sizes = np.bincount(comp[comp >= 0])
         ok = (sizes >= min_voxels) & (sizes < max_share * len(mem))
         rel = sel & (comp >= 0)
@@ -321,17 +337,19 @@ def absorb_fragments(graph, seg: np.ndarray, segments: list[dict], obj: np.ndarr
         if not smem.any():
             continue
         med = np.median(graph.lab[smem].astype(np.float64), axis=0)
-        sel = obj >= 0
-        o = obj[sel]
-        close = np.abs(graph.mean[sel] @ n + d) < near * thr[sel]
         cnt = np.where(alive, cnt0, 0)
-        frac = np.bincount(o, weights=close, minlength=K) / np.maximum(cnt, 1)
         touch = np.zeros(K, bool)
         touch[contact_obj[contact_seg == k]] = True
         dl = lab - med
         dl[:, 0] *= lightness_weight
         same = np.sqrt((dl**2).sum(1)) < color_delta
-        take = np.nonzero((frac >= share) & touch & same & (cnt > 0))[0]
+        cand = touch & same & (cnt > 0)
+        # the plane distance only of the candidates' voxels (a row's product does not depend on
+        # which other rows are in the product)
+        sel = (obj >= 0) & cand[np.maximum(obj, 0)]
+        close = np.abs(graph.mean[sel] @ n + d) < near * thr[sel]
+        frac = np.bincount(obj[sel], weights=close, minlength=K) / np.maximum(cnt, 1)
+        take = np.nonzero((frac >= share) & cand)[0]
         if len(take):
             m = np.isin(obj, take)
             seg[m] = k
@@ -480,13 +498,16 @@ def absorb_atoms(graph, seg: np.ndarray, segments: list[dict], voxels: np.ndarra
     lab = np.stack([np.bincount(atom, weights=graph.lab[voxels, q], minlength=na) for q in range(3)], 1) / cnt[:, None]
     cos_n = np.cos(np.radians(normal_deg))
     for k, e, s in supports:
-        ev, sv = e[voxels], s[voxels]
-        n = np.asarray(segments[k]["normal"], np.float64)
-        near = np.isfinite(ev) & (ev < band * np.nan_to_num(sv)) & (ev > -below) & (np.abs(graph.normal[voxels] @ n) > cos_n)
-        frac = np.bincount(atom, weights=near, minlength=na) / cnt
         dl = lab - np.median(graph.lab[seg == k].astype(np.float64), axis=0)
         dl[:, 0] *= lightness_weight
-        frac[np.sqrt((dl**2).sum(1)) >= color_delta] = 0.0
+        same = ~(np.sqrt((dl**2).sum(1)) >= color_delta)
+        ev, sv = e[voxels], s[voxels]
+        n = np.asarray(segments[k]["normal"], np.float64)
+        # the normal test only where the rest holds (a row's product does not depend on the others)
+        near = np.isfinite(ev) & (ev < band * np.nan_to_num(sv)) & (ev > -below) & same[atom]
+        near[near] = np.abs(graph.normal[voxels[near]] @ n) > cos_n
+        frac = np.bincount(atom, weights=near, minlength=na) / cnt
+        frac[~same] = 0.0
         better = frac > best
         best[better], best_k[better] = frac[better], k
     gone = best >= share

@@ -144,6 +144,15 @@ class VoxelGraph:
         residual = np.sqrt(np.maximum(w[:, 0], 0.0))
         return cls(float(size), origin, ijk, keys, cnt, mean, lab_m.astype(np.float32), sig, normal, residual, e, inv)
 
+    def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
+        """The edges as CSR adjacency ``(row starts (V + 1,), neighbours)`` (built once)."""
+        a = self.__dict__.get("_adjacency")
+        if a is None:
+            from samv3d.segment import kernels as K
+
+            a = self.__dict__["_adjacency"] = K.csr(self.edges, len(self))
+        return a
+
     def lookup(self, ijk: np.ndarray) -> np.ndarray:
         """Voxel index of each (M, 3) coordinate, -1 where unoccupied."""
         from mapping.fuse import pack_keys
@@ -182,6 +191,11 @@ def voxel_components(ijk: np.ndarray) -> tuple[int, np.ndarray]:
     keys = pack_keys(ijk)
     order = np.argsort(keys)
     skeys = keys[order]
+    from samv3d.segment import kernels as K
+
+    if K.HAVE_NUMBA:  # the same components and numbering (test_segment_kernels)
+        lab, n = K.grid_components(skeys, order, _HALF_OFFSETS)
+        return n, lab
     rows, cols = [], []
     for off in _HALF_OFFSETS:
         nk = pack_keys(ijk + off)

@@ -67,3 +67,43 @@ def test_frame_masks_kernel_matches_numpy(noisy_scene, stride):
         cb = b._crops[key]
         assert (ca.y0, ca.x0) == (cb.y0, cb.x0), key
         _same(ca.mask, cb.mask, key)
+
+
+def test_grid_components_match_scipy(monkeypatch):
+    from samv3d.segment import voxel_graph as VG
+
+    rng = np.random.default_rng(2)
+    for M, span in ((1, 3), (50, 6), (3000, 30), (3000, 12)):
+        ijk = rng.integers(0, span, (M, 3))  # duplicates included (coarse-grid patches have them)
+        n_k, lab_k = VG.voxel_components(ijk)
+        monkeypatch.setattr(K, "HAVE_NUMBA", False)
+        n_n, lab_n = VG.voxel_components(ijk)
+        monkeypatch.setattr(K, "HAVE_NUMBA", True)
+        assert n_k == n_n
+        _same(lab_k, lab_n)
+
+
+def test_sub_components_match_scipy():
+    from samv3d.segment.structure import _components
+
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(0, 0.4, (6000, 3))
+    g = VoxelGraph.build(xyz, np.zeros((6000, 3), np.float32), np.full(6000, 1e-3), np.tile([0.0, 0, 1], (6000, 1)), 0.02)
+    for p in (0.05, 0.3, 0.7, 1.0):
+        sel = rng.random(len(g)) < p
+        _same(_components(len(g), g.edges, sel, g), _components(len(g), g.edges, sel))
+
+
+def test_plane_scores_match_numpy():
+    rng = np.random.default_rng(4)
+    P, N = rng.normal(size=(500, 3)), rng.normal(size=(500, 3))
+    n_h = rng.normal(size=(40, 3))
+    d_h = rng.normal(size=40) * 0.1
+    thr = rng.uniform(0.01, 0.5, 500)
+    cnt = rng.integers(1, 9, 500)
+    D, A = P @ n_h.T, N @ n_h.T
+    dist = np.abs(D + d_h)
+    inl = (dist < thr[:, None]) & ((dist < 0.5 * thr[:, None]) | (np.abs(A) > 0.9))
+    ref = (inl * cnt[:, None]).sum(0)
+    assert ref.min() < ref.max()
+    _same(K.plane_scores(D, A, d_h, thr, 0.5, 0.9, cnt), ref)
