@@ -368,3 +368,60 @@ def sub_components(start: np.ndarray, nbr: np.ndarray, sel: np.ndarray) -> np.nd
     lab = np.full(len(sel), -1, np.int64)
     lab[idx] = _sub_components(start, nbr, sel, idx)[0]
     return lab
+
+
+@njit
+def _cell_moments(flat, uv, r, idx, ncell):
+    G = np.zeros((ncell, 10))
+    for t in range(len(idx)):
+        i = idx[t]
+        f = flat[i]
+        x, y, z = uv[i, 0], uv[i, 1], r[i]
+        G[f, 0] += 1.0
+        G[f, 1] += x
+        G[f, 2] += y
+        G[f, 3] += x * x
+        G[f, 4] += x * y
+        G[f, 5] += y * y
+        G[f, 6] += z
+        G[f, 7] += x * z
+        G[f, 8] += y * z
+        G[f, 9] += z * z
+    return G
+
+
+def cell_moments(flat, uv, r, idx, ncell: int) -> np.ndarray:
+    """(ncell, 10) sums of ``1, x, y, xx, xy, yy, z, xz, yz, zz`` (``x, y = uv``, ``z = r``) of
+    the points ``idx`` per cell ``flat`` (``np.bincount``'s order and bits)."""
+    return _cell_moments(np.ascontiguousarray(flat, np.int64), np.ascontiguousarray(uv, np.float64),
+                         np.ascontiguousarray(r, np.float64), np.ascontiguousarray(idx, np.int64), int(ncell))
+
+
+@njit
+def _cell_residuals(flat, inside, ok, coef, rms, r, uv, floor, idx):
+    m = len(idx)
+    e = np.empty(m)
+    s = np.empty(m)
+    good = np.zeros(m, np.bool_)
+    for t in range(m):
+        i = idx[t]
+        f = flat[i]
+        if inside[i] and ok[f]:
+            good[t] = True
+            e[t] = r[i] - (coef[f, 0] + coef[f, 1] * uv[i, 0] + coef[f, 2] * uv[i, 1])
+            v = rms[f]
+            s[t] = v if (v >= floor or v != v) else floor  # np.maximum: NaN propagates
+        else:
+            e[t] = np.nan
+            s[t] = np.nan
+    return e, s, good
+
+
+def cell_residuals(flat, inside, ok, coef, rms, r, uv, floor: float, idx):
+    """For the points ``idx``: height above their cell's plane ``coef`` (``r - (c0 + c1 u +
+    c2 v)``), ``max(rms, floor)`` of the cell, NaN both where outside the grid or the cell's fit
+    is not ``ok``; and that validity. The numpy expression's bits."""
+    return _cell_residuals(np.ascontiguousarray(flat, np.int64), np.ascontiguousarray(inside, np.bool_),
+                           np.ascontiguousarray(ok, np.bool_), np.ascontiguousarray(coef, np.float64),
+                           np.ascontiguousarray(rms, np.float64), np.ascontiguousarray(r, np.float64),
+                           np.ascontiguousarray(uv, np.float64), float(floor), np.ascontiguousarray(idx, np.int64))

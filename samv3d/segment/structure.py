@@ -451,13 +451,20 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
     uv = uv - lo
     ij = np.floor(uv / cell).astype(np.int64)
     shape = ij[mem].max(0) + 1 + window
-    inside = np.all((ij >= 0) & (ij < shape), 1)
+    inside = (ij[:, 0] >= 0) & (ij[:, 0] < shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < shape[1])
     flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
     sel = mem & inside
+    from samv3d.segment import kernels as K
+
+    use_kernel = K.HAVE_NUMBA
+    all_idx, mem_idx = np.arange(len(sub)), np.nonzero(mem)[0]
     for it in range(passes):
-        x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
-        M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
-        Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
+        if use_kernel:
+            Gm = K.cell_moments(flat, uv, r, np.nonzero(sel)[0], shape[0] * shape[1])
+        else:
+            x, y, z = uv[sel, 0], uv[sel, 1], r[sel]
+            M = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y, z, x * z, y * z, z * z], 1)
+            Gm = np.stack([np.bincount(flat[sel], weights=M[:, q], minlength=shape[0] * shape[1]) for q in range(10)], 1)
         Gm = _box_sum(Gm.reshape(shape[0], shape[1], 10), window).reshape(-1, 10)
         A = Gm[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
         b = Gm[:, 6:9]
@@ -468,14 +475,17 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
         sse = Gm[:, 9] - 2 * np.einsum("ij,ij->i", coef, b) + np.einsum("ij,ijk,ik->i", coef, A, coef)
         rms = np.sqrt(np.maximum(sse, 0.0) / np.maximum(Gm[:, 0], 1.0))
         last = it == passes - 1
-        w = slice(None) if last else mem  # the support's own voxels until the last pass
-        c = coef[flat[w]]
-        good = inside[w] & ok[flat[w]]
-        e = np.where(good, r[w] - (c[:, 0] + c[:, 1] * uv[w, 0] + c[:, 2] * uv[w, 1]), np.nan)
-        s = np.where(good, np.maximum(rms[flat[w]], floor), np.nan)
+        if use_kernel:
+            e, s, good = K.cell_residuals(flat, inside, ok, coef, rms, r, uv, floor, all_idx if last else mem_idx)
+        else:
+            w = slice(None) if last else mem  # the support's own voxels until the last pass
+            c = coef[flat[w]]
+            good = inside[w] & ok[flat[w]]
+            e = np.where(good, r[w] - (c[:, 0] + c[:, 1] * uv[w, 0] + c[:, 2] * uv[w, 1]), np.nan)
+            s = np.where(good, np.maximum(rms[flat[w]], floor), np.nan)
         if not last:
             sel = np.zeros(len(sub), bool)
-            sel[np.nonzero(mem)[0][good & (np.abs(e) < 2.5 * s)]] = True
+            sel[mem_idx[good & (np.abs(e) < 2.5 * s)]] = True
     e_out[sub], s_out[sub] = e, s
     return e_out, s_out
 

@@ -107,3 +107,23 @@ def test_plane_scores_match_numpy():
     ref = (inl * cnt[:, None]).sum(0)
     assert ref.min() < ref.max()
     _same(K.plane_scores(D, A, d_h, thr, 0.5, 0.9, cnt), ref)
+
+
+def test_local_support_kernel_matches_numpy(monkeypatch):
+    from samv3d.segment.structure import local_support
+
+    rng = np.random.default_rng(5)
+    M = 40000
+    xy = rng.uniform(0, 1.5, (M, 2))
+    z = 0.01 * np.sin(3 * xy[:, 0]) + rng.normal(size=M) * 0.002
+    z[:3000] += rng.uniform(0.02, 0.1, 3000)  # things on it
+    xyz = np.c_[xy, z]
+    g = VoxelGraph.build(xyz, np.zeros((M, 3), np.float32), np.full(M, 1e-3), np.tile([0.0, 0, 1], (M, 1)), 0.02)
+    seg = np.where(np.abs(g.mean[:, 2]) < 0.015, 0, -1)
+    segment = {"normal": [0.0, 0.0, 1.0], "offset": 0.0}
+    a = local_support(g, seg, 0, segment)
+    monkeypatch.setattr(K, "HAVE_NUMBA", False)
+    b = local_support(g, seg, 0, segment)
+    assert np.isfinite(a[0]).sum() > 100 and np.isnan(a[0]).any()
+    for x, y in zip(a, b):
+        _same(x, y)
