@@ -425,3 +425,42 @@ def cell_residuals(flat, inside, ok, coef, rms, r, uv, floor: float, idx):
                            np.ascontiguousarray(ok, np.bool_), np.ascontiguousarray(coef, np.float64),
                            np.ascontiguousarray(rms, np.float64), np.ascontiguousarray(r, np.float64),
                            np.ascontiguousarray(uv, np.float64), float(floor), np.ascontiguousarray(idx, np.int64))
+
+
+@njit
+def _free_edge_terms(edges, free, mean, normal, lab, lw):
+    n = 0
+    for t in range(len(edges)):
+        if free[edges[t, 0]] and free[edges[t, 1]]:
+            n += 1
+    e = np.empty((n, 2), np.int64)
+    conv = np.empty(n)
+    dcol = np.empty(n)
+    ndot = np.empty(n)
+    m = 0
+    for t in range(len(edges)):
+        i, j = edges[t, 0], edges[t, 1]
+        if not (free[i] and free[j]):
+            continue
+        e[m, 0] = i
+        e[m, 1] = j
+        d0, d1, d2 = mean[j, 0] - mean[i, 0], mean[j, 1] - mean[i, 1], mean[j, 2] - mean[i, 2]
+        n0, n1, n2 = normal[j, 0] - normal[i, 0], normal[j, 1] - normal[i, 1], normal[j, 2] - normal[i, 2]
+        # np.einsum("ij,ij->i") over 3 terms adds (p0 + p2) + p1; np.linalg.norm and sum(1) add in order
+        conv[m] = ((n0 * d0 + n2 * d2) + n1 * d1) / (np.sqrt((d0 * d0 + d1 * d1) + d2 * d2) + 1e-12)
+        l0 = np.float64(lab[j, 0] - lab[i, 0]) * lw
+        l1 = np.float64(lab[j, 1] - lab[i, 1])
+        l2 = np.float64(lab[j, 2] - lab[i, 2])
+        dcol[m] = np.sqrt((l0 * l0 + l1 * l1) + l2 * l2)
+        ndot[m] = (normal[i, 0] * normal[j, 0] + normal[i, 2] * normal[j, 2]) + normal[i, 1] * normal[j, 1]
+        m += 1
+    return e, conv, dcol, ndot
+
+
+def free_edge_terms(graph, free: np.ndarray, lightness_weight: float):
+    """The edges between ``free`` voxels (in edge order) with their convexity and colour distance
+    (``objects.edge_features``) and normal dot product, in one pass (the numpy expressions'
+    bits, tested)."""
+    return _free_edge_terms(np.ascontiguousarray(graph.edges, np.int64), np.ascontiguousarray(free, np.bool_),
+                            np.ascontiguousarray(graph.mean, np.float64), np.ascontiguousarray(graph.normal, np.float64),
+                            np.ascontiguousarray(graph.lab, np.float32), float(lightness_weight))

@@ -146,14 +146,20 @@ def segment_objects(
         return out
     remap = np.full(V, -1, np.int64)
     remap[idx] = np.arange(len(idx))
-    e = graph.edges[free[graph.edges[:, 0]] & free[graph.edges[:, 1]]]
-    ni, nj = graph.normal[e[:, 0]], graph.normal[e[:, 1]]
-    conv, dcol = edge_features(graph, e, lightness_weight, normals=(ni, nj))
+    from samv3d.segment import kernels as K
+
+    if K.HAVE_NUMBA:
+        e, conv, dcol, ndot = K.free_edge_terms(graph, free, lightness_weight)
+    else:
+        e = graph.edges[free[graph.edges[:, 0]] & free[graph.edges[:, 1]]]
+        ni, nj = graph.normal[e[:, 0]], graph.normal[e[:, 1]]
+        conv, dcol = edge_features(graph, e, lightness_weight, normals=(ni, nj))
+        ndot = np.einsum("ij,ij->i", ni, nj)
     a, b = remap[e[:, 0]], remap[e[:, 1]]
     n = len(idx)
     concave = conv < -concave_tol
     keep = ~concave & (dcol <= color_tol)
-    dn = 1.0 - np.clip(np.einsum("ij,ij->i", ni, nj), -1.0, 1.0)
+    dn = 1.0 - np.clip(ndot, -1.0, 1.0)
     dn = np.where(conv > 0, dn * dn, dn)
     w = dn + (dcol / color_scale if np.isfinite(color_scale) else 0.0)
     atom = felzenszwalb(n, a[keep], b[keep], w[keep], fh_k)

@@ -127,3 +127,22 @@ def test_local_support_kernel_matches_numpy(monkeypatch):
     assert np.isfinite(a[0]).sum() > 100 and np.isnan(a[0]).any()
     for x, y in zip(a, b):
         _same(x, y)
+
+
+def test_free_edge_terms_match_numpy():
+    from samv3d.segment.objects import edge_features
+
+    rng = np.random.default_rng(6)
+    M = 30000
+    xyz = rng.uniform(0, 0.5, (M, 3))
+    lab = rng.uniform(0, 100, (M, 3)).astype(np.float32)
+    view = rng.normal(size=(M, 3))
+    g = VoxelGraph.build(xyz, lab, np.full(M, 1e-3), view, 0.02)
+    free = rng.random(len(g)) < 0.8
+    e, conv, dcol, ndot = K.free_edge_terms(g, free, 0.5)
+    e_ref = g.edges[free[g.edges[:, 0]] & free[g.edges[:, 1]]]
+    c_ref, d_ref = edge_features(g, e_ref, 0.5)
+    _same(e, e_ref)
+    _same(conv, c_ref)
+    _same(dcol, d_ref)
+    _same(ndot, np.einsum("ij,ij->i", g.normal[e_ref[:, 0]], g.normal[e_ref[:, 1]]))
