@@ -358,7 +358,7 @@ def _voxel_graph(geometry: Geometry, config: GeometricConfig, images, lift_confi
     voxel graph. Returns (graph, per-frame noise coefficients, stride, grid origin, voxel size)."""
     from mapping.lift import LiftConfig, lift
     from samv3d.scene import Frames
-    from samv3d.segment.voxel_graph import VoxelGraph, rgb_to_lab
+    from samv3d.segment.voxel_graph import VoxelGraph, colmax, colmin, rgb_to_lab
 
     n, H, W = geometry.depth.shape
     s = int(config.stride) if config.stride else max(1, int(np.ceil(np.sqrt(n * H * W / config.max_points))))
@@ -380,7 +380,7 @@ def _voxel_graph(geometry: Geometry, config: GeometricConfig, images, lift_confi
     view = geometry.cameras.centers[pts.frame] - xyz
     view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
     lab = rgb_to_lab(pts.rgb) if images is not None else np.zeros((len(xyz), 3), np.float32)
-    lo, hi = xyz.min(0), xyz.max(0)
+    lo, hi = colmin(xyz), colmax(xyz)
     vs = config.voxel_size or (0.01 if geometry.metric else float(np.linalg.norm(hi - lo)) / 300.0)
     return VoxelGraph.build(xyz, lab, sigma, view, vs, origin=lo), noise, s, lo, vs
 

@@ -25,6 +25,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from samv3d.segment.voxel_graph import colmax, colmin
+
 __all__ = ["find_structure", "guess_roles", "snap_up", "inlier_threshold", "release_by_color", "absorb_fragments",
            "local_support", "absorb_atoms"]
 
@@ -198,7 +200,7 @@ def _inlier_patches(graph, inl_all, connect_voxels: int) -> np.ndarray:
     comp = np.full(len(graph), -1, np.int64)
     ii = np.nonzero(inl_all)[0]
     if len(ii):
-        cg = np.floor((P[ii] - P.min(0)) / (connect_voxels * graph.size)).astype(np.int64)
+        cg = np.floor((P[ii] - colmin(P)) / (connect_voxels * graph.size)).astype(np.int64)
         comp[ii] = voxel_components(cg)[1]
     return comp
 
@@ -447,10 +449,10 @@ def local_support(graph, seg: np.ndarray, k: int, segment: dict, cell: float = 0
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     uv = np.stack([P @ e1, P @ e2], 1)
-    lo = uv[mem].min(0) - window * cell  # the fits reach ``window`` cells beyond the segment
+    lo = colmin(uv[mem]) - window * cell  # the fits reach ``window`` cells beyond the segment
     uv = uv - lo
     ij = np.floor(uv / cell).astype(np.int64)
-    shape = ij[mem].max(0) + 1 + window
+    shape = colmax(ij[mem]) + 1 + window
     inside = (ij[:, 0] >= 0) & (ij[:, 0] < shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < shape[1])
     flat = np.where(inside, ij[:, 0] * shape[1] + ij[:, 1], 0)
     sel = mem & inside

@@ -31,6 +31,17 @@ def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
     return lab.reshape(-1, 3)
 
 
+def colmin(a: np.ndarray) -> np.ndarray:
+    """``a.min(0)`` of an (N, C) array, column by column (the same values; numpy's axis-0
+    reduction over a few columns is ~20x slower)."""
+    return np.array([a[:, k].min() for k in range(a.shape[1])], dtype=a.dtype)
+
+
+def colmax(a: np.ndarray) -> np.ndarray:
+    """``a.max(0)`` of an (N, C) array, column by column (see :func:`colmin`)."""
+    return np.array([a[:, k].max() for k in range(a.shape[1])], dtype=a.dtype)
+
+
 def _lookup(sorted_keys: np.ndarray, order: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Index of each query key among the voxels, -1 where absent."""
     pos = np.minimum(np.searchsorted(sorted_keys, query), len(sorted_keys) - 1)
@@ -88,7 +99,7 @@ class VoxelGraph:
         xyz = np.asarray(xyz, np.float64)
         if xyz.ndim != 2 or xyz.shape[1] != 3:
             raise ValueError(f"xyz must have shape (M, 3), got {xyz.shape}")
-        origin = xyz.min(0) if origin is None else np.asarray(origin, np.float64)
+        origin = colmin(xyz) if origin is None else np.asarray(origin, np.float64)
         ijk_p = np.floor((xyz - origin) / size).astype(np.int64)
         keys_p = pack_keys(ijk_p)
         keys, inv = np.unique(keys_p, return_inverse=True)
