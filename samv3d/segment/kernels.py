@@ -49,6 +49,7 @@ def _probe(tk, tv, shift, q):
 def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n_ids, labels, box):
     H, W = depth.shape
     lim = float(1 << 20)
+    last_q, last_j = -1, -1  # neighbouring pixels mostly fall in the same voxel
     for v in range(H):
         for u in range(W):
             d = depth[v, u]
@@ -67,7 +68,9 @@ def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n
                         break
                     q = (q << 21) | (np.int64(f) + _OFF)
                 if ok:
-                    j = _probe(tk, tv, shift, q)
+                    if q != last_q:
+                        last_q, last_j = q, _probe(tk, tv, shift, q)
+                    j = last_j
                     if j >= 0:
                         lab = voxel_id[j]
             labels[v, u] = lab
@@ -464,3 +467,54 @@ def free_edge_terms(graph, free: np.ndarray, lightness_weight: float):
     return _free_edge_terms(np.ascontiguousarray(graph.edges, np.int64), np.ascontiguousarray(free, np.bool_),
                             np.ascontiguousarray(graph.mean, np.float64), np.ascontiguousarray(graph.normal, np.float64),
                             np.ascontiguousarray(graph.lab, np.float32), float(lightness_weight))
+
+
+@njit
+def _stable_argsort(w):
+    n = len(w)
+    key = np.empty(n, np.uint64)
+    bits = w.view(np.uint64)
+    top = np.uint64(1) << np.uint64(63)
+    for i in range(n):
+        b = bits[i]
+        if w[i] != w[i]:  # NaN last, as numpy sorts them
+            key[i] = np.uint64(0xFFFFFFFFFFFFFFFF)
+        elif b & top:  # negative: all bits flipped (and -0.0 next to +0.0, equal as numpy compares)
+            key[i] = ~b if w[i] != 0.0 else top
+        else:
+            key[i] = b | top
+    # LSD radix sort (stable), 11 bits a pass, keys moved with their indices; all six
+    # histograms in one read
+    R, P = 11, 6
+    mask = np.uint64((1 << R) - 1)
+    hist = np.zeros((P, (1 << R) + 1), np.int64)
+    for i in range(n):
+        k = key[i]
+        for p in range(P):
+            hist[p, np.int64((k >> np.uint64(R * p)) & mask) + 1] += 1
+    order = np.arange(n)
+    k2 = np.empty(n, np.uint64)
+    o2 = np.empty(n, np.int64)
+    for p in range(P):
+        h = hist[p]
+        if h[1:].max() == n:  # every key has this digit: nothing moves
+            continue
+        for d in range(1 << R):
+            h[d + 1] += h[d]
+        sh = np.uint64(R * p)
+        for t in range(n):
+            k = key[t]
+            d = np.int64((k >> sh) & mask)
+            j = h[d]
+            k2[j] = k
+            o2[j] = order[t]
+            h[d] = j + 1
+        key, k2 = k2, key
+        order, o2 = o2, order
+    return order
+
+
+def stable_argsort(w: np.ndarray) -> np.ndarray:
+    """``np.argsort(w, kind="stable")`` of float64 ``w`` by an LSD radix sort of the IEEE bits
+    (the same permutation: equal values keep their order, -0.0 equals 0.0, NaN last)."""
+    return _stable_argsort(np.ascontiguousarray(w, np.float64))

@@ -92,7 +92,9 @@ def felzenszwalb(n: int, a: np.ndarray, b: np.ndarray, w: np.ndarray, k: float) 
     global _FH
     if _FH is None:
         _FH = _fh_kernel()
-    o = np.argsort(w, kind="stable")
+    from samv3d.segment import kernels as K
+
+    o = K.stable_argsort(w) if K.HAVE_NUMBA else np.argsort(w, kind="stable")
     return _FH(int(n), np.ascontiguousarray(a[o], np.int64), np.ascontiguousarray(b[o], np.int64),
                np.ascontiguousarray(w[o], np.float64), float(k))
 

@@ -146,3 +146,17 @@ def test_free_edge_terms_match_numpy():
     _same(conv, c_ref)
     _same(dcol, d_ref)
     _same(ndot, np.einsum("ij,ij->i", g.normal[e_ref[:, 0]], g.normal[e_ref[:, 1]]))
+
+
+def test_stable_argsort_matches_numpy():
+    rng = np.random.default_rng(7)
+    w = np.round(rng.uniform(-2, 2, 50000), 3)  # many ties
+    w[:50] = 0.0
+    w[50:100] = -0.0
+    w[100:110] = np.nan
+    w[110:120] = np.inf
+    w[120:130] = -np.inf
+    _same(K.stable_argsort(w), np.argsort(w, kind="stable"))
+    v = rng.uniform(0, 2, 100000) ** 2  # the FH weights' range
+    _same(K.stable_argsort(v), np.argsort(v, kind="stable"))
+    _same(K.stable_argsort(np.zeros(0)), np.argsort(np.zeros(0), kind="stable"))
