@@ -282,6 +282,10 @@ def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.
     labels numbered 0..K-1 by first voxel, number of fragments dropped)."""
     obj = obj.copy()
     e = graph.edges
+    # only the edges between two different objects or an object and nothing ever count, and
+    # labels only merge or become -1: the others can be left out once, up front
+    A, B = obj[e[:, 0]], obj[e[:, 1]]
+    e = e[(A != B)]
     dropped = 0
     for r in range(rounds):
         sel = obj >= 0
