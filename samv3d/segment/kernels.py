@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapping.kernels import VoxelHash, _vslot
+from mapping.kernels import VoxelHash, _slot, _vslot
 from samv3d.jit import HAVE_NUMBA, njit
 
 __all__ = ["HAVE_NUMBA", "voxel_hash", "frame_labels", "patch_moments", "half_neighbours"]
@@ -518,3 +518,66 @@ def stable_argsort(w: np.ndarray) -> np.ndarray:
     """``np.argsort(w, kind="stable")`` of float64 ``w`` by an LSD radix sort of the IEEE bits
     (the same permutation: equal values keep their order, -0.0 equals 0.0, NaN last)."""
     return _stable_argsort(np.ascontiguousarray(w, np.float64))
+
+
+@njit
+def _atom_pairs(A, B, conv, concave, na):
+    m = len(A)
+    nc = 0
+    for t in range(m):
+        if A[t] != B[t]:
+            nc += 1
+    cap, lg = 16, 4
+    while cap < 2 * nc:
+        cap *= 2
+        lg += 1
+    shift = 64 - lg
+    tk = np.full(cap, -1, np.int64)
+    tv = np.empty(cap, np.int64)
+    keys = np.empty(nc, np.int64)
+    ne = np.zeros(nc, np.int64)
+    ncc = np.zeros(nc)
+    sconv = np.zeros(nc)
+    n_in = np.zeros(na, np.int64)
+    s_in = np.zeros(na)
+    s2_in = np.zeros(na)
+    nu = 0
+    for t in range(m):
+        x, y = A[t], B[t]
+        c = conv[t]
+        if x == y:
+            n_in[x] += 1
+            s_in[x] += c
+            s2_in[x] += c * c
+            continue
+        k = min(x, y) * na + max(x, y)
+        h = _slot(k, shift)
+        while True:
+            q = tk[h]
+            if q == -1:
+                tk[h] = k
+                tv[h] = nu
+                keys[nu] = k
+                j = nu
+                nu += 1
+                break
+            if q == k:
+                j = tv[h]
+                break
+            h = (h + 1) & (cap - 1)
+        ne[j] += 1
+        if concave[t]:
+            ncc[j] += 1.0
+        sconv[j] += c
+    o = np.argsort(keys[:nu])  # unique keys: any sort gives np.unique's order
+    return keys[o], ne[o], ncc[o], sconv[o], n_in, s_in, s2_in
+
+
+def atom_pairs(A, B, conv, concave, na: int):
+    """Boundary and interior statistics of atom labels ``A``, ``B`` at the two ends of each
+    edge: the sorted unique pair keys ``min * na + max`` of the edges between two atoms with
+    their edge count, concave count and convexity sum, and per atom the count, convexity sum and
+    squared-convexity sum of its inner edges; every sum in edge order (``np.unique`` +
+    ``np.bincount``'s bits)."""
+    return _atom_pairs(np.ascontiguousarray(A, np.int64), np.ascontiguousarray(B, np.int64),
+                       np.ascontiguousarray(conv, np.float64), np.ascontiguousarray(concave, np.bool_), int(na))

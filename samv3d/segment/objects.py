@@ -186,16 +186,26 @@ def segment_objects(
         nvox = np.bincount(atom, minlength=na)
         lab = np.stack([np.bincount(atom, weights=graph.lab[idx, k] * graph.count[idx], minlength=na) for k in range(3)], 1) / np.maximum(size, 1)[:, None]
         A, B = atom[a], atom[b]
-        cross = A != B
-        if not cross.any():
-            break
-        lo, hi = np.minimum(A[cross], B[cross]), np.maximum(A[cross], B[cross])
-        pair, pinv = np.unique(lo * na + hi, return_inverse=True)
-        pinv = pinv.reshape(-1)
+        if K.HAVE_NUMBA:
+            pair, ne, ncc, sconv, n_in, s_in, s2_in = K.atom_pairs(A, B, conv, concave, na)
+            if len(pair) == 0:
+                break
+        else:
+            cross = A != B
+            if not cross.any():
+                break
+            lo, hi = np.minimum(A[cross], B[cross]), np.maximum(A[cross], B[cross])
+            pair, pinv = np.unique(lo * na + hi, return_inverse=True)
+            pinv = pinv.reshape(-1)
+            ne = np.bincount(pinv, minlength=len(pair))
+            ncc = np.bincount(pinv, weights=concave[cross], minlength=len(pair))
+            sconv = np.bincount(pinv, weights=conv[cross], minlength=len(pair))
+            inside = ~cross
+            n_in = np.bincount(A[inside], minlength=na)
+            s_in = np.bincount(A[inside], weights=conv[inside], minlength=na)
+            s2_in = np.bincount(A[inside], weights=conv[inside] ** 2, minlength=na)
         pa, pb = pair // na, pair % na
-        ne = np.bincount(pinv, minlength=len(pair))
-        ncc = np.bincount(pinv, weights=concave[cross], minlength=len(pair))
-        mconv = np.bincount(pinv, weights=conv[cross], minlength=len(pair)) / ne
+        mconv = sconv / ne
         dl = lab[pa] - lab[pb]
         dl[:, 0] *= lightness_weight
         dmean = np.sqrt((dl**2).sum(1))
@@ -206,10 +216,9 @@ def segment_objects(
             # noisy far surfaces: their normals scatter so much that half of any boundary reads
             # concave; there a boundary only separates when its mean convexity is clearly below
             # the scatter of the atoms' own convexity (a real crease), not merely its concave share
-            inside = ~cross
-            n_in = np.maximum(np.bincount(A[inside], minlength=na), 1)
-            m_in = np.bincount(A[inside], weights=conv[inside], minlength=na) / n_in
-            var = np.maximum(np.bincount(A[inside], weights=conv[inside] ** 2, minlength=na) / n_in - m_in**2, 0.0)
+            n_in1 = np.maximum(n_in, 1)
+            m_in = s_in / n_in1
+            var = np.maximum(s2_in / n_in1 - m_in**2, 0.0)
             tau = noise_merge * np.sqrt(0.5 * (var[pa] + var[pb]))
             sig = np.bincount(atom, weights=graph.sigma[idx], minlength=na) / np.maximum(nvox, 1)
             noisy = (sig[pa] > noisy_sigma * graph.size) & (sig[pb] > noisy_sigma * graph.size)

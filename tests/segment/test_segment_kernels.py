@@ -160,3 +160,23 @@ def test_stable_argsort_matches_numpy():
     v = rng.uniform(0, 2, 100000) ** 2  # the FH weights' range
     _same(K.stable_argsort(v), np.argsort(v, kind="stable"))
     _same(K.stable_argsort(np.zeros(0)), np.argsort(np.zeros(0), kind="stable"))
+
+
+def test_atom_pairs_match_numpy():
+    rng = np.random.default_rng(8)
+    na, m = 300, 20000
+    A, B = rng.integers(0, na, m), rng.integers(0, na, m)
+    B[:5000] = A[:5000]  # inner edges
+    conv = rng.normal(size=m)
+    concave = conv < -0.2
+    pair, ne, ncc, sconv, n_in, s_in, s2_in = K.atom_pairs(A, B, conv, concave, na)
+    cross = A != B
+    lo, hi = np.minimum(A[cross], B[cross]), np.maximum(A[cross], B[cross])
+    pair_r, pinv = np.unique(lo * na + hi, return_inverse=True)
+    _same(pair, pair_r)
+    _same(ne, np.bincount(pinv, minlength=len(pair_r)))
+    _same(ncc, np.bincount(pinv, weights=concave[cross], minlength=len(pair_r)))
+    _same(sconv, np.bincount(pinv, weights=conv[cross], minlength=len(pair_r)))
+    _same(n_in, np.bincount(A[~cross], minlength=na))
+    _same(s_in, np.bincount(A[~cross], weights=conv[~cross], minlength=na))
+    _same(s2_in, np.bincount(A[~cross], weights=conv[~cross] ** 2, minlength=na))
