@@ -14,11 +14,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# as samv3d's command line runs (samv3d/cli/__init__.py): one OpenBLAS thread for the skinny
+# (N, 3) products, whose worker threads burn CPU for nothing; set before numpy loads, an explicit
+# OPENBLAS_NUM_THREADS wins
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 

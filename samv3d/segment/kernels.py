@@ -7,10 +7,14 @@ The kernels are serial, so results never depend on the number of threads.
 
 - :func:`frame_labels`: one frame's full-resolution label map by one voxel look-up per pixel
   (unprojection, voxel key and hash probe fused), the stride fill, and each label's bounding box;
-- :func:`patch_moments`: the 3x3x3-patch raw moments of the voxel graph (edge sums in edge order);
-- :func:`half_neighbours`: the 13 forward grid neighbours of each voxel by a merge walk over
-  the sorted keys;
-- :func:`voxel_sums`: per-voxel sums of the lifted points' moments, colour, noise and view.
+- :func:`voxel_sums`, :func:`half_neighbours`, :func:`patch_moments`: the voxel graph (point
+  sums in point order, the 13 forward neighbours by a merge walk over the sorted keys, the
+  3x3x3-patch moments in edge order);
+- :func:`plane_scores`: RANSAC hypothesis scores; :func:`grid_components`,
+  :func:`tag_components`: union-find components numbered as scipy numbers them;
+  :func:`cell_moments`, :func:`cell_residuals`: the local support fits;
+- :func:`free_edge_terms`, :func:`stable_argsort`, :func:`atom_pairs`: the over-segmentation's
+  edge features, Felzenszwalb-Huttenlocher's edge order and the atom-boundary statistics.
 """
 
 from __future__ import annotations
@@ -20,7 +24,9 @@ import numpy as np
 from mapping.kernels import VoxelHash, _slot, _vslot
 from samv3d.jit import HAVE_NUMBA, njit
 
-__all__ = ["HAVE_NUMBA", "voxel_hash", "frame_labels", "patch_moments", "half_neighbours"]
+__all__ = ["HAVE_NUMBA", "voxel_hash", "frame_labels", "voxel_sums", "half_neighbours", "patch_moments", "plane_scores",
+           "grid_components", "tag_components", "cell_moments", "cell_residuals", "free_edge_terms", "stable_argsort",
+           "atom_pairs"]
 
 _OFF = 1 << 20  # mapping.fuse.pack_keys' offset (21 bits per axis)
 
@@ -328,49 +334,25 @@ def grid_components(skeys: np.ndarray, order: np.ndarray, offsets: np.ndarray) -
 
 
 @njit
-def _csr(edges, n):
-    deg = np.zeros(n + 1, np.int64)
+def _tag_components(edges, tag):
+    parent = np.arange(len(tag))
     for t in range(len(edges)):
-        deg[edges[t, 0] + 1] += 1
-        deg[edges[t, 1] + 1] += 1
-    for i in range(n):
-        deg[i + 1] += deg[i]
-    nbr = np.empty(deg[n], np.int64)
-    fill = deg[:n].copy()
-    for t in range(len(edges)):
-        a, b = edges[t, 0], edges[t, 1]
-        nbr[fill[a]] = b
-        fill[a] += 1
-        nbr[fill[b]] = a
-        fill[b] += 1
-    return deg, nbr
-
-
-def csr(edges: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Adjacency of ``n`` nodes from undirected ``edges``: (row starts (n + 1,), neighbours)."""
-    return _csr(np.ascontiguousarray(edges, np.int64), int(n))
-
-
-@njit
-def _sub_components(start, nbr, sel, idx):
-    parent = np.arange(len(sel))
-    for t in range(len(idx)):
-        i = idx[t]
-        for p in range(start[i], start[i + 1]):
-            j = nbr[p]
-            if sel[j]:
-                _union(parent, i, j)
-    return _label_roots(parent, idx)
-
-
-def sub_components(start: np.ndarray, nbr: np.ndarray, sel: np.ndarray) -> np.ndarray:
-    """(n,) connected components of the sub-graph of the ``sel`` nodes (CSR ``start``, ``nbr``),
-    numbered by smallest node as scipy numbers them; -1 for unselected."""
-    sel = np.ascontiguousarray(sel, np.bool_)
-    idx = np.nonzero(sel)[0]
-    lab = np.full(len(sel), -1, np.int64)
-    lab[idx] = _sub_components(start, nbr, sel, idx)[0]
+        i, j = edges[t, 0], edges[t, 1]
+        if tag[i] >= 0 and tag[i] == tag[j]:
+            _union(parent, i, j)
+    nodes = np.nonzero(tag >= 0)[0]
+    lab = np.full(len(tag), -1, np.int64)
+    comp, _ = _label_roots(parent, nodes)
+    for t in range(len(nodes)):
+        lab[nodes[t]] = comp[t]
     return lab
+
+
+def tag_components(edges: np.ndarray, tag: np.ndarray) -> np.ndarray:
+    """(n,) connected components of the voxels with ``tag >= 0`` over the ``edges`` joining two
+    voxels of the same tag (each tag's sub-graph, all at once), numbered by smallest voxel as
+    scipy numbers them; -1 where untagged."""
+    return _tag_components(np.ascontiguousarray(edges, np.int64), np.ascontiguousarray(tag, np.int64))
 
 
 @njit

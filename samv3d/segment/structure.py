@@ -36,14 +36,8 @@ def inlier_threshold(graph, k_sigma: float, slack: float) -> np.ndarray:
     return k_sigma * graph.sigma / np.sqrt(np.maximum(graph.count, 1)) + slack
 
 
-def _components(n: int, edges: np.ndarray, sel: np.ndarray, graph=None) -> np.ndarray:
-    """Connected components of the sub-graph of selected voxels; -1 for unselected. With the
-    ``graph`` of ``edges`` and numba: through its adjacency, visiting only the selected voxels
-    (the same labels)."""
-    from samv3d.segment import kernels as K
-
-    if graph is not None and K.HAVE_NUMBA:
-        return K.sub_components(*graph.adjacency(), sel)
+def _components(n: int, edges: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """Connected components of the sub-graph of selected voxels; -1 for unselected."""
     idx = np.nonzero(sel)[0]
     lab = np.full(n, -1, np.int64)
     if len(idx) == 0:
@@ -283,7 +277,11 @@ def release_by_color(graph, seg: np.ndarray, segments: list[dict], min_voxels: i
     and that form connected patches of at least ``min_voxels`` holding less than ``max_share`` of the
     segment: a magazine or a sheet of paper lying on a table is inside the plane's noise band but
     not of its colour. Returns the number of voxels released (``seg`` is changed in place)."""
+    from samv3d.segment import kernels as K
+
     released = 0
+    todo = []  # a segment's release touches only its own voxels: all off-colour sets first
+    tag = np.full(len(graph), -1, np.int64)
     for k in range(len(segments)):
         mem = np.nonzero(seg == k)[0]
         if len(mem) < 4 * min_voxels:
@@ -294,9 +292,14 @@ def release_by_color(graph, seg: np.ndarray, segments: list[dict], min_voxels: i
         off = np.sqrt((d**2).sum(1)) > delta
         if not off.any():
             continue
+        tag[mem[off]] = k
+        todo.append((k, mem, off))
+    # the components of every set at once (edges join two voxels of the same set only)
+    comp_all = K.tag_components(graph.edges, tag) if todo and K.HAVE_NUMBA else None
+    for k, mem, off in todo:
         sel = np.zeros(len(graph), bool)
         sel[mem[off]] = True
-        comp = _components(len(graph), graph.edges, sel, graph)
+        comp = np.where(sel, comp_all, -1) if comp_all is not None else _components(len(graph), graph.edges, sel)
         sizes = np.bincount(comp[comp >= 0])
         ok = (sizes >= min_voxels) & (sizes < max_share * len(mem))
         rel = sel & (comp >= 0)

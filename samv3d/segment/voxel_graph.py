@@ -155,15 +155,6 @@ class VoxelGraph:
         residual = np.sqrt(np.maximum(w[:, 0], 0.0))
         return cls(float(size), origin, ijk, keys, cnt, mean, lab_m.astype(np.float32), sig, normal, residual, e, inv)
 
-    def adjacency(self) -> tuple[np.ndarray, np.ndarray]:
-        """The edges as CSR adjacency ``(row starts (V + 1,), neighbours)`` (built once)."""
-        a = self.__dict__.get("_adjacency")
-        if a is None:
-            from samv3d.segment import kernels as K
-
-            a = self.__dict__["_adjacency"] = K.csr(self.edges, len(self))
-        return a
-
     def lookup(self, ijk: np.ndarray) -> np.ndarray:
         """Voxel index of each (M, 3) coordinate, -1 where unoccupied."""
         from mapping.fuse import pack_keys

@@ -83,15 +83,23 @@ def test_grid_components_match_scipy(monkeypatch):
         _same(lab_k, lab_n)
 
 
-def test_sub_components_match_scipy():
+def test_tag_components_match_scipy():
     from samv3d.segment.structure import _components
 
     rng = np.random.default_rng(3)
     xyz = rng.uniform(0, 0.4, (6000, 3))
     g = VoxelGraph.build(xyz, np.zeros((6000, 3), np.float32), np.full(6000, 1e-3), np.tile([0.0, 0, 1], (6000, 1)), 0.02)
     for p in (0.05, 0.3, 0.7, 1.0):
-        sel = rng.random(len(g)) < p
-        _same(_components(len(g), g.edges, sel, g), _components(len(g), g.edges, sel))
+        tag = np.where(rng.random(len(g)) < p, rng.integers(0, 3, len(g)), -1)
+        lab = K.tag_components(g.edges, tag)
+        for t in range(3):  # each tag's components as scipy finds them on its own
+            sel = tag == t
+            ref = _components(len(g), g.edges, sel)
+            mine = np.where(sel, lab, -1)
+            assert ((mine >= 0) == (ref >= 0)).all()
+            # the same partition, in the same order of first voxel
+            _, a = np.unique(mine[sel], return_inverse=True)
+            _same(a.reshape(-1), ref[sel])
 
 
 def test_plane_scores_match_numpy():
