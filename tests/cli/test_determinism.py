@@ -25,7 +25,7 @@ REQUIRED = ("scene.ply", "scene.map/scene.npz", "scene.map/map.json", "scene.map
 
 def _threads_env(n: int, seed: int) -> dict:
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONHASHSEED=str(seed))
-    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS", "SAMV3D_THREADS"):
         env[k] = str(n)
     return env
 
