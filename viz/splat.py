@@ -416,21 +416,24 @@ def trim_edges(index: np.ndarray, uv: np.ndarray, z: np.ndarray, tol: float) -> 
     q = np.maximum(index, 0)
     zz = np.asarray(z, dtype=np.float64)
     D = np.where(hit, zz[q], np.inf).astype(np.float32)
-    Dp = np.pad(D, 2, constant_values=np.inf)
-    Ip = np.pad(index, 2, constant_values=-1)
-    thr = D + np.float32(tol)
-    edge = np.zeros((H, W), dtype=bool)
-    best = np.full((H, W), np.inf, dtype=np.float32)
-    take = np.full((H, W), -1, dtype=np.int64)
-    for ey, ex in ((-1, 0), (1, 0), (0, -1), (0, 1)):
-        nd = Dp[2 + ey : 2 + ey + H, 2 + ex : 2 + ex + W]
-        # the pixel beyond must lie behind too: a one-pixel hole in a surface is not an edge
-        nd2 = Dp[2 + 2 * ey : 2 + 2 * ey + H, 2 + 2 * ex : 2 + 2 * ex + W]
-        far = (nd > thr) & (nd2 > thr)
-        edge |= far
-        b = far & (nd < best)
-        best[b] = nd[b]
-        take[b] = Ip[2 + ey : 2 + ey + H, 2 + ex : 2 + ex + W][b]
+    if _KERNELS and _kernels.available():
+        edge, take = _kernels.edge_takes(index, D, tol)
+    else:
+        Dp = np.pad(D, 2, constant_values=np.inf)
+        Ip = np.pad(index, 2, constant_values=-1)
+        thr = D + np.float32(tol)
+        edge = np.zeros((H, W), dtype=bool)
+        best = np.full((H, W), np.inf, dtype=np.float32)
+        take = np.full((H, W), -1, dtype=np.int64)
+        for ey, ex in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            nd = Dp[2 + ey : 2 + ey + H, 2 + ex : 2 + ex + W]
+            # the pixel beyond must lie behind too: a one-pixel hole in a surface is not an edge
+            nd2 = Dp[2 + 2 * ey : 2 + 2 * ey + H, 2 + 2 * ex : 2 + 2 * ex + W]
+            far = (nd > thr) & (nd2 > thr)
+            edge |= far
+            b = far & (nd < best)
+            best[b] = nd[b]
+            take[b] = Ip[2 + ey : 2 + ey + H, 2 + ex : 2 + ex + W][b]
     ey, ex = np.nonzero(hit & edge)
     if len(ey) == 0:
         return index

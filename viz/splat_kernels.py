@@ -18,7 +18,7 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "project_cull", "splat_keys", "landing_pixels", "compose"]
+__all__ = ["available", "project_cull", "splat_keys", "landing_pixels", "compose", "edge_takes"]
 
 
 def available() -> bool:
@@ -252,3 +252,47 @@ def compose(index: np.ndarray, keep, colors: np.ndarray, ids, z: np.ndarray, bac
     _compose(np.ascontiguousarray(index, dtype=np.int64), kp, np.ascontiguousarray(colors), ii,
              np.ascontiguousarray(z), np.asarray(background, dtype=np.uint8), rgb, id_img, depth)
     return rgb, id_img, depth
+
+
+@_njit
+def _edge_takes(index, D, tol, edge, take):
+    H, W = index.shape
+    thr_add = np.float32(tol)
+    for y in range(H):
+        for x in range(W):
+            if index[y, x] < 0:
+                continue
+            thr = D[y, x] + thr_add
+            best = np.float32(np.inf)
+            t = np.int64(-1)
+            e = False
+            for k in range(4):
+                ey = -1 if k == 0 else (1 if k == 1 else 0)
+                ex = 0 if k < 2 else (-1 if k == 2 else 1)
+                y1 = y + ey
+                x1 = x + ex
+                inside1 = y1 >= 0 and y1 < H and x1 >= 0 and x1 < W
+                nd = D[y1, x1] if inside1 else np.float32(np.inf)
+                y2 = y + 2 * ey
+                x2 = x + 2 * ex
+                nd2 = D[y2, x2] if (y2 >= 0 and y2 < H and x2 >= 0 and x2 < W) else np.float32(np.inf)
+                if nd > thr and nd2 > thr:
+                    e = True
+                    if nd < best:
+                        best = nd
+                        t = index[y1, x1] if inside1 else -1
+            edge[y, x] = e
+            take[y, x] = t
+    return edge, take
+
+
+def edge_takes(index: np.ndarray, D: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`viz.splat.trim_edges`' per-pixel test on the drawn pixels: ``edge`` (a 4-neighbour
+    and the pixel beyond it lie farther than ``D + float32(tol)``, float32 as the numpy path) and
+    ``take``, the nearest such neighbour's point (-1: outside the image or empty); both as the
+    numpy path has them at drawn pixels (undrawn pixels: False / -1)."""
+    H, W = index.shape
+    edge = np.zeros((H, W), np.bool_)
+    take = np.full((H, W), -1, np.int64)
+    return _edge_takes(np.ascontiguousarray(index, dtype=np.int64), np.ascontiguousarray(D, dtype=np.float32), float(tol),
+                       edge, take)

@@ -109,3 +109,23 @@ def test_landing_pixels_kernel_equals_numpy(monkeypatch):
     for a, b in zip(got[True], got[False]):
         np.testing.assert_array_equal(a, b)
     assert got[False][0].sum() > 100
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_trim_edges_kernel_equals_numpy(seed, monkeypatch):
+    rng = np.random.default_rng(seed)
+    H, W, M = 50, 70, 3000
+    uv = np.c_[rng.uniform(-2, 72, M), rng.uniform(-2, 52, M)]
+    z = rng.choice([1.0, 1.02, 2.5, 4.0], M) + rng.uniform(0, 0.005, M)
+    z[::97] = np.nan
+    index = np.full((H, W), -1, np.int64)
+    pix = rng.integers(0, H * W, 2 * H * W // 3)
+    index.reshape(-1)[pix] = rng.integers(0, M, len(pix))
+    index[0, :] = rng.integers(0, M, W)  # drawn border rows: neighbours outside the image
+    got = {}
+    for k in (True, False):
+        monkeypatch.setattr(S, "_KERNELS", k)
+        got[k] = [S.trim_edges(index, uv, z, tol) for tol in (0.05, 0.5, 0.0)]
+    for a, b in zip(got[True], got[False]):
+        np.testing.assert_array_equal(a, b)
+    assert (got[False][0] != index).sum() > 50
