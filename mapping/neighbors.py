@@ -216,21 +216,24 @@ def _query(pts, orig, q, cell, r2, tab, cstart, count, only, frame, mode, order)
 
 
 _MIN_PIECE = 32 * _CHUNK  # queries per thread at least
-_POOL: list = []
+_POOL: list = []  # [(pid, executor or None)]
 
 
 def _pool():
-    """The process's query thread pool (None with one thread or without numba)."""
+    """The process's query thread pool (None with one thread or without numba); a forked child
+    (whose copy of the pool has no threads) makes its own."""
+    import os
+
     if not HAVE_NUMBA:
         return None
-    if not _POOL:
+    if not _POOL or _POOL[0][0] != os.getpid():
         from concurrent.futures import ThreadPoolExecutor
 
         from samv3d.threads import n_threads
 
         n = n_threads()
-        _POOL.append(ThreadPoolExecutor(max_workers=n, thread_name_prefix="radiusgrid") if n > 1 else None)
-    return _POOL[0]
+        _POOL[:] = [(os.getpid(), ThreadPoolExecutor(max_workers=n, thread_name_prefix="radiusgrid") if n > 1 else None)]
+    return _POOL[0][1]
 
 
 class RadiusGrid:

@@ -144,10 +144,43 @@ def test_threaded_queries_equal_one_thread(monkeypatch):
     g = RadiusGrid(P, 0.03, count, only)
     lab = rng.integers(-1, 9, len(P))
     with ThreadPoolExecutor(3) as pool:
-        monkeypatch.setattr(nb, "_POOL", [pool])
+        monkeypatch.setattr(nb, "_POOL", [(os.getpid(), pool)])
         many = g.nearest(Q), g.any_other(Q, 1), g.nearest_label(Q, lab)
-    monkeypatch.setattr(nb, "_POOL", [None])
+    monkeypatch.setattr(nb, "_POOL", [(os.getpid(), None)])
     one = g.nearest(Q), g.any_other(Q, 1), g.nearest_label(Q, lab)
     for a, b in zip(many, one):
         np.testing.assert_array_equal(a, b)
     assert (one[0] >= 0).sum() > len(Q) // 2
+
+
+def test_forked_child_gets_its_own_query_pool():
+    """A child forked after the pool started has none of its threads: it must make its own
+    (else a threaded query would wait forever)."""
+    import mapping.neighbors as nb
+
+    if not nb.HAVE_NUMBA or not hasattr(os, "fork"):
+        pytest.skip("fork / numba")
+    rng = np.random.default_rng(6)
+    P = _cloud(rng, 5000)
+    Q = np.concatenate([P] * 60)[: 3 * nb._MIN_PIECE]
+    g = RadiusGrid(P, 0.03)
+    ref = g.nearest(Q)  # starts the parent's pool (with more than one thread)
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - child
+        os.close(r)
+        ok = bool(np.array_equal(g.nearest(Q), ref))
+        os.write(w, b"1" if ok else b"0")
+        os._exit(0)
+    os.close(w)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        done, _ = os.waitpid(pid, os.WNOHANG)
+        if done:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child's query hung")
+    assert os.read(r, 1) == b"1"
