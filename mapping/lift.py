@@ -879,7 +879,7 @@ class FramePixels:
 
     def points(self) -> LiftedPoints:
         """The frame's lifted points (world points, colours, mask rows, near misses)."""
-        fr, cfg = self.data, self.data.cfg
+        fr = self.data
         H, W = fr.H, fr.W
         flat = np.flatnonzero(self.keep)
         M = len(flat)
