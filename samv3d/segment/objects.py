@@ -116,6 +116,135 @@ def _cc(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return connected_components(g, directed=False)[1].astype(np.int64)
 
 
+def _free_edges(graph, free: np.ndarray, lightness_weight: float):
+    """The edges between free voxels with their convexity, colour distance and normal dot product."""
+    from samv3d.segment import kernels as K
+
+    if K.HAVE_NUMBA:
+        return K.free_edge_terms(graph, free, lightness_weight)
+    e = graph.edges[free[graph.edges[:, 0]] & free[graph.edges[:, 1]]]
+    ni, nj = graph.normal[e[:, 0]], graph.normal[e[:, 1]]
+    conv, dcol = edge_features(graph, e, lightness_weight, normals=(ni, nj))
+    return e, conv, dcol, np.einsum("ij,ij->i", ni, nj)
+
+
+def _atoms(n, a, b, conv, dcol, ndot, concave_tol, color_tol, color_scale, fh_k):
+    """Step 1: Felzenszwalb-Huttenlocher atoms over the free edges, numbered 0..A-1 by first voxel,
+    and the edges' concave flags."""
+    concave = conv < -concave_tol
+    keep = ~concave & (dcol <= color_tol)
+    dn = 1.0 - np.clip(ndot, -1.0, 1.0)
+    dn = np.where(conv > 0, dn * dn, dn)
+    w = dn + (dcol / color_scale if np.isfinite(color_scale) else 0.0)
+    atom = felzenszwalb(n, a[keep], b[keep], w[keep], fh_k)
+    _, atom = np.unique(atom, return_inverse=True)
+    return atom.reshape(-1), concave
+
+
+class _Boundaries:
+    """Boundary statistics between adjacent atoms: per pair (``pa`` < ``pb``) its edge count ``ne``,
+    concave count ``ncc``, mean convexity ``mconv`` and mean-colour distance ``dmean``; per atom its
+    voxel count and the moments of the convexity of its inner edges."""
+
+    def __init__(self, graph, idx, atom, a, b, conv, concave, lightness_weight):
+        from samv3d.segment import kernels as K
+
+        na = self.na = int(atom.max()) + 1
+        size = np.bincount(atom, weights=graph.count[idx], minlength=na)
+        self.nvox = np.bincount(atom, minlength=na)
+        lab = np.stack([np.bincount(atom, weights=graph.lab[idx, k] * graph.count[idx], minlength=na) for k in range(3)], 1) / np.maximum(size, 1)[:, None]
+        A, B = atom[a], atom[b]
+        self.empty = False
+        if K.HAVE_NUMBA:
+            pair, ne, ncc, sconv, n_in, s_in, s2_in = K.atom_pairs(A, B, conv, concave, na)
+            if len(pair) == 0:
+                self.empty = True
+                return
+        else:
+            cross = A != B
+            if not cross.any():
+                self.empty = True
+                return
+            lo, hi = np.minimum(A[cross], B[cross]), np.maximum(A[cross], B[cross])
+            pair, pinv = np.unique(lo * na + hi, return_inverse=True)
+            pinv = pinv.reshape(-1)
+            ne = np.bincount(pinv, minlength=len(pair))
+            ncc = np.bincount(pinv, weights=concave[cross], minlength=len(pair))
+            sconv = np.bincount(pinv, weights=conv[cross], minlength=len(pair))
+            inside = ~cross
+            n_in = np.bincount(A[inside], minlength=na)
+            s_in = np.bincount(A[inside], weights=conv[inside], minlength=na)
+            s2_in = np.bincount(A[inside], weights=conv[inside] ** 2, minlength=na)
+        self.pa, self.pb = pair // na, pair % na
+        self.ne, self.ncc, self.n_in, self.s_in, self.s2_in = ne, ncc, n_in, s_in, s2_in
+        self.mconv = sconv / ne
+        dl = lab[self.pa] - lab[self.pb]
+        dl[:, 0] *= lightness_weight
+        self.dmean = np.sqrt((dl**2).sum(1))
+
+
+def _merges(bd: _Boundaries, graph, idx, atom, p: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Step 2 and 3: the atom pairs to join (``ma``, ``mb``) by the merge rules of the module."""
+    pa, pb, ne, ncc, mconv, dmean, nvox, na = bd.pa, bd.pb, bd.ne, bd.ncc, bd.mconv, bd.dmean, bd.nvox, bd.na
+    small_a, small_b = nvox[pa] < p["min_atom"], nvox[pb] < p["min_atom"]
+    convex = (mconv > p["convex_merge"]) & (ne >= p["min_boundary"]) & (dmean < p["convex_color"])
+    merge = (convex & (dmean < p["color_merge"])) | ((ncc / ne < p["concave_share"]) & (dmean < p["color_merge"]))
+    if p["noise_merge"] > 0:
+        # noisy far surfaces: their normals scatter so much that half of any boundary reads
+        # concave; there a boundary only separates when its mean convexity is clearly below
+        # the scatter of the atoms' own convexity (a real crease), not merely its concave share
+        n_in1 = np.maximum(bd.n_in, 1)
+        m_in = bd.s_in / n_in1
+        var = np.maximum(bd.s2_in / n_in1 - m_in**2, 0.0)
+        tau = p["noise_merge"] * np.sqrt(0.5 * (var[pa] + var[pb]))
+        sig = np.bincount(atom, weights=graph.sigma[idx], minlength=na) / np.maximum(nvox, 1)
+        noisy = (sig[pa] > p["noisy_sigma"] * graph.size) & (sig[pb] > p["noisy_sigma"] * graph.size)
+        merge |= noisy & (mconv > -tau) & (ne >= p["noise_boundary"]) & (dmean < p["color_merge"])
+    # small atoms never merge by the criteria above: each joins exactly one neighbour, the one
+    # with the most shared edges discounted by colour distance, so a small atom at a contact
+    # can never chain two objects together
+    merge &= ~small_a & ~small_b
+    best = np.full(na, -1, np.int64)
+    src, dst = np.r_[pa, pb], np.r_[pb, pa]
+    sc = np.r_[ne, ne] * np.exp(-np.r_[dmean, dmean] / p["convex_color"])
+    sm = nvox[src] < p["min_atom"]
+    if sm.any():
+        o = np.lexsort((dst[sm], -sc[sm], src[sm]))
+        ss, tt = src[sm][o], dst[sm][o]
+        first = np.r_[True, ss[1:] != ss[:-1]]
+        best[ss[first]] = tt[first]
+    ma, mb = pa[merge], pb[merge]
+    sm = np.nonzero(best >= 0)[0]
+    ma = np.r_[ma, sm]
+    mb = np.r_[mb, best[sm]]
+    cross_col = convex & (dmean >= p["color_merge"]) & ~small_a & ~small_b
+    if cross_col.any():
+        if p["group_convex"]:
+            cross_col &= _hardly_concave_groups(na, ma, mb, pa, pb, ne, ncc, p["concave_share"])
+        ma, mb = np.r_[ma, pa[cross_col]], np.r_[mb, pb[cross_col]]
+    return ma, mb
+
+
+def _hardly_concave_groups(na, ma, mb, pa, pb, ne, ncc, concave_share) -> np.ndarray:
+    """Per atom pair: True where the two regions it joins (the atoms joined by ``ma``/``mb``, not
+    across a colour change) are one region, or meet along a boundary whose concave share is below
+    ``concave_share`` as a whole. A colour change is crossed at a convex boundary only there: a
+    white mug and a dark pen cup standing side by side meet in a crease with a convex contact at
+    their rims; a box's differently shaded faces meet along a convex edge."""
+    grp = _cc(na, ma, mb)
+    ga, gb = grp[pa], grp[pb]
+    diff = ga != gb
+    glo, ghi = np.minimum(ga, gb)[diff], np.maximum(ga, gb)[diff]
+    gpair, ginv = np.unique(glo * na + ghi, return_inverse=True)
+    ginv = ginv.reshape(-1)
+    gshare = np.bincount(ginv, weights=ncc[diff], minlength=len(gpair)) / np.maximum(
+        np.bincount(ginv, weights=ne[diff], minlength=len(gpair)), 1)
+    if not len(gpair):
+        return np.ones(len(pa), bool)
+    pos = np.searchsorted(gpair, np.minimum(ga, gb) * na + np.maximum(ga, gb))
+    return ~diff | (gshare[np.minimum(pos, len(gpair) - 1)] < concave_share)
+
+
 def segment_objects(
     graph,
     free: np.ndarray,
@@ -141,6 +270,9 @@ def segment_objects(
     ``atom_filter(voxels, atom)``, when given, sees the atoms before merging (``voxels``: the free
     voxel indices, ``atom``: their atom label) and returns a bool per atom: those atoms leave the
     objects (their voxels get -1; the caller has given them to structure)."""
+    p = dict(concave_share=concave_share, color_merge=color_merge, convex_color=convex_color,
+             convex_merge=convex_merge, min_boundary=min_boundary, min_atom=min_atom, noise_merge=noise_merge,
+             noise_boundary=noise_boundary, noisy_sigma=noisy_sigma, group_convex=group_convex)
     V = len(graph)
     out = np.full(V, -1, np.int64)
     idx = np.nonzero(free)[0]
@@ -148,25 +280,9 @@ def segment_objects(
         return out
     remap = np.full(V, -1, np.int64)
     remap[idx] = np.arange(len(idx))
-    from samv3d.segment import kernels as K
-
-    if K.HAVE_NUMBA:
-        e, conv, dcol, ndot = K.free_edge_terms(graph, free, lightness_weight)
-    else:
-        e = graph.edges[free[graph.edges[:, 0]] & free[graph.edges[:, 1]]]
-        ni, nj = graph.normal[e[:, 0]], graph.normal[e[:, 1]]
-        conv, dcol = edge_features(graph, e, lightness_weight, normals=(ni, nj))
-        ndot = np.einsum("ij,ij->i", ni, nj)
+    e, conv, dcol, ndot = _free_edges(graph, free, lightness_weight)
     a, b = remap[e[:, 0]], remap[e[:, 1]]
-    n = len(idx)
-    concave = conv < -concave_tol
-    keep = ~concave & (dcol <= color_tol)
-    dn = 1.0 - np.clip(ndot, -1.0, 1.0)
-    dn = np.where(conv > 0, dn * dn, dn)
-    w = dn + (dcol / color_scale if np.isfinite(color_scale) else 0.0)
-    atom = felzenszwalb(n, a[keep], b[keep], w[keep], fh_k)
-    _, atom = np.unique(atom, return_inverse=True)
-    atom = atom.reshape(-1)
+    atom, concave = _atoms(len(idx), a, b, conv, dcol, ndot, concave_tol, color_tol, color_scale, fh_k)
     if atom_filter is not None:
         gone = np.asarray(atom_filter(idx, atom), bool)
         if gone.any():
@@ -179,91 +295,14 @@ def segment_objects(
             conv, concave = conv[ke], concave[ke]
             if len(idx) == 0:
                 return out
-    # boundary statistics between atoms
     for _ in range(2):
-        na = int(atom.max()) + 1
-        size = np.bincount(atom, weights=graph.count[idx], minlength=na)
-        nvox = np.bincount(atom, minlength=na)
-        lab = np.stack([np.bincount(atom, weights=graph.lab[idx, k] * graph.count[idx], minlength=na) for k in range(3)], 1) / np.maximum(size, 1)[:, None]
-        A, B = atom[a], atom[b]
-        if K.HAVE_NUMBA:
-            pair, ne, ncc, sconv, n_in, s_in, s2_in = K.atom_pairs(A, B, conv, concave, na)
-            if len(pair) == 0:
-                break
-        else:
-            cross = A != B
-            if not cross.any():
-                break
-            lo, hi = np.minimum(A[cross], B[cross]), np.maximum(A[cross], B[cross])
-            pair, pinv = np.unique(lo * na + hi, return_inverse=True)
-            pinv = pinv.reshape(-1)
-            ne = np.bincount(pinv, minlength=len(pair))
-            ncc = np.bincount(pinv, weights=concave[cross], minlength=len(pair))
-            sconv = np.bincount(pinv, weights=conv[cross], minlength=len(pair))
-            inside = ~cross
-            n_in = np.bincount(A[inside], minlength=na)
-            s_in = np.bincount(A[inside], weights=conv[inside], minlength=na)
-            s2_in = np.bincount(A[inside], weights=conv[inside] ** 2, minlength=na)
-        pa, pb = pair // na, pair % na
-        mconv = sconv / ne
-        dl = lab[pa] - lab[pb]
-        dl[:, 0] *= lightness_weight
-        dmean = np.sqrt((dl**2).sum(1))
-        small_a, small_b = nvox[pa] < min_atom, nvox[pb] < min_atom
-        convex = (mconv > convex_merge) & (ne >= min_boundary) & (dmean < convex_color)
-        merge = (convex & (dmean < color_merge)) | ((ncc / ne < concave_share) & (dmean < color_merge))
-        if noise_merge > 0:
-            # noisy far surfaces: their normals scatter so much that half of any boundary reads
-            # concave; there a boundary only separates when its mean convexity is clearly below
-            # the scatter of the atoms' own convexity (a real crease), not merely its concave share
-            n_in1 = np.maximum(n_in, 1)
-            m_in = s_in / n_in1
-            var = np.maximum(s2_in / n_in1 - m_in**2, 0.0)
-            tau = noise_merge * np.sqrt(0.5 * (var[pa] + var[pb]))
-            sig = np.bincount(atom, weights=graph.sigma[idx], minlength=na) / np.maximum(nvox, 1)
-            noisy = (sig[pa] > noisy_sigma * graph.size) & (sig[pb] > noisy_sigma * graph.size)
-            nm = noisy & (mconv > -tau) & (ne >= noise_boundary) & (dmean < color_merge)
-            merge |= nm
-        # small atoms never merge by the criteria above: each joins exactly one neighbour, the one
-        # with the most shared edges discounted by colour distance, so a small atom at a contact
-        # can never chain two objects together
-        merge &= ~small_a & ~small_b
-        best = np.full(na, -1, np.int64)
-        src, dst = np.r_[pa, pb], np.r_[pb, pa]
-        sc = np.r_[ne, ne] * np.exp(-np.r_[dmean, dmean] / convex_color)
-        sm = nvox[src] < min_atom
-        if sm.any():
-            o = np.lexsort((dst[sm], -sc[sm], src[sm]))
-            ss, tt = src[sm][o], dst[sm][o]
-            first = np.r_[True, ss[1:] != ss[:-1]]
-            best[ss[first]] = tt[first]
-        ma, mb = pa[merge], pb[merge]
-        sm = np.nonzero(best >= 0)[0]
-        ma = np.r_[ma, sm]
-        mb = np.r_[mb, best[sm]]
-        # a colour change is crossed at a convex boundary only where the regions on its two sides
-        # (the atoms joined without crossing a colour change) meet along a boundary that is hardly
-        # concave as a whole (concave share below ``concave_share``), not merely touch at a convex
-        # spot: a white mug and a dark pen cup standing side by side meet in a crease with a convex
-        # contact at their rims; a box's differently shaded faces meet along a convex edge
-        cross_col = convex & (dmean >= color_merge) & ~small_a & ~small_b
-        if cross_col.any():
-            if group_convex:
-                grp = _cc(na, ma, mb)
-                ga, gb = grp[pa], grp[pb]
-                diff = ga != gb
-                glo, ghi = np.minimum(ga, gb)[diff], np.maximum(ga, gb)[diff]
-                gpair, ginv = np.unique(glo * na + ghi, return_inverse=True)
-                ginv = ginv.reshape(-1)
-                gshare = np.bincount(ginv, weights=ncc[diff], minlength=len(gpair)) / np.maximum(
-                    np.bincount(ginv, weights=ne[diff], minlength=len(gpair)), 1)
-                if len(gpair):
-                    pos = np.searchsorted(gpair, np.minimum(ga, gb) * na + np.maximum(ga, gb))
-                    cross_col &= ~diff | (gshare[np.minimum(pos, len(gpair) - 1)] < concave_share)
-            ma, mb = np.r_[ma, pa[cross_col]], np.r_[mb, pb[cross_col]]
+        bd = _Boundaries(graph, idx, atom, a, b, conv, concave, lightness_weight)
+        if bd.empty:
+            break
+        ma, mb = _merges(bd, graph, idx, atom, p)
         if len(ma) == 0:
             break
-        atom = _cc(na, ma, mb)[atom]
+        atom = _cc(bd.na, ma, mb)[atom]
     _, atom = np.unique(atom, return_inverse=True)
     out[idx] = atom.reshape(-1)
     return out
