@@ -310,7 +310,7 @@ def segment_objects(
 
 def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.0, enclosed: float = 0.5,
                 lightness_weight: float = 0.5, rounds: int = 4, raised: np.ndarray | None = None,
-                raised_share: float = 0.5) -> tuple[np.ndarray, int]:
+                raised_share: float = 0.5, part_share: float = 0.25) -> tuple[np.ndarray, int]:
     """Fragments join their neighbours or go: every object (``obj`` labels, -1 none) of fewer than
     ``min_voxels`` voxels that touches a larger object joins the one of them it shares most edges
     with, when that one holds at least ``enclosed`` of the fragment's whole boundary (a piece of it,
@@ -326,7 +326,11 @@ def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.
     cables, the brochure under a toy). Such a fragment is not part of what lies flat around it:
     objects that are not raised leave its boundary (the support itself stays in it), it joins and
     is clutter between raised objects only, and a raised neighbour holding ``enclosed`` of its
-    boundary takes it whatever its colour (the red body and the blue disc of one toy). Returns (new
+    boundary takes it whatever its colour when it is a piece of something small (both are
+    fragments: the red body and the blue disc of one toy) or a bit of fringe (fewer than
+    ``part_share`` x ``min_voxels`` voxels). A raised fragment larger than that beside a whole raised
+    object (``min_voxels`` or more) of another colour is a small object standing beside it (a box
+    mostly hidden behind a taller one it touches): it neither joins it nor is clutter. Returns (new
     labels numbered 0..K-1 by first voxel, number of fragments dropped)."""
     obj = obj.copy()
     e = graph.edges
@@ -364,7 +368,11 @@ def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.
         ps, pd = pair // K, pair % K
         dl = lab[ps] - lab[pd]
         dl[:, 0] *= lightness_weight
-        near = ((np.sqrt((dl**2).sum(1)) < color_gate) | (up[ps] & up[pd])) & (ne >= enclosed * border[ps])
+        same = np.sqrt((dl**2).sum(1)) < color_gate
+        both_up = up[ps] & up[pd]
+        beside = both_up & ~same & (sz[pd] >= min_voxels) & (sz[ps] >= part_share * min_voxels)
+        ps, pd, ne, same, both_up = ps[~beside], pd[~beside], ne[~beside], same[~beside], both_up[~beside]
+        near = (same | both_up) & (ne >= enclosed * border[ps])
         has_bigger = np.zeros(K, bool)
         has_bigger[ps] = True
         fits = np.zeros(K, bool)

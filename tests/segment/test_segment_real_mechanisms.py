@@ -200,3 +200,41 @@ def test_raised_pieces_of_one_toy_join_each_other_not_the_paper_under_it():
     after, dropped = merge_small(g, o, min_voxels=200, raised=raised)
     t = after[vox[is_toy]]
     assert dropped == 0 and len(set(t)) == 1 and t[0] >= 0 and t[0] != after[vox[0]]
+
+
+def _boxes_on_a_table(blue_x):
+    """A grey table top (40 x 20 x 1 voxels), a magenta box on it (10 x 8 x 4 voxels: 320) and a
+    blue box two voxels tall touching it over ``blue_x``; (graph, voxel of each ijk, part, raised)."""
+    table = [(i, j, 0) for i in range(40) for j in range(20)]
+    mag = [(i, j, k) for i in range(10, 20) for j in range(5, 13) for k in range(1, 5)]
+    blue = [(i, j, k) for i in blue_x for j in range(5, 13) for k in (1, 2)]
+    ijk = np.array(table + mag + blue)
+    V = len(ijk)
+    part = np.r_[np.zeros(len(table), int), np.ones(len(mag), int), np.full(len(blue), 2)]
+    lab = np.tile([70.0, 0.0, 0.0], (V, 1))
+    lab[part == 1] = [40.0, 52.0, -33.0]
+    lab[part == 2] = [27.0, 31.0, -52.0]  # 29.5 from the magenta: beyond the 25 colour gate
+    g = VoxelGraph.build((ijk + 0.5) * 0.01, lab.astype(np.float32), np.full(V, 0.001), np.tile([0, 0, 1.0], (V, 1)),
+                         0.01, origin=np.zeros(3))
+    vox = g.lookup(ijk)
+    o = np.full(len(g), -1)
+    o[vox] = part
+    raised = np.zeros(len(g))
+    raised[vox[part > 0]] = 1.0
+    return g, vox, o, part, raised
+
+
+def test_small_raised_object_beside_a_whole_one_of_another_colour_stays_apart():
+    """A blue box mostly hidden behind a magenta one it touches (6 x 8 x 2 voxels: 96, a fragment;
+    the magenta box, 320 voxels, is whole), both standing above the table (raised). The blue box
+    is not a piece of the magenta one, nor clutter: it stays apart (seed 7 of bench_segment_room
+    joined them, the blue box 0.075 IoU). A blue bit of 16 voxels (fringe) still joins it."""
+    g, vox, o, part, raised = _boxes_on_a_table(range(4, 10))
+    out, dropped = merge_small(g, o, min_voxels=200, raised=raised)
+    b, m = out[vox[part == 2]], out[vox[part == 1]]
+    assert dropped == 0 and len(set(b)) == 1 and b[0] >= 0 and b[0] != m[0] and b[0] != out[vox[0]]
+    old, _ = merge_small(g, o, min_voxels=200, raised=raised, part_share=1.0)  # the rule off
+    assert np.all(old[vox[part == 2]] == old[vox[part == 1]][0])
+    g, vox, o, part, raised = _boxes_on_a_table(range(9, 10))  # 1 x 8 x 2 = 16 voxels
+    out, dropped = merge_small(g, o, min_voxels=200, raised=raised)
+    assert dropped == 0 and np.all(out[vox[part == 2]] == out[vox[part == 1]][0])
