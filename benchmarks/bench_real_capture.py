@@ -17,8 +17,12 @@ TSDF, the load average, the CPU time and the peak RSS. ``--map`` also times, in 
 the whole default ``samv3d map FOLDER --stride S --max-frames N -o TMP`` as a user runs it (a
 fresh process: imports, loading, segmenting, fusion, consistency, renders, writing; numba
 kernels loaded from their cache) with its per-stage seconds from ``meta.json``, next to
-the TSDF of the same frames. ``--profile FILE`` also writes a cProfile of one
-``fuse`` call (``python -m pstats FILE``), ``--top N`` prints its top functions.
+the TSDF of the same frames, and right after it ``benchmarks/tsdf_pipeline.py`` (the Open3D TSDF
+pipeline a user would run instead: import, the same loader, integration, extraction, writing a
+PLY) in a fresh process too, with one OpenBLAS thread as ``samv3d map`` sets it; it prints
+``samv3d map`` / TSDF pipeline (both end to end) next to ``samv3d map`` / TSDF integration
+(warm, best of ``--repeat``). ``--profile FILE`` also writes a
+cProfile of one ``fuse`` call (``python -m pstats FILE``), ``--top N`` prints its top functions.
 
 Usage::
 
@@ -137,8 +141,14 @@ def main() -> None:
           f"load average after: {os.getloadavg()}")
     if e2e is not None:
         print(e2e[1])
+        print(e2e[3])
+        ratios = []
+        if np.isfinite(e2e[0]) and np.isfinite(e2e[2]):
+            ratios.append(f"samv3d map / TSDF pipeline (both end to end, fresh processes) = {e2e[0] / e2e[2]:.2f}")
         if np.isfinite(best_t) and np.isfinite(e2e[0]):
-            print(f"ratio samv3d map / TSDF = {e2e[0] / best_t:.2f}")
+            ratios.append(f"samv3d map / TSDF integration (warm, best of {a.repeat}) = {e2e[0] / best_t:.2f}")
+        if ratios:
+            print("ratio " + "; ".join(ratios))
     if a.profile or a.top:
         import cProfile
         import pstats
@@ -153,28 +163,50 @@ def main() -> None:
             pstats.Stats(pr).sort_stats("cumulative").print_stats(a.top)
 
 
-def _end_to_end(a) -> tuple[float, str]:
-    """Wall seconds of a default ``samv3d map`` of the capture (a fresh process) and a line."""
+def _end_to_end(a) -> tuple[float, str, float, str]:
+    """Wall seconds of a default ``samv3d map`` of the capture (a fresh process) and a line, then
+    the same of ``benchmarks/tsdf_pipeline.py`` on the same frames (a fresh process, right after)."""
     import json
+    import resource
     import subprocess
     import tempfile
 
+    def child_cpu() -> float:
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+
+    frames = ["--stride", str(a.stride), "--max-frames", str(a.max_frames)]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
     with tempfile.TemporaryDirectory(prefix="bench_map_") as tmp:
-        cmd = [sys.executable, "-m", "samv3d", "map", a.folder, "--stride", str(a.stride), "--max-frames",
-               str(a.max_frames), "-o", str(Path(tmp) / "scene.ply")]
-        env = {**os.environ, "PYTHONPATH": str(REPO)}
-        t = time.perf_counter()
+        cmd = [sys.executable, "-m", "samv3d", "map", a.folder, *frames, "-o", str(Path(tmp) / "scene.ply")]
+        t, c = time.perf_counter(), child_cpu()
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp)
-        dt = time.perf_counter() - t
-        ru = __import__("resource").getrusage(__import__("resource").RUSAGE_CHILDREN)
+        dt, dc = time.perf_counter() - t, child_cpu() - c
         if r.returncode != 0:
-            return np.inf, f"samv3d map failed ({r.returncode}):\n{r.stderr[-2000:]}"
-        meta = json.loads((Path(tmp) / "scene.map" / "meta.json").read_text())
-    st = meta.get("stages", {})
-    stages = ", ".join(f"{k} {v['seconds']:.1f}" for k, v in st.items())
-    peak = max((v.get("peak_rss_mb", 0) for v in st.values()), default=0)
-    return dt, (f"samv3d map (end to end, fresh process, run first): {dt:.1f} s wall, {ru.ru_utime + ru.ru_stime:.1f} s CPU, "
-            f"peak RSS {peak:.0f} MB; stages (s): {stages}; load average after it {os.getloadavg()}")
+            dt, line = np.inf, f"samv3d map failed ({r.returncode}):\n{r.stderr[-2000:]}"
+        else:
+            meta = json.loads((Path(tmp) / "scene.map" / "meta.json").read_text())
+            st = meta.get("stages", {})
+            stages = ", ".join(f"{k} {v['seconds']:.1f}" for k, v in st.items())
+            peak = max((v.get("peak_rss_mb", 0) for v in st.values()), default=0)
+            line = (f"samv3d map (end to end, fresh process, run first): {dt:.1f} s wall, {dc:.1f} s CPU, "
+                    f"peak RSS {peak:.0f} MB; stages (s): {stages}; load average after it {os.getloadavg()}")
+        cmd = [sys.executable, str(REPO / "benchmarks" / "tsdf_pipeline.py"), a.folder, *frames, "-o",
+               str(Path(tmp) / "tsdf.ply")]
+        # one OpenBLAS thread, as `samv3d map` sets it (samv3d.cli): the loader's (N, 3) @ (3, 3) products
+        # with OpenBLAS's default threads take 2-3x longer on a loaded 2-core machine
+        env2 = {"OPENBLAS_NUM_THREADS": "1", **env}
+        t, c = time.perf_counter(), child_cpu()
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env2, cwd=tmp)
+        dt2, dc2 = time.perf_counter() - t, child_cpu() - c
+    if r.returncode != 0:
+        return dt, line, np.inf, f"tsdf_pipeline.py failed ({r.returncode}):\n{r.stderr[-2000:]}"
+    rec = json.loads(r.stdout.strip().splitlines()[-1])
+    steps = ", ".join(f"{k} {v:.2f}" for k, v in rec["seconds"].items() if k != "total")
+    line2 = (f"Open3D TSDF pipeline (benchmarks/tsdf_pipeline.py, end to end, fresh process, right after): {dt2:.1f} s "
+             f"wall, {dc2:.1f} s CPU, peak RSS {rec['peak_rss_mb']} MB, {rec['points']} points; steps (s): {steps}; "
+             f"load average after it {os.getloadavg()}")
+    return dt, line, dt2, line2
 
 
 if __name__ == "__main__":
