@@ -562,6 +562,7 @@ def _frame_labels_numpy(geometry: Geometry, graph, ids: _Ids, noise, s: int, lo,
     lab_px = np.zeros(H * W, np.int64)
     hit = vid >= 0
     lab_px[ok[hit]] = ids.voxel_id[vid[hit]]
+    _ray_fill(geometry, graph, ids, f, ok[inb & ~hit], lab_px, 3 * np.float64(noise[f]), lo, vs)
     labels = lab_px.reshape(H, W)
     if s > 1:
         # pixels whose own voxel holds no lifted point (noise scatters a ray's depth over
@@ -574,6 +575,34 @@ def _frame_labels_numpy(geometry: Geometry, graph, ids: _Ids, noise, s: int, lo,
         fill = (labels == 0) & (up_l > 0) & np.isfinite(d) & (d > 0) & (np.abs(d - up_z) < tol)
         labels = np.where(fill, up_l, labels)
     return labels
+
+
+def _ray_fill(geometry: Geometry, graph, ids: _Ids, f: int, px: np.ndarray, lab_px: np.ndarray, a3, lo, vs) -> None:
+    """The numpy reference of ``segment.kernels._ray_probe``: pixels ``px`` (flat) whose voxel holds
+    no lifted point take the label of the first voxel along their ray (half-voxel steps nearer then
+    farther, within ``max(a3 z^2, vs)``), in place in ``lab_px``."""
+    from samv3d import camera as _camera
+    from samv3d.segment.kernels import ray_steps
+
+    H, W = geometry.depth.shape[1:]
+    z = geometry.depth[f].reshape(-1)[px].astype(np.float64)
+    steps = ray_steps(z, a3, vs)
+    todo = np.ones(len(px), bool)
+    for k in range(1, int(steps.max(initial=0)) + 1):
+        for sg in (-1, 1):
+            sel = np.nonzero(todo & (steps >= k))[0]
+            if not len(sel):
+                continue
+            zz = z[sel] + np.float64(sg * k) * (0.5 * vs)
+            pw = _camera.unproject_pixels(geometry.cameras.K[f], geometry.cameras.world_from_cam[f], (H, W), px[sel], zz,
+                                          dtype=np.float64)
+            fi = np.floor((pw - lo) / vs)
+            inb = np.all((fi >= 0) & (fi < (1 << 20)), axis=1)
+            vid = graph.lookup(np.where(inb[:, None], fi, 0).astype(np.int64))
+            vid[~inb] = -1
+            got = vid >= 0
+            lab_px[px[sel[got]]] = ids.voxel_id[vid[got]]
+            todo[sel[got]] = False
 
 
 class GeometricSegmenter:

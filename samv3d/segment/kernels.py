@@ -51,6 +51,44 @@ def _probe(tk, tv, shift, q):
         h = (h + 1) & mask
 
 
+RAY_STEPS = 6  # at most this many half-voxel steps each way along a ray (frame_labels)
+
+
+def ray_steps(z, a3: float, vs: float):
+    """Half-voxel steps each way along a pixel's ray that ``frame_labels`` probes at depth ``z``:
+    ``ceil(max(a3 z^2, vs) / (vs / 2))``, at most ``RAY_STEPS``."""
+    tol = np.maximum(a3 * z * z, vs)
+    return np.minimum(np.ceil(tol / (0.5 * vs)), RAY_STEPS).astype(np.int64)
+
+
+@njit
+def _ray_probe(z, x, y, R, t, lo, vs, tk, tv, shift, voxel_id, a3, lim):
+    # a pixel whose voxel holds no lifted point: depth noise moved its point along its ray, so the
+    # first voxel found half a voxel at a time nearer then farther along it, within
+    # max(3 sigma, one voxel), gives its label (ray_steps' count, the same float64 operations)
+    tol = max(a3 * z * z, vs)
+    half = 0.5 * vs
+    K = min(np.ceil(tol / half), RAY_STEPS)
+    for k in range(1, np.int64(K) + 1):
+        for sg in (-1, 1):
+            zz = z + np.float64(sg * k) * half
+            ok = True
+            q = 0
+            for i in range(3):
+                p = (R[i, 0] * x + R[i, 1] * y) + R[i, 2]
+                p = p * zz + t[i]
+                f = np.floor((p - lo[i]) / vs)
+                if not (f >= 0.0 and f < lim):
+                    ok = False
+                    break
+                q = (q << 21) | (np.int64(f) + _OFF)
+            if ok:
+                j = _probe(tk, tv, shift, q)
+                if j >= 0:
+                    return voxel_id[j]
+    return 0
+
+
 @njit
 def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n_ids, labels, box):
     H, W = depth.shape
@@ -79,6 +117,8 @@ def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n
                     j = last_j
                     if j >= 0:
                         lab = voxel_id[j]
+                    else:
+                        lab = _ray_probe(z, xn[u], yn[v], R, t, lo, vs, tk, tv, shift, voxel_id, a3, lim)
             labels[v, u] = lab
     if s > 1:
         # pixels whose own voxel holds no lifted point take the label of their cell's lifted
@@ -119,7 +159,8 @@ def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n
 
 def frame_labels(depth, xn, yn, world_from_cam, lo, vs, h: VoxelHash, voxel_id, s: int, noise_f: float, n_ids: int):
     """One frame's (H, W) int64 label map (``voxel_id`` of the voxel each valid pixel's world
-    point falls in, 0 where none; with ``s > 1`` unlabelled pixels take their ``s x s`` cell's
+    point falls in, else of the first voxel along its ray within ``max(3 noise_f z^2, vs)`` in
+    half-voxel steps nearer then farther, 0 where none; with ``s > 1`` unlabelled pixels take their ``s x s`` cell's
     lifted pixel's label when the depths agree within ``max(3 noise_f z^2, vs)``) and the
     (n_ids + 1, 4) inclusive bounding box ``(v0, v1, u0, u1)`` of each label (``v1 = -1``: absent).
     Equals the numpy path of ``geometric._frame_masks`` bit for bit."""

@@ -188,3 +188,33 @@ def test_atom_pairs_match_numpy():
     _same(n_in, np.bincount(A[~cross], minlength=na))
     _same(s_in, np.bincount(A[~cross], weights=conv[~cross], minlength=na))
     _same(s2_in, np.bincount(A[~cross], weights=conv[~cross] ** 2, minlength=na))
+
+
+def test_ray_probe_labels_a_pixel_moved_off_its_voxel_by_noise():
+    """A fronto-parallel plane of voxels at 1.005 m (one voxel thick, 1 cm voxels, id 7). Depth
+    moved 1.2 cm farther (into the empty voxel behind it) still finds the plane half a voxel at a
+    time along the ray (within one voxel: noise 0), with 3 sigma of 3 cm too; 5 cm farther is
+    beyond both reaches and stays unlabelled."""
+    H, W, f = 24, 32, 40.0
+    xn = (np.arange(W) - (W - 1) / 2) / f
+    yn = (np.arange(H) - (H - 1) / 2) / f
+    wfc = np.eye(4)
+    lo = np.array([-1.0, -1.0, 0.0])
+    vs = 0.01
+    z0 = 1.005
+    P = np.stack(np.broadcast_arrays(xn[None, :] * z0, yn[:, None] * z0, np.full((H, W), z0)), -1).reshape(-1, 3)
+    fi = np.unique(np.floor((P - lo) / vs).astype(np.int64), axis=0)
+    keys = np.sort(((fi[:, 0] + K._OFF) << 42) | ((fi[:, 1] + K._OFF) << 21) | (fi[:, 2] + K._OFF))
+    h = K.voxel_hash(keys)
+    vid = np.full(len(keys), 7, np.int64)
+
+    def labels(dz, noise):
+        depth = np.full((H, W), z0 + dz, np.float32)
+        return K.frame_labels(depth, xn, yn, wfc, lo, vs, h, vid, 1, noise, 8)[0][2:-2, 2:-2]  # rays that stay over the plane
+
+    assert (labels(0.0, 0.0) == 7).all()
+    assert (labels(0.012, 0.0) == 7).all()
+    assert (labels(0.012, 0.01) == 7).all()  # 3 sigma = 3 cm at 1 m: six half-voxel steps
+    assert (labels(0.05, 0.0) == 0).all() and (labels(0.05, 0.01) == 0).all()
+    assert K.ray_steps(np.array([1.0, 1.0, 3.0]), np.array(0.0), vs).tolist() == [2, 2, 2]
+    assert K.ray_steps(np.array([1.0, 2.0]), 3 * 0.0015, vs).tolist() == [2, 4]
