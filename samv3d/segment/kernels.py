@@ -51,6 +51,21 @@ def _probe(tk, tv, shift, q):
         h = (h + 1) & mask
 
 
+@njit
+def _pixel_key(x, y, z, R, t, lo, vs, lim):
+    # the packed voxel key of the world point at depth z on the ray (x, y, 1), -1 out of range;
+    # mapping.camera.unproject_pixels' operations: ((R[i,0] x) + (R[i,1] y)) + R[i,2], * z, + t
+    q = 0
+    for i in range(3):
+        p = (R[i, 0] * x + R[i, 1] * y) + R[i, 2]
+        p = p * z + t[i]
+        f = np.floor((p - lo[i]) / vs)
+        if not (f >= 0.0 and f < lim):
+            return -1
+        q = (q << 21) | (np.int64(f) + _OFF)
+    return q
+
+
 RAY_STEPS = 6  # at most this many half-voxel steps each way along a ray (frame_labels)
 
 
@@ -71,18 +86,8 @@ def _ray_probe(z, x, y, R, t, lo, vs, tk, tv, shift, voxel_id, a3, lim):
     K = min(np.ceil(tol / half), RAY_STEPS)
     for k in range(1, np.int64(K) + 1):
         for sg in (-1, 1):
-            zz = z + np.float64(sg * k) * half
-            ok = True
-            q = 0
-            for i in range(3):
-                p = (R[i, 0] * x + R[i, 1] * y) + R[i, 2]
-                p = p * zz + t[i]
-                f = np.floor((p - lo[i]) / vs)
-                if not (f >= 0.0 and f < lim):
-                    ok = False
-                    break
-                q = (q << 21) | (np.int64(f) + _OFF)
-            if ok:
+            q = _pixel_key(x, y, z + np.float64(sg * k) * half, R, t, lo, vs, lim)
+            if q >= 0:
                 j = _probe(tk, tv, shift, q)
                 if j >= 0:
                     return voxel_id[j]
@@ -100,18 +105,8 @@ def _frame_labels(depth, xn, yn, R, t, lo, vs, tk, tv, shift, voxel_id, s, a3, n
             lab = 0
             if np.isfinite(d) and d > 0:
                 z = np.float64(d)
-                ok = True
-                q = 0
-                for i in range(3):
-                    # mapping.camera.unproject_pixels: ((R[i,0] xn) + (R[i,1] yn)) + R[i,2], * z, + t
-                    p = (R[i, 0] * xn[u] + R[i, 1] * yn[v]) + R[i, 2]
-                    p = p * z + t[i]
-                    f = np.floor((p - lo[i]) / vs)
-                    if not (f >= 0.0 and f < lim):
-                        ok = False
-                        break
-                    q = (q << 21) | (np.int64(f) + _OFF)
-                if ok:
+                q = _pixel_key(xn[u], yn[v], z, R, t, lo, vs, lim)
+                if q >= 0:
                     if q != last_q:
                         last_q, last_j = q, _probe(tk, tv, shift, q)
                     j = last_j
