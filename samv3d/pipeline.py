@@ -627,20 +627,54 @@ def run_map(input_path: str | Path, output: str | Path, opts: MapOptions | None 
     stages = Stages()
     t_start = time.perf_counter()
 
-    with stages.timed("load"):
-        scene = load_scene(input_path, stride=opts.stride, max_frames=opts.max_frames, progress=progress or None, **opts.scene)
-    scene = _drop_frames_without_depth(scene)
-    scene, origin = _to_local_frame(scene)
-    masks = _segment_stage(scene, opts, stages, progress, voxel_size=cfg.fuse.voxel_size)
-    with stages.timed("fuse"):
-        m = map_scene(scene, masks.tracks, None, lift_cfg=cfg.lift, fuse_cfg=cfg.fuse, geometry=masks.geometry, progress=progress)
-    m, tracks, report = _check_stage(m, scene, masks, cfg, opts, stages, progress)
-    if masks.geometry is scene.geometry:  # the input's depth + poses (VGGT has a frame of its own)
-        m.origin = origin  # the files are written in the input's frame (mapping.io)
-    meta = _write_stage(m, scene, masks.geometry, tracks, report, masks.backends, cfg, opts, stages, bundle,
-                        input_path, out, t_start, progress)
+    with _kernels_preloaded(_KERNEL_MODULES):
+        with stages.timed("load"):
+            scene = load_scene(input_path, stride=opts.stride, max_frames=opts.max_frames, progress=progress or None, **opts.scene)
+        scene = _drop_frames_without_depth(scene)
+        scene, origin = _to_local_frame(scene)
+        masks = _segment_stage(scene, opts, stages, progress, voxel_size=cfg.fuse.voxel_size)
+        with stages.timed("fuse"):
+            m = map_scene(scene, masks.tracks, None, lift_cfg=cfg.lift, fuse_cfg=cfg.fuse, geometry=masks.geometry, progress=progress)
+        m, tracks, report = _check_stage(m, scene, masks, cfg, opts, stages, progress)
+        if masks.geometry is scene.geometry:  # the input's depth + poses (VGGT has a frame of its own)
+            m.origin = origin  # the files are written in the input's frame (mapping.io)
+        meta = _write_stage(m, scene, masks.geometry, tracks, report, masks.backends, cfg, opts, stages, bundle,
+                            input_path, out, t_start, progress)
     mdir = map_dir_for(out) if out.suffix.lower() == ".ply" else out
     return MapResult(m, tracks, masks.geometry, scene, out, mdir, report, meta)
+
+
+#: modules whose numba kernels the stages after ``load`` call, in the order they need them: the
+#: geometric segmenter, fusion, the consistency checks (and their nearest-point queries), renders
+_KERNEL_MODULES = ("samv3d.segment.kernels", "mapping.kernels", "mapping.consistency_kernels", "mapping.neighbors",
+                   "viz.splat_kernels")
+
+
+@contextlib.contextmanager
+def _kernels_preloaded(modules) -> Iterator[None]:
+    """Load the kernels of ``modules`` from numba's on-disk cache on a worker thread while the
+    block runs (``samv3d.jit.preload``): a fresh process otherwise loads each kernel at its first
+    call, on the stage's own thread (about 1 s of CPU on the kitchen capture, numba's start
+    included), while the segment stage leaves the second core idle. The machine code is the
+    cache's either way, so no result depends on it; with ``SAMV3D_THREADS=1`` (or without numba)
+    nothing runs beside the stages. The thread is stopped and joined when the block ends, an
+    interrupt included."""
+    from samv3d.jit import HAVE_NUMBA, preload
+    from samv3d.threads import n_threads
+
+    if not HAVE_NUMBA or n_threads() < 2:
+        yield
+        return
+    import threading
+
+    stop = threading.Event()
+    worker = threading.Thread(target=preload, args=(modules, stop), name="samv3d-preload", daemon=True)
+    worker.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        worker.join()
 
 
 def _segment_stage(scene: Scene, opts: MapOptions, stages: Stages, progress: bool,
