@@ -635,11 +635,14 @@ def run_map(input_path: str | Path, output: str | Path, opts: MapOptions | None 
         masks = _segment_stage(scene, opts, stages, progress, voxel_size=cfg.fuse.voxel_size)
         with stages.timed("fuse"):
             m = map_scene(scene, masks.tracks, None, lift_cfg=cfg.lift, fuse_cfg=cfg.fuse, geometry=masks.geometry, progress=progress)
-        m, tracks, report = _check_stage(m, scene, masks, cfg, opts, stages, progress)
-        if masks.geometry is scene.geometry:  # the input's depth + poses (VGGT has a frame of its own)
-            m.origin = origin  # the files are written in the input's frame (mapping.io)
-        meta = _write_stage(m, scene, masks.geometry, tracks, report, masks.backends, cfg, opts, stages, bundle,
-                            input_path, out, t_start, progress)
+        with bundle:  # the output folders and the stage appear only now; any failure removes them
+            # renders that do not depend on the checks are drawn on a worker thread beside them
+            with _renders_beside(m, scene, opts, bundle.work, stages) as early:
+                m, tracks, report = _check_stage(m, scene, masks, cfg, opts, stages, progress)
+            if masks.geometry is scene.geometry:  # the input's depth + poses (VGGT has a frame of its own)
+                m.origin = origin  # the files are written in the input's frame (mapping.io)
+            meta = _write_stage(m, scene, masks.geometry, tracks, report, masks.backends, cfg, opts, stages, bundle,
+                                input_path, out, t_start, progress, early)
     mdir = map_dir_for(out) if out.suffix.lower() == ".ply" else out
     return MapResult(m, tracks, masks.geometry, scene, out, mdir, report, meta)
 
@@ -834,14 +837,64 @@ def _check_stage(m, scene: Scene, masks: _Masks, cfg: _Configs, opts: MapOptions
     return m, tracks, report
 
 
+def _do_render(m, opts: MapOptions) -> bool:
+    return _auto_render(m) if opts.render is None else bool(opts.render)
+
+
+@contextlib.contextmanager
+def _renders_beside(m, scene: Scene, opts: MapOptions, staging: Path, stages: Stages) -> Iterator[dict]:
+    """Render ``m`` into ``staging`` on a worker thread while the block runs (the consistency
+    checks): the renders colour points by instance, so they need nothing of the checks, which
+    only read the map. Yields a dict that holds the bundle writers of the renders once the block
+    has ended (the thread joined; its failure raised here), empty when nothing was rendered
+    beside: with ``repair`` (the checks may replace the map), without renders, with
+    ``SAMV3D_THREADS=1``. On a failure or interrupt in the block the renders are stopped at the
+    next finished view and joined before it propagates (the bundle then removes the stage).
+    The renders' progress bar is off (the checks show theirs)."""
+    from samv3d.threads import n_threads
+
+    early: dict = {}
+    if opts.repair or not _do_render(m, opts) or n_threads() < 2:
+        yield early
+        return
+    import contextvars
+    import threading
+
+    stop = threading.Event()
+    done: dict = {}
+
+    def work() -> None:
+        try:
+            done["files"] = _render_files(m, scene, None, opts, staging, stages, False, stop)
+        except BaseException as e:  # raised on the caller's thread below
+            done["error"] = e
+
+    ctx = contextvars.copy_context()  # the bundle's output root guards the renders' writes too
+    worker = threading.Thread(target=ctx.run, args=(work,), name="samv3d-render", daemon=True)
+    worker.start()
+    try:
+        yield early
+    except BaseException:
+        stop.set()
+        worker.join()
+        raise
+    worker.join()
+    if "error" in done:
+        raise done["error"]
+    early.update(done["files"])
+
+
 def _write_stage(m, scene: Scene, geometry: Geometry, tracks: Tracks, report, backends: dict, cfg: _Configs,
-                 opts: MapOptions, stages: Stages, bundle, input_path, out: Path, t_start: float, progress: bool) -> dict:
-    """Meshes, renders, ``meta.json`` and the map itself, all written in one atomic step: meshes
-    and renders are made in the bundle's stage, and any failure removes it. Returns the meta."""
+                 opts: MapOptions, stages: Stages, bundle, input_path, out: Path, t_start: float, progress: bool,
+                 early: dict | None = None) -> dict:
+    """Meshes, renders, ``meta.json`` and the map itself, all written in one atomic step inside
+    ``bundle`` (entered by the caller): meshes and renders are made in the bundle's stage, and any
+    failure removes it. ``early``: the writers of renders already made (:func:`_renders_beside`).
+    Returns the meta."""
     from mapping.io import save_map
 
     do_mesh = _auto_mesh(geometry) if opts.mesh is None else bool(opts.mesh)
-    do_render = _auto_render(m) if opts.render is None else bool(opts.render)
+    do_render = _do_render(m, opts)
     skipped: list[dict] = []
     if scene.meta.get("skipped_frames"):
         sf = list(scene.meta["skipped_frames"])
@@ -857,24 +910,25 @@ def _write_stage(m, scene: Scene, geometry: Geometry, tracks: Tracks, report, ba
     if do_render and opts.render_frames != "all" and 0 < int(opts.render_frames) < n_frames:
         _skip(skipped, "frame renders", f"{n_frames - int(opts.render_frames)} of {n_frames} frames (frames/ and overlays/ "
               f"hold an evenly spaced sample of {int(opts.render_frames)})", "--render-frames all")
-    with bundle:  # the output folders and the stage appear only now; any failure removes them
-        staging = bundle.work
-        extra: dict[str, Callable[[Path], None]] = {"masks": _write_masks(tracks, scene.frames.names)}
-        if report is not None:
-            extra["consistency.json"] = _write_json(report.to_json())
-        if do_mesh:
-            extra.update(_mesh_files(m, geometry, scene, cfg.mesh, staging, stages, progress))
-        if do_render:
-            extra.update(_render_files(m, scene, report, opts, staging, stages, progress))
-        meta = _run_meta(m, scene, geometry, tracks, report, backends, cfg, opts, stages, input_path, out)
-        meta["skipped"] = skipped
-        meta["total_seconds_before_write"] = time.perf_counter() - t_start
-        meta["run"] = {"map_meta": _split_run_specific(m.meta)[1] or {}}  # wall times kept out of map.json
-        extra["meta.json"] = _write_json(meta)
-        m.meta["backends"] = meta["backends"]
-        with stages.timed("write"):
-            save_map(m, out, extra_files=extra, bundle=bundle)
-        meta["stages"] = stages.records
+    staging = bundle.work
+    extra: dict[str, Callable[[Path], None]] = {"masks": _write_masks(tracks, scene.frames.names)}
+    if report is not None:
+        extra["consistency.json"] = _write_json(report.to_json())
+    if do_mesh:
+        extra.update(_mesh_files(m, geometry, scene, cfg.mesh, staging, stages, progress))
+    if early:
+        extra.update(early)
+    elif do_render:
+        extra.update(_render_files(m, scene, report, opts, staging, stages, progress))
+    meta = _run_meta(m, scene, geometry, tracks, report, backends, cfg, opts, stages, input_path, out)
+    meta["skipped"] = skipped
+    meta["total_seconds_before_write"] = time.perf_counter() - t_start
+    meta["run"] = {"map_meta": _split_run_specific(m.meta)[1] or {}}  # wall times kept out of map.json
+    extra["meta.json"] = _write_json(meta)
+    m.meta["backends"] = meta["backends"]
+    with stages.timed("write"):
+        save_map(m, out, extra_files=extra, bundle=bundle)
+    meta["stages"] = stages.records
     return meta
 
 
@@ -899,8 +953,10 @@ def _mesh_files(m, geometry: Geometry, scene: Scene, mesh_cfg, staging: Path, st
     }
 
 
-def _render_files(m, scene: Scene, report, opts: MapOptions, staging: Path, stages: Stages, progress: bool) -> dict:
-    """Render into ``staging``; the bundle writer that moves the renders in."""
+def _render_files(m, scene: Scene, report, opts: MapOptions, staging: Path, stages: Stages, progress: bool,
+                  stop=None) -> dict:
+    """Render into ``staging``; the bundle writer that moves the renders in. ``stop``: see
+    :func:`viz.views.write_renders`."""
     from viz.views import write_renders
 
     index = {n: i for i, n in enumerate(scene.frames.names)}
@@ -913,7 +969,7 @@ def _render_files(m, scene: Scene, report, opts: MapOptions, staging: Path, stag
     scores = None if report is None else {int(o["id"]): float(o["score"]) for o in report.objects if o.get("score") is not None}
     with stages.timed("render"):
         write_renders(m, staging / "renders", views=opts.render_views, frames=frames, topdown=True,
-                      progress=progress, photos=photo, scores=scores)
+                      progress=progress, photos=photo, scores=scores, stop=stop)
     return {"renders": _move_tree(staging / "renders")}
 
 

@@ -585,6 +585,26 @@ def _write_frames(imap, out: Path, todo, frame_idx, over_idx, photos, backend: s
     return written
 
 
+class RendersStopped(Exception):
+    """:func:`write_renders` was stopped (its ``stop`` event set) before it finished."""
+
+
+class _Stoppable:
+    """A progress bar whose ``update`` raises :class:`RendersStopped` once ``stop`` is set: every
+    view of :func:`write_renders` passes there when it is done."""
+
+    def __init__(self, bar, stop) -> None:
+        self.bar, self.stop = bar, stop
+
+    def update(self, n: int = 1) -> None:
+        if self.stop.is_set():
+            raise RendersStopped("renders stopped")
+        self.bar.update(n)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
 def write_renders(
     imap,
     out_dir: str | Path,
@@ -597,6 +617,7 @@ def write_renders(
     gif: bool = False,
     progress: bool = True,
     photos=None,
+    stop=None,
     **kw,
 ) -> list[Path]:
     """Write PNG renders of an instance map into ``out_dir``; returns the written paths.
@@ -618,8 +639,10 @@ def write_renders(
     Views are rendered a few at a time on worker threads and their PNGs encoded on others
     (:func:`samv3d.threads.n_threads`; the files do not depend on the number): memory holds a
     few renders (plus sheet thumbnails), whatever the number of frames. Point colours are
-    computed once for all views. Every file is written atomically. ``kw`` goes to :func:`viz.render.render_instance_map`
-    (``backend``, ``point_size``, ``meshes``, ``scores``).
+    computed once for all views. Every file is written atomically. ``stop``: a
+    ``threading.Event``; once it is set the next finished view raises :class:`RendersStopped`
+    (a caller rendering on a thread of its own stops it so). ``kw`` goes to
+    :func:`viz.render.render_instance_map` (``backend``, ``point_size``, ``meshes``, ``scores``).
     """
     from tqdm import tqdm
 
@@ -640,6 +663,8 @@ def write_renders(
         kw["colors"] = point_colors(imap, color, kw.get("scores"))  # the palette, once
     framing = _framing(imap) if views > 0 or topdown else None  # once for the orbit and the top-down view
     bar = tqdm(total=n_total, desc="render", unit="view", disable=not progress)
+    if stop is not None:
+        bar = _Stoppable(bar, stop)
     pngs = _PngWrites(n_threads())
     try:
         if views > 0:

@@ -295,3 +295,35 @@ def test_render_frames_sample(small_scene, tmp_path, capsys):
     assert main(["map", str(small_scene), "-o", str(tmp_path / "c" / "s.ply"), "--config", str(cfg), "-q"]) == 2
     assert "render_frames" in capsys.readouterr().err
     assert not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+
+
+def test_failure_beside_renders_stops_them_and_leaves_nothing(small_scene, tmp_path, monkeypatch):
+    """Renders drawn on a worker thread beside the consistency checks (samv3d.pipeline
+    ._renders_beside): a failure of the checks stops and joins them, no output or stage is left,
+    and the error is the checks'."""
+    import threading
+
+    import mapping.consistency as mc
+    import viz.views as vv
+
+    monkeypatch.setenv("SAMV3D_THREADS", "2")
+    started = threading.Event()
+    real = vv.write_renders
+
+    def write_renders(*a, **kw):
+        started.set()
+        return real(*a, **kw)
+
+    def failing_check(*a, **kw):
+        assert started.wait(30)
+        raise RuntimeError("check failed")
+
+    monkeypatch.setattr(vv, "write_renders", write_renders)
+    monkeypatch.setattr(mc, "check_consistency", failing_check)
+    out = tmp_path / "o" / "scene.ply"
+    from samv3d.pipeline import MapOptions, run_map
+
+    with pytest.raises(RuntimeError, match="check failed"):
+        run_map(small_scene, out, MapOptions(mesh=False), progress=False)
+    assert not [t for t in threading.enumerate() if t.name == "samv3d-render"]
+    assert not out.parent.exists() or not any(out.parent.iterdir())
