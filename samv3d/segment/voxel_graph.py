@@ -148,7 +148,7 @@ class VoxelGraph:
         C = np.empty((V, 3, 3))
         for k, (p, q) in enumerate(pairs):
             C[:, p, q] = C[:, q, p] = P2[:, k] / N - mu[:, p] * mu[:, q]
-        w, vec = np.linalg.eigh(C)
+        w, vec = _eigh(C)
         normal = vec[:, :, 0]
         flip = np.einsum("ij,ij->i", normal, vdir) < 0
         normal[flip] *= -1
@@ -160,6 +160,20 @@ class VoxelGraph:
         from mapping.fuse import pack_keys
 
         return _lookup(self.keys, np.arange(len(self.keys)), pack_keys(ijk))
+
+
+def _eigh(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh`` of the (V, 3, 3) patch covariances, in row blocks on worker threads
+    (``samv3d.threads``): LAPACK runs without the GIL, and each matrix is solved on its own, so
+    the blocks give the same bits as one call whatever their number (~0.5 s of the segmenter
+    for 365 k voxels, on one core otherwise)."""
+    from samv3d.threads import n_threads, ordered_map
+
+    k = n_threads()
+    if k < 2 or len(C) < 65536:
+        return np.linalg.eigh(C)
+    parts = list(ordered_map(np.linalg.eigh, np.array_split(C, k)))
+    return np.concatenate([w for w, _ in parts]), np.concatenate([v for _, v in parts])
 
 
 # 13 of the 26 neighbour offsets (the other 13 are their negatives: edges are symmetric)
