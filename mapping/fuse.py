@@ -868,7 +868,7 @@ def _owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
     own_xyz[:, won] = iP[1:4, win_row[won]]
     own_n[won] = iP[7, win_row[won]]
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(own_n > 0.5, own_xyz / own_n, np.nan).T
+        return np.ascontiguousarray(np.where(own_n > 0.5, own_xyz / own_n, np.nan).T)  # rows gathered by voxel
 
 
 def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.ndarray, want: np.ndarray,
@@ -1190,7 +1190,7 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
         lab, grown, frep["grown"] = extend_unopposed(
             win.label, lambda v: _neighbour_ids(acc, v), win.owner_centroids, opposed,
             lambda v, c: against_label(bg.vox, bg.sig, bg.weight, member, v, c),
-            acc.voxel_size, int(cfg.grow_iterations))
+            acc.voxel_size, int(cfg.grow_iterations), acc.kernel)
         win.score[grown] = 0.0
         win = win._replace(label=lab)
     return win

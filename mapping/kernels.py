@@ -1444,6 +1444,150 @@ def mode_filter(nb, cand, lab, win_row, iv, ic, n_vox: int, iterations: int, maj
 
 
 # --------------------------------------------------------------------------------------------
+# labelling: objects extended over unopposed voxels (mapping.missed)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _majority_kernel(nl):
+    # mapping.missed._majority: the most frequent label >= 1 of each row (ties: the smaller)
+    C, K = nl.shape
+    best = np.full(C, -1, np.int64)
+    best_n = np.zeros(C, np.int64)
+    vals = np.empty(K, np.int64)
+    for i in range(C):
+        m = 0
+        for j in range(K):
+            x = nl[i, j]
+            if x >= 1:  # insertion sort of the labels
+                t = m
+                while t > 0 and vals[t - 1] > x:
+                    vals[t] = vals[t - 1]
+                    t -= 1
+                vals[t] = x
+                m += 1
+        t = 0
+        while t < m:
+            e = t + 1
+            while e < m and vals[e] == vals[t]:
+                e += 1
+            if e - t > best_n[i]:
+                best[i], best_n[i] = vals[t], e - t
+            t = e
+    return best, best_n
+
+
+def majority(nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``mapping.missed._majority`` (same result): the most frequent label >= 1 of each row of
+    ``nl`` (C, K) (ties: the smaller; -1 where none) and its count."""
+    return _majority_kernel(np.ascontiguousarray(nl, np.int64))
+
+
+@_njit
+def _flat_moments(cen, nb, use):
+    # mapping.missed._flat's numpy reference up to the eigen decomposition: over each row's
+    # neighbours k (nb -1 = none) the finite centroids where ``use``: their count, mean and
+    # covariance, each sum over k in order from 0.0 with 0.0 for the neighbours left out
+    C, K = nb.shape
+    cnt = np.zeros(C, np.int64)
+    mean = np.zeros((C, 3))
+    cov = np.zeros((C, 3, 3))
+    ok = np.zeros(K, np.bool_)
+    for c in range(C):
+        n = 0
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        for k in range(K):
+            j = nb[c, k]
+            if j < 0:
+                j = 0
+            o = use[c, k] and np.isfinite(cen[j, 0])
+            ok[k] = o
+            if o:
+                n += 1
+                s0 += cen[j, 0]
+                s1 += cen[j, 1]
+                s2 += cen[j, 2]
+            else:
+                s0 += 0.0
+                s1 += 0.0
+                s2 += 0.0
+        d = n if n > 1 else 1
+        m0, m1, m2 = s0 / d, s1 / d, s2 / d
+        cnt[c] = n
+        mean[c, 0], mean[c, 1], mean[c, 2] = m0, m1, m2
+        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+        for k in range(K):
+            if ok[k]:
+                j = nb[c, k]
+                if j < 0:
+                    j = 0
+                x, y, z = cen[j, 0] - m0, cen[j, 1] - m1, cen[j, 2] - m2
+            else:
+                x = y = z = 0.0
+            a00 += x * x
+            a01 += x * y
+            a02 += x * z
+            a11 += y * y
+            a12 += y * z
+            a22 += z * z
+        cov[c, 0, 0], cov[c, 0, 1], cov[c, 0, 2] = a00 / d, a01 / d, a02 / d
+        cov[c, 1, 0], cov[c, 1, 1], cov[c, 1, 2] = a01 / d, a11 / d, a12 / d
+        cov[c, 2, 0], cov[c, 2, 1], cov[c, 2, 2] = a02 / d, a12 / d, a22 / d
+    return cnt, mean, cov
+
+
+@_njit
+def _flat_within(cen, c, nb, use, s, mean, nrm, tol):
+    # mapping.missed._flat's plane test on rows s: every used finite neighbour centroid and the
+    # voxel's own within tol of the plane (mean, normal nrm); dot products as numpy's einsum
+    # (from 0.0, i = 0, 1, 2 in order)
+    out = np.zeros(len(s), np.bool_)
+    K = nb.shape[1]
+    for r in range(len(s)):
+        i = s[r]
+        m0, m1, m2 = mean[r, 0], mean[r, 1], mean[r, 2]
+        n0, n1, n2 = nrm[r, 0], nrm[r, 1], nrm[r, 2]
+        good = True
+        for k in range(K):
+            j = nb[i, k]
+            if j < 0:
+                j = 0
+            if use[i, k] and np.isfinite(cen[j, 0]):
+                e = 0.0
+                e += (cen[j, 0] - m0) * n0
+                e += (cen[j, 1] - m1) * n1
+                e += (cen[j, 2] - m2) * n2
+                if not abs(e) <= tol:
+                    good = False
+                    break
+        if good:
+            v = c[i]
+            e = 0.0
+            e += (cen[v, 0] - m0) * n0
+            e += (cen[v, 1] - m1) * n1
+            e += (cen[v, 2] - m2) * n2
+            out[r] = abs(e) <= tol
+    return out
+
+
+def flat_within(cen, c, nb, use, s, mean, nrm, tol: float) -> np.ndarray:
+    """``mapping.missed._flat``'s plane test (same result) on rows ``s`` of ``c`` / ``nb`` / ``use``
+    with their planes' means and normals ``mean`` / ``nrm`` (len(s), 3)."""
+    a = np.ascontiguousarray
+    return _flat_within(a(cen, np.float64), a(c, np.int64), a(nb, np.int64), a(use, np.bool_), a(s, np.int64),
+                        a(mean, np.float64), a(nrm, np.float64), float(tol))
+
+
+def flat_moments(cen, nb, use):
+    """``(cnt, mean, cov)`` of ``mapping.missed._flat`` (same bits): ``cen`` (V, 3) centroids
+    (NaN = none), ``nb`` (C, K) neighbour ids (-1 none), ``use`` (C, K) the neighbours that count."""
+    c = np.ascontiguousarray
+    return _flat_moments(c(cen, np.float64), c(nb, np.int64), c(use, np.bool_))
+
+
+# --------------------------------------------------------------------------------------------
 # splitting: connected parts of each label (mapping.fuse._split_components)
 # --------------------------------------------------------------------------------------------
 

@@ -63,6 +63,12 @@ def against_label(bg_vox: np.ndarray, bg_sig: np.ndarray, bg_w: np.ndarray, memb
     return np.bincount(rep, weights=bg_w[pos] * member[bg_sig[pos], code[rep]], minlength=len(vox))
 
 
+def _kernels():
+    from mapping import kernels
+
+    return kernels
+
+
 def _majority(nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Most frequent label >= 1 per row of ``nl`` (C, 26) (ties: the smaller), and its count."""
     srt = np.sort(nl, axis=1)
@@ -80,11 +86,14 @@ def _majority(nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return best, best_n
 
 
-def _flat(cen: np.ndarray, c: np.ndarray, nb: np.ndarray, use: np.ndarray, tol: float, spread: float) -> np.ndarray:
+def _flat(cen: np.ndarray, c: np.ndarray, nb: np.ndarray, use: np.ndarray, tol: float, spread: float,
+          kernel: str = "numpy") -> np.ndarray:
     """(C,) bool: voxel ``c``'s centroid continues the surface of its neighbours ``nb`` (C, 26)
     where ``use``: at least ``MIN_SUPPORT`` of them with centroids spanning a patch (not a line:
     the second principal deviation at least ``spread``), all within ``tol`` of their plane, and
-    ``c`` within ``tol`` of it."""
+    ``c`` within ``tol`` of it. ``kernel="numba"``: :func:`_flat_compiled` (same result)."""
+    if kernel == "numba":
+        return _flat_compiled(cen, c, nb, use, tol, spread)
     P = cen[np.maximum(nb, 0)]
     ok = use & np.isfinite(P[..., 0])
     cnt = ok.sum(1)
@@ -97,16 +106,34 @@ def _flat(cen: np.ndarray, c: np.ndarray, nb: np.ndarray, use: np.ndarray, tol: 
     return (cnt >= MIN_SUPPORT) & (evals[:, 1] >= spread * spread) & (res <= tol) & (d <= tol)
 
 
+def _flat_compiled(cen, c, nb, use, tol, spread) -> np.ndarray:
+    """:func:`_flat` with the moments and the plane test compiled (``mapping.kernels.flat_moments``,
+    ``flat_within``: the same float64 operations in numpy's order) around numpy's eigen solve,
+    which runs only on the rows with ``MIN_SUPPORT`` neighbours (each matrix on its own: the same
+    bits on a subset); the plane test only where the patch is wide enough."""
+    out = np.zeros(len(c), bool)
+    cnt, mean, cov = _kernels().flat_moments(cen, nb, use)
+    s = np.flatnonzero(cnt >= MIN_SUPPORT)
+    if not len(s):
+        return out
+    evals, evecs = np.linalg.eigh(cov[s])
+    wide = evals[:, 1] >= spread * spread
+    s = s[wide]
+    out[s] = _kernels().flat_within(cen, c, nb, use, s, mean[s], evecs[wide][:, :, 0], tol)
+    return out
+
+
 def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndarray], centroids: np.ndarray,
                      opposed: np.ndarray, against: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                     voxel_size: float, iterations: int) -> tuple[np.ndarray, np.ndarray, dict]:
+                     voxel_size: float, iterations: int, kernel: str = "numpy") -> tuple[np.ndarray, np.ndarray, dict]:
     """Grow object labels into unopposed unassigned voxels (module docstring).
 
     ``lab``: (V,) voxel labels (codes >= 1, -1 unassigned), not modified; ``neighbours(vox)``:
     (len(vox), 26) neighbour voxel ids (-1 none); ``centroids``: (V, 3); ``against(vox, code)``:
     background weight at ``vox`` counted against ``code``; ``opposed``: (V,) bool, voxels never taken (with an
     instance vote, or a background vote against every object). Returns the new labels, the (V,)
-    bool grown mask and a report.
+    bool grown mask and a report. ``kernel="numba"``: the majority and the surface moments compiled
+    (``mapping.kernels.majority`` / ``flat_moments``; same result).
     """
     lab = lab.copy()
     grown = np.zeros(len(lab), bool)
@@ -114,6 +141,8 @@ def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndar
     if iterations <= 0 or not (lab > 0).any():
         return lab, grown, rep
     tol = FLAT_VOXELS * float(voxel_size)
+    if kernel == "numba":
+        centroids = np.ascontiguousarray(centroids, np.float64)  # once, not per pass
     frontier = None
     for _ in range(int(iterations)):
         if frontier is None:  # first pass: from the side of the (fewer) unopposed voxels
@@ -130,7 +159,7 @@ def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndar
         if not len(cand):
             break
         nl = np.where(nb >= 0, lab[np.maximum(nb, 0)], -2)
-        best, best_n = _majority(nl)
+        best, best_n = _majority(nl) if kernel != "numba" else _kernels().majority(nl)
         n_lab = (nl >= 1).sum(axis=1)
         ok = (best >= 1) & (2 * best_n > n_lab)
         idx = np.flatnonzero(ok)
@@ -141,7 +170,7 @@ def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndar
             idx = idx[w <= 0]
         if len(idx):
             use = (nl[idx] == best[idx, None]) | (nl[idx] == -1)
-            flat = _flat(centroids, cand[idx], nb[idx], use, tol, SPREAD_VOXELS * float(voxel_size))
+            flat = _flat(centroids, cand[idx], nb[idx], use, tol, SPREAD_VOXELS * float(voxel_size), kernel)
             rep["off_surface"] += int((~flat).sum())
             idx = idx[flat]
         if not len(idx):

@@ -426,3 +426,31 @@ def test_split_components_kernel_matches_scipy(gap):
     assert a[1]["parts_dropped"] > 5
     np.testing.assert_array_equal(a[0], b[0])
     assert a[1] == b[1]
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", [0, 1])
+def test_growth_kernels_match_numpy(seed):
+    """mapping.missed's surface test and neighbour majority: compiled == numpy (flat patches,
+    curved ones, lines, NaN centroids, missing neighbours)."""
+    from mapping.missed import _flat, _majority
+
+    rng = np.random.default_rng(seed)
+    V, C = 5000, 3000
+    cen = rng.normal(size=(V, 3)) * [0.01, 0.01, 0.0005]
+    cen[rng.random(V) < 0.3, 2] += 0.003  # off the plane
+    cen[rng.random(V) < 0.05] = np.nan
+    line = rng.random(V) < 0.1
+    cen[line, 1] = 0.0
+    nb = rng.integers(-1, V, size=(C, 26))
+    use = rng.random((C, 26)) < 0.6
+    c = rng.integers(0, V, C)
+    for tol in (0.0005, 0.002, 0.01):
+        a = _flat(cen, c, nb, use, tol, 0.001, "numpy")
+        b = _flat(cen, c, nb, use, tol, 0.001, "numba")
+        np.testing.assert_array_equal(a, b)
+    assert 0 < a.sum() < C
+    nl = rng.integers(-2, 7, size=(C, 26))
+    nl[:50] = -1
+    for x, y in zip(_majority(nl), kernels.majority(nl)):
+        np.testing.assert_array_equal(x, y)
