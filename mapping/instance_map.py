@@ -27,7 +27,7 @@ arbitrary unit; object ids are positive, -1 = unassigned / background.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -118,7 +118,13 @@ def oriented_box(points: np.ndarray) -> OrientedBox:
     check_shape("points", P, (None, 3))
     if len(P) == 0:
         return OrientedBox(np.zeros(3), np.eye(3), np.zeros(3))
-    mu = P.mean(axis=0)
+    return _box(P, P.mean(axis=0))
+
+
+def _box(P: np.ndarray, mu: np.ndarray, minmax: Callable | None = None) -> OrientedBox:
+    """:func:`oriented_box` of the non-empty points ``P`` (float32 or float64: float64 arithmetic
+    either way) with their mean ``mu``; ``minmax(L)``: the column minima and maxima of ``L``
+    (default numpy's)."""
     Q = P - mu
     if len(P) >= 3:
         C = Q.T @ Q / len(P)
@@ -133,9 +139,34 @@ def oriented_box(points: np.ndarray) -> OrientedBox:
     if np.linalg.det(V) < 0:
         V[:, 2] = -V[:, 2]
     L = Q @ V
-    lo, hi = L.min(axis=0), L.max(axis=0)
+    lo, hi = (L.min(axis=0), L.max(axis=0)) if minmax is None else minmax(L)
     center = mu + V @ ((lo + hi) / 2)
     return OrientedBox(center, V, hi - lo)
+
+
+def _run_stats(xyz: np.ndarray, offsets: np.ndarray):
+    """``stats(i, P)`` -> the float64 mean, minima and maxima of object ``i``'s points ``P`` (run
+    ``i`` of ``offsets``), and a column ``minmax`` for :func:`_box`: with numba all runs in one
+    compiled pass (``mapping.kernels.run_stats``, numpy's bits), else numpy's axis-0 reductions."""
+    from mapping import kernels
+
+    if not kernels.available() or len(offsets) < 2:
+        def stats(i, P):
+            P64 = P.astype(np.float64)
+            return P64.mean(axis=0), P64.min(axis=0), P64.max(axis=0)
+
+        return stats, None
+    csum, lo, hi = kernels.run_stats(xyz, offsets)
+    n = np.diff(offsets)
+
+    def stats(i, P):
+        return csum[i] / n[i], lo[i].copy(), hi[i].copy()
+
+    def minmax(L):
+        _s, a, b = kernels.run_stats(L, np.array([0, len(L)]))
+        return a[0], b[0]
+
+    return stats, minmax
 
 
 def voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray:
@@ -427,21 +458,22 @@ class InstanceMap:
         ids, starts, counts = np.unique(inst[inst > 0], return_index=True, return_counts=True)
         offsets = np.concatenate([starts, [int(counts.sum())]]).astype(np.int64) if len(ids) else np.zeros(1, np.int64)
         objects = []
+        stats, minmax = _run_stats(xyz, offsets)
         for i, oid in enumerate(ids.tolist()):
             s, e = int(offsets[i]), int(offsets[i + 1])
             P = xyz[s:e]
-            P64 = P.astype(np.float64)
             fr = {} if object_frames is None else {int(k): int(v) for k, v in object_frames.get(oid, {}).items()}
             sc = float(score[s:e].mean()) if object_scores is None or oid not in object_scores else float(object_scores[oid])
             src = None if source_ids is None else source_ids.get(oid)
+            mu, lo, hi = stats(i, P)
             objects.append(
                 ObjectInstance(
                     id=int(oid),
                     points=P,
                     colors=rgb[s:e],
-                    centroid=P64.mean(axis=0),
-                    aabb=(P64.min(axis=0), P64.max(axis=0)),
-                    obb=oriented_box(P64),
+                    centroid=mu,
+                    aabb=(lo, hi),
+                    obb=_box(P, mu, minmax),
                     n_points=e - s,
                     frames=fr,
                     score=sc,

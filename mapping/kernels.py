@@ -1588,6 +1588,46 @@ def flat_moments(cen, nb, use):
 
 
 # --------------------------------------------------------------------------------------------
+# the map's objects: per-run column statistics (mapping.instance_map.InstanceMap.from_points)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _run_stats(x, offsets):
+    # per run [offsets[i], offsets[i + 1]) of the (M, 3) points x, in float64: the column sums
+    # (row by row from 0.0, as numpy's axis-0 add.reduce of a C-ordered (N, 3) array), minima
+    # and maxima
+    R = len(offsets) - 1
+    s = np.zeros((R, 3))
+    lo = np.empty((R, 3))
+    hi = np.empty((R, 3))
+    for r in range(R):
+        a, b = offsets[r], offsets[r + 1]
+        for j in range(3):
+            lo[r, j] = np.inf
+            hi[r, j] = -np.inf
+        for i in range(a, b):
+            for j in range(3):
+                v = np.float64(x[i, j])
+                s[r, j] += v
+                if v < lo[r, j] or v != v:
+                    lo[r, j] = v
+                if v > hi[r, j] or v != v:
+                    hi[r, j] = v
+    return s, lo, hi
+
+
+def run_stats(x: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per run ``[offsets[i], offsets[i + 1])`` of (M, 3) points ``x`` (float32 or float64; runs
+    non-empty): float64 column sums, minima and maxima, the bits of numpy's ``P.astype(np.float64)
+    .sum(axis=0)`` / ``.min(axis=0)`` / ``.max(axis=0)`` (NaN propagates as in numpy)."""
+    x = np.ascontiguousarray(x)
+    if x.dtype != np.float32:
+        x = np.ascontiguousarray(x, np.float64)
+    return _run_stats(x, np.ascontiguousarray(offsets, np.int64))
+
+
+# --------------------------------------------------------------------------------------------
 # splitting: connected parts of each label (mapping.fuse._split_components)
 # --------------------------------------------------------------------------------------------
 
