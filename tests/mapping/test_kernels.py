@@ -454,3 +454,18 @@ def test_growth_kernels_match_numpy(seed):
     nl[:50] = -1
     for x, y in zip(_majority(nl), kernels.majority(nl)):
         np.testing.assert_array_equal(x, y)
+
+
+@needs_numba
+def test_run_stats_match_numpy_axis0_reductions():
+    """InstanceMap.from_points' per-object means / minima / maxima: compiled == numpy's bits."""
+    rng = np.random.default_rng(3)
+    for dtype in (np.float32, np.float64):
+        x = (rng.normal(size=(20000, 3)) * [3.0, 0.1, 1e-3] + [1e3, -5.0, 0.0]).astype(dtype)
+        off = np.r_[0, np.sort(rng.choice(np.arange(1, 20000), 40, replace=False)), 20000]
+        s, lo, hi = kernels.run_stats(x, off)
+        for i in range(len(off) - 1):
+            P = x[off[i]:off[i + 1]].astype(np.float64)
+            np.testing.assert_array_equal(s[i] / len(P), P.mean(axis=0))
+            np.testing.assert_array_equal(lo[i], P.min(axis=0))
+            np.testing.assert_array_equal(hi[i], P.max(axis=0))
