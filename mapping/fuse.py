@@ -733,11 +733,11 @@ class Winners(NamedTuple):
     #: (V, 3) :func:`_owner_centroids` of ``row`` once computed (the growth and the parts read it), else None
     owner_centroids: np.ndarray | None = None
 
-    def owners(self, inst: "InstanceRows", vsum: np.ndarray) -> "Winners":
+    def owners(self, inst: "InstanceRows", vsum: np.ndarray, kernel: str = "numpy") -> "Winners":
         """These winners with their owners' centroids (computed once per ``row``)."""
         if self.owner_centroids is not None:
             return self
-        return self._replace(owner_centroids=_owner_centroids(inst.vox, inst.payload, self.row, vsum))
+        return self._replace(owner_centroids=_owner_centroids(inst.vox, inst.payload, self.row, vsum, kernel))
 
 
 class MapPoints(NamedTuple):
@@ -856,11 +856,14 @@ def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
     return out
 
 
-def _owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
+def _owner_centroids(iv, iP, win_row, vsum, kernel: str = "numpy") -> np.ndarray:
     """(V, 3) centroid of each voxel's *owner*: the winning instance's points, else its points
     outside every instance row (the background part); NaN where the owner has no points.
     ``iP``: (9, R) instance-row payload (weight, sum x y z, sum r g b, points, views); ``vsum``:
-    (7, V) per-voxel sums (x y z r g b points)."""
+    (7, V) per-voxel sums (x y z r g b points). ``kernel="numba"``: :func:`mapping.kernels.owner_centroids`
+    (same bits)."""
+    if kernel == "numba":
+        return _kernels().owner_centroids(iv, iP, win_row, vsum)
     n_vox = vsum.shape[1]
     own_xyz = vsum[0:3] - np.stack([np.bincount(iv, weights=iP[1 + j], minlength=n_vox) for j in range(3)])
     own_n = vsum[6] - np.bincount(iv, weights=iP[7], minlength=n_vox)
@@ -907,6 +910,11 @@ def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.
     return np.where(planar, d, np.nan)
 
 
+def _sorted_unique(x: np.ndarray) -> np.ndarray:
+    """``np.unique`` of an already sorted array (no sort)."""
+    return x[np.r_[True, x[1:] != x[:-1]]] if len(x) else x
+
+
 def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
     """3D majority hole filling over the observed-voxel graph (26-neighbourhood).
 
@@ -920,7 +928,7 @@ def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
     change (a voxel only takes a label it has votes for), so the result is the same as visiting
     every voxel. Returns new labels and winner rows, and a count.
     """
-    cand = np.unique(iv[ic != lab[iv]])
+    cand = _sorted_unique(iv[ic != lab[iv]])
     nb = _neighbour_ids(acc, cand)
     if acc.kernel == "numba":  # the iterations compiled (same labels and rows)
         lab, win_row = np.ascontiguousarray(lab, np.int64), np.ascontiguousarray(win_row, np.int64)
@@ -975,8 +983,9 @@ def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int, kernel: str =
     if len(sel) == 0 or gap <= 0:
         return lab, rep
     g = unpack_keys(vkey[sel]) // gap
-    g -= g.min(axis=0)
-    b = [_bits(int(x) + 1) for x in g.max(axis=0)]
+    for j in range(3):  # column by column: numpy's axis-0 min / max of (N, 3) crawl
+        g[:, j] -= g[:, j].min()
+    b = [_bits(int(g[:, j].max()) + 1) for j in range(3)]
     L = lab[sel]
     lb = _bits(int(L.max()))
     if sum(b) + lb > 63:
@@ -1186,7 +1195,7 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
         for sidx, t in enumerate(acc.signature_near):
             if t >= 0:
                 member[sidx, group_of_final_track[t] + 1] = False
-        win = win.owners(inst, vsum)
+        win = win.owners(inst, vsum, acc.kernel)
         lab, grown, frep["grown"] = extend_unopposed(
             win.label, lambda v: _neighbour_ids(acc, v), win.owner_centroids, opposed,
             lambda v, c: against_label(bg.vox, bg.sig, bg.weight, member, v, c),
@@ -1215,7 +1224,7 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
         # minority parts that lie off the surface owning the voxel (an object's lowest points
         # above the table it rests on) need neither part_share nor part_min_views
         cand = np.flatnonzero(~part & (row_share >= cfg.part_offset_share) & (iP[7] > 0))
-        win = win.owners(inst, vsum)  # (the growth changes labels, not the winning rows)
+        win = win.owners(inst, vsum, acc.kernel)  # (the growth changes labels, not the winning rows)
         own_c = win.owner_centroids
         cv = iv[cand]
         d = _plane_offsets(acc, own_c, win.label, cv, win.label[cv], (iP[1:4, cand] / iP[7, cand]).T)

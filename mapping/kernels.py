@@ -1437,10 +1437,44 @@ def _mode_filter_kernel(nb, cand, lab, win_row, rstart, rend, ic, iterations, ma
 def mode_filter(nb, cand, lab, win_row, iv, ic, n_vox: int, iterations: int, majority: float) -> int:
     """``mapping.fuse._mode_filter``'s iterations in place on ``lab`` / ``win_row`` (same
     result); ``iv`` / ``ic`` the instance rows sorted by (voxel, code). Returns the fill count."""
-    rstart = np.searchsorted(iv, np.arange(n_vox), "left")
-    rend = np.searchsorted(iv, np.arange(n_vox), "right")
+    rend = np.cumsum(np.bincount(iv, minlength=n_vox))  # iv sorted: voxel v's rows end here
+    rstart = np.r_[0, rend[:-1]]
     return int(_mode_filter_kernel(np.ascontiguousarray(nb, np.int64), np.ascontiguousarray(cand, np.int64), lab, win_row,
                                    rstart, rend, np.ascontiguousarray(ic, np.int64), int(iterations), float(majority)))
+
+
+@_njit
+def _owner_centroids(iv, iP, win_row, vsum):
+    # mapping.fuse._owner_centroids: the instance rows' per-voxel sums of x y z and points in row
+    # order from 0.0 (np.bincount's), subtracted from the voxel's sums, or the winning row's
+    # sums; / points where more than 0.5 points, else NaN
+    V = vsum.shape[1]
+    acc = np.zeros((V, 4))
+    for r in range(len(iv)):
+        v = iv[r]
+        acc[v, 0] += iP[1, r]
+        acc[v, 1] += iP[2, r]
+        acc[v, 2] += iP[3, r]
+        acc[v, 3] += iP[7, r]
+    out = np.empty((V, 3))
+    for v in range(V):
+        w = win_row[v]
+        if w >= 0:
+            x, y, z, n = iP[1, w], iP[2, w], iP[3, w], iP[7, w]
+        else:
+            x, y, z = vsum[0, v] - acc[v, 0], vsum[1, v] - acc[v, 1], vsum[2, v] - acc[v, 2]
+            n = vsum[6, v] - acc[v, 3]
+        if n > 0.5:
+            out[v, 0], out[v, 1], out[v, 2] = x / n, y / n, z / n
+        else:
+            out[v, 0] = out[v, 1] = out[v, 2] = np.nan
+    return out
+
+
+def owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
+    """``mapping.fuse._owner_centroids`` (same bits), (V, 3) C-ordered."""
+    c = np.ascontiguousarray
+    return _owner_centroids(c(iv, np.int64), c(iP, np.float64), c(win_row, np.int64), c(vsum, np.float64))
 
 
 # --------------------------------------------------------------------------------------------

@@ -469,3 +469,21 @@ def test_run_stats_match_numpy_axis0_reductions():
             np.testing.assert_array_equal(s[i] / len(P), P.mean(axis=0))
             np.testing.assert_array_equal(lo[i], P.min(axis=0))
             np.testing.assert_array_equal(hi[i], P.max(axis=0))
+
+
+@needs_numba
+def test_owner_centroids_kernel_matches_numpy():
+    from mapping.fuse import _owner_centroids
+
+    rng = np.random.default_rng(4)
+    V, R = 3000, 7000
+    iv = np.sort(rng.integers(0, V, R))
+    iP = np.abs(rng.normal(size=(9, R)))
+    iP[7] = rng.integers(0, 4, R)
+    vsum = np.abs(rng.normal(size=(7, V))) * 3
+    vsum[6] = np.bincount(iv, weights=iP[7], minlength=V) + rng.integers(0, 3, V)
+    win_row = np.where(rng.random(V) < 0.4, -1, rng.integers(0, R, V))
+    a = _owner_centroids(iv, iP, win_row, vsum, "numpy")
+    b = _owner_centroids(iv, iP, win_row, vsum, "numba")
+    assert np.isnan(a[:, 0]).sum() > 100 and np.isfinite(a[:, 0]).sum() > 1000
+    np.testing.assert_array_equal(a, b)
