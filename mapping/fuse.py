@@ -891,7 +891,7 @@ def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.
         out = np.full(len(vox), np.nan)
         sel = np.flatnonzero(cnt >= 5)
         if len(sel):
-            evals, evecs = np.linalg.eigh(cov[sel])
+            evals, evecs = _kernels().eigh(cov[sel])  # numpy's, in pieces on the worker threads
             d = np.abs(np.einsum("ci,ci->c", query[sel] - mean[sel], evecs[:, :, 0]))
             out[sel] = np.where(evals[:, 0] <= 0.25 * evals[:, 1], d, np.nan)
         return out

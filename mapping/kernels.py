@@ -36,6 +36,65 @@ def available() -> bool:
     return _HAVE
 
 
+# --------------------------------------------------------------------------------------------
+# worker threads for the labelling passes (each output element depends on its own input only,
+# so the pieces give the same bits whatever the number of threads, SAMV3D_THREADS=1 included)
+# --------------------------------------------------------------------------------------------
+
+#: elements (queries, voxels, matrices) per piece at least: smaller inputs stay on the caller
+MIN_PIECE = 1 << 16
+_POOL: list = []  # [(pid, executor or None)]
+
+
+def _pool():
+    """The process's labelling thread pool (None with one thread); a forked child, whose copy of
+    the pool has no threads, makes its own."""
+    import os
+
+    if not _POOL or _POOL[0][0] != os.getpid():
+        from concurrent.futures import ThreadPoolExecutor
+
+        from samv3d.threads import n_threads
+
+        n = n_threads() if _HAVE else 1
+        _POOL[:] = [(os.getpid(), ThreadPoolExecutor(max_workers=n, thread_name_prefix="samv3d-fuse") if n > 1 else None)]
+    return _POOL[0][1]
+
+
+def pieces(n: int, min_piece: int | None = None) -> list[tuple[int, int]]:
+    """``[0, n)`` cut into one range per worker thread (at least ``min_piece``, default
+    :data:`MIN_PIECE`, each; one range with one thread or a small ``n``)."""
+    pool = _pool()
+    mp = MIN_PIECE if min_piece is None else min_piece
+    k = 1 if pool is None else max(1, min(pool._max_workers, n // max(1, mp)))
+    step = -(-n // k) if n else 1
+    return [(a, min(n, a + step)) for a in range(0, n, step)] or [(0, 0)]
+
+
+def eigh(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.linalg.eigh`` of (C, 3, 3) matrices, pieces on the worker threads (each matrix is
+    solved on its own and numpy releases the GIL: the same bits)."""
+    cov = np.ascontiguousarray(cov, np.float64)
+    w, v = np.empty(cov.shape[:2]), np.empty(cov.shape)
+
+    def solve(a, b):
+        w[a:b], v[a:b] = np.linalg.eigh(cov[a:b])
+
+    in_threads(solve, pieces(len(cov), MIN_PIECE // 4))
+    return w, v
+
+
+def in_threads(fn, ranges: list) -> list:
+    """``[fn(a, b) for a, b in ranges]``, on the worker threads when there are several ranges
+    (``fn`` should spend its time in nogil kernels or numpy calls that release the GIL)."""
+    pool = _pool()
+    if pool is None or len(ranges) < 2:
+        return [fn(a, b) for a, b in ranges]
+    futs = [pool.submit(fn, a, b) for a, b in ranges[1:]]
+    first = fn(*ranges[0])  # the caller takes a range itself
+    return [first] + [f.result() for f in futs]
+
+
 @_njit
 def _slot(k, shift):
     """Fibonacci hash of key ``k`` into a table of 2**(64 - shift) slots."""
@@ -97,10 +156,9 @@ def _lookup(tk, tv, shift, keys):
 
 
 @_njit
-def _neighbours(tk, tv, shift, vkeys):
+def _neighbours(tk, tv, shift, vkeys, out):
     mask = len(tk) - 1
     C = len(vkeys)
-    out = np.full((C, 26), -1, np.int64)
     for i in range(C):
         k = vkeys[i]
         x = (k >> 42) & 0x1FFFFF
@@ -181,8 +239,12 @@ class VoxelHash:
 
 def neighbour_ids(h: VoxelHash, vkeys: np.ndarray) -> np.ndarray:
     """(C, 26) ids of the 26 grid neighbours of the voxels with packed keys ``vkeys`` (-1: not
-    observed), in the order of ``mapping.fuse._OFFS26`` (dx, then dy, then dz)."""
-    return _neighbours(h.tk, h.tv, h.shift, np.ascontiguousarray(vkeys, dtype=np.int64))
+    observed), in the order of ``mapping.fuse._OFFS26`` (dx, then dy, then dz); large queries in
+    pieces on the worker threads."""
+    vkeys = np.ascontiguousarray(vkeys, dtype=np.int64)
+    out = np.full((len(vkeys), 26), -1, np.int64)
+    in_threads(lambda a, b: _neighbours(h.tk, h.tv, h.shift, vkeys[a:b], out[a:b]), pieces(len(vkeys)))
+    return out
 
 
 @_njit
@@ -1444,37 +1506,41 @@ def mode_filter(nb, cand, lab, win_row, iv, ic, n_vox: int, iterations: int, maj
 
 
 @_njit
-def _owner_centroids(iv, iP, win_row, vsum):
-    # mapping.fuse._owner_centroids: the instance rows' per-voxel sums of x y z and points in row
-    # order from 0.0 (np.bincount's), subtracted from the voxel's sums, or the winning row's
-    # sums; / points where more than 0.5 points, else NaN
-    V = vsum.shape[1]
-    acc = np.zeros((V, 4))
-    for r in range(len(iv)):
-        v = iv[r]
+def _owner_centroids(iv, iP, win_row, vsum, r0, r1, v0, v1, out):
+    # mapping.fuse._owner_centroids on voxels v0..v1 (their instance rows r0..r1): the rows'
+    # per-voxel sums of x y z and points in row order from 0.0 (np.bincount's), subtracted from
+    # the voxel's sums, or the winning row's sums; / points where more than 0.5, else NaN
+    acc = np.zeros((v1 - v0, 4))
+    for r in range(r0, r1):
+        v = iv[r] - v0
         acc[v, 0] += iP[1, r]
         acc[v, 1] += iP[2, r]
         acc[v, 2] += iP[3, r]
         acc[v, 3] += iP[7, r]
-    out = np.empty((V, 3))
-    for v in range(V):
+    for v in range(v0, v1):
         w = win_row[v]
         if w >= 0:
             x, y, z, n = iP[1, w], iP[2, w], iP[3, w], iP[7, w]
         else:
-            x, y, z = vsum[0, v] - acc[v, 0], vsum[1, v] - acc[v, 1], vsum[2, v] - acc[v, 2]
-            n = vsum[6, v] - acc[v, 3]
+            a = v - v0
+            x, y, z = vsum[0, v] - acc[a, 0], vsum[1, v] - acc[a, 1], vsum[2, v] - acc[a, 2]
+            n = vsum[6, v] - acc[a, 3]
         if n > 0.5:
             out[v, 0], out[v, 1], out[v, 2] = x / n, y / n, z / n
         else:
             out[v, 0] = out[v, 1] = out[v, 2] = np.nan
-    return out
 
 
 def owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
-    """``mapping.fuse._owner_centroids`` (same bits), (V, 3) C-ordered."""
+    """``mapping.fuse._owner_centroids`` (same bits), (V, 3) C-ordered; ``iv`` sorted. Voxel
+    ranges on the worker threads."""
     c = np.ascontiguousarray
-    return _owner_centroids(c(iv, np.int64), c(iP, np.float64), c(win_row, np.int64), c(vsum, np.float64))
+    iv, iP, win_row, vsum = c(iv, np.int64), c(iP, np.float64), c(win_row, np.int64), c(vsum, np.float64)
+    V = vsum.shape[1]
+    out = np.empty((V, 3))
+    rows = lambda v: int(np.searchsorted(iv, v))  # noqa: E731
+    in_threads(lambda a, b: _owner_centroids(iv, iP, win_row, vsum, rows(a), rows(b), a, b, out), pieces(V))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -1723,37 +1789,34 @@ def node_components(nodes: np.ndarray, bits) -> tuple[np.ndarray, int]:
 
 
 @_njit
-def _part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_share, frac):
-    # the part rows' points, then each voxel's rest (its points outside the parts) as an
-    # unassigned point where it is substantial; per-voxel sums over the part rows in row order
-    # from 0.0 (as np.bincount), everything else elementwise as the numpy reference
-    R = len(iv)
-    V = vsum.shape[1]
-    used = np.zeros((7, V))
+def _part_used(part, iv, iP, vsum, r0, r1, v0, v1, rest_share, frac, used, rest_ok):
+    # voxels v0..v1 (their rows r0..r1): per-voxel sums over the part rows in row order from
+    # 0.0 (as np.bincount), whether the voxel's rest (its points outside the parts) is an
+    # unassigned point; returns the part rows and the rest points
     npr = 0
-    for r in range(R):
+    for r in range(r0, r1):
         if part[r]:
             npr += 1
             v = iv[r]
             for j in range(7):
                 used[j, v] += iP[1 + j, r]
     nrv = 0
-    rest_ok = np.zeros(V, np.bool_)
-    for v in range(V):
+    for v in range(v0, v1):
         rn = vsum[6, v] - used[6, v]
         ok = rn > 0.5 and (not (used[6, v] > 0) or (rest_share and rn >= frac * vsum[6, v]))
         rest_ok[v] = ok
         if ok:
             nrv += 1
-    E = npr + nrv
-    vox = np.empty(E, np.int64)
-    grp = np.empty(E, np.int64)
-    sums = np.empty((7, E))
-    score = np.empty(E)
-    ww = np.zeros(E)
-    den = np.zeros(E)
-    e = 0
-    for r in range(R):
+    return npr, nrv
+
+
+@_njit
+def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, used, rest_ok, r0, r1, v0, v1, ep, er,
+               vox, grp, sums, score, ww, den):
+    # the part rows r0..r1 from entry ep, the rests of voxels v0..v1 from entry er (elementwise
+    # as the numpy reference)
+    e = ep
+    for r in range(r0, r1):
         if part[r]:
             v = iv[r]
             vox[e] = v
@@ -1768,7 +1831,8 @@ def _part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, 
                 s = row_share[r]
                 den[e] = iP[0, r] / (s if s > 1e-12 else 1e-12)
             e += 1
-    for v in range(V):
+    e = er
+    for v in range(v0, v1):
         if rest_ok[v]:
             vox[e] = v
             grp[e] = -1
@@ -1776,13 +1840,38 @@ def _part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, 
                 sums[j, e] = vsum[j, v] - used[j, v]
             score[e] = win_score[v]
             e += 1
-    return vox, grp, sums, score, ww, den
 
 
 def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_share: bool, frac: float):
-    """``mapping.fuse._parts``' map points from the part flags (same bits):
-    ``(vox, group, sums (7, E), score, win_weight, denominator)``."""
+    """``mapping.fuse._parts``' map points from the part flags (same bits): the part rows' points
+    in row order, then each voxel's rest as an unassigned point where it is substantial:
+    ``(vox, group, sums (7, E), score, win_weight, denominator)``. ``iv`` sorted; voxel ranges
+    on the worker threads (each output entry depends on its own voxel only)."""
     c = np.ascontiguousarray
-    return _part_points(c(part, np.bool_), c(is_win, np.bool_), c(iv, np.int64), c(ic, np.int64), c(iP, np.float64),
-                        c(vsum, np.float64), c(row_share, np.float64), c(win_score, np.float64), c(win_den, np.float64),
-                        bool(rest_share), float(frac))
+    part, is_win, iv, ic, iP = c(part, np.bool_), c(is_win, np.bool_), c(iv, np.int64), c(ic, np.int64), c(iP, np.float64)
+    vsum, row_share = c(vsum, np.float64), c(row_share, np.float64)
+    win_score, win_den = c(win_score, np.float64), c(win_den, np.float64)
+    V = vsum.shape[1]
+    used = np.zeros((7, V))
+    rest_ok = np.zeros(V, np.bool_)
+    rng = [(a, b, int(np.searchsorted(iv, a)), int(np.searchsorted(iv, b))) for a, b in pieces(V)]
+    idx = [(i, i) for i in range(len(rng))]
+
+    def count(i, _):
+        v0, v1, r0, r1 = rng[i]
+        return _part_used(part, iv, iP, vsum, r0, r1, v0, v1, bool(rest_share), float(frac), used, rest_ok)
+
+    cnt = in_threads(count, idx)
+    ep = np.cumsum([0] + [a for a, _ in cnt])
+    er = np.cumsum([0] + [b for _, b in cnt]) + ep[-1]
+    E = int(er[-1])
+    vox, grp, sums, score = np.empty(E, np.int64), np.empty(E, np.int64), np.empty((7, E)), np.empty(E)
+    ww, den = np.zeros(E), np.zeros(E)
+
+    def emit(i, _):
+        v0, v1, r0, r1 = rng[i]
+        _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, used, rest_ok, r0, r1, v0, v1,
+                   int(ep[i]), int(er[i]), vox, grp, sums, score, ww, den)
+
+    in_threads(emit, idx)
+    return vox, grp, sums, score, ww, den

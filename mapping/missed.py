@@ -116,7 +116,7 @@ def _flat_compiled(cen, c, nb, use, tol, spread) -> np.ndarray:
     s = np.flatnonzero(cnt >= MIN_SUPPORT)
     if not len(s):
         return out
-    evals, evecs = np.linalg.eigh(cov[s])
+    evals, evecs = _kernels().eigh(cov[s])
     wide = evals[:, 1] >= spread * spread
     s = s[wide]
     out[s] = _kernels().flat_within(cen, c, nb, use, s, mean[s], evecs[wide][:, :, 0], tol)

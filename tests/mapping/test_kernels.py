@@ -487,3 +487,26 @@ def test_owner_centroids_kernel_matches_numpy():
     b = _owner_centroids(iv, iP, win_row, vsum, "numba")
     assert np.isnan(a[:, 0]).sum() > 100 and np.isfinite(a[:, 0]).sum() > 1000
     np.testing.assert_array_equal(a, b)
+
+
+@needs_numba
+@pytest.mark.parametrize("threads", ["1", "3"])
+def test_labelling_pieces_on_threads_give_the_same_map(synth_small, monkeypatch, threads):
+    """The labelling passes cut into voxel / query / matrix ranges on worker threads (tiny pieces
+    here, so every range boundary is exercised) give the numpy reference's map."""
+    from samv3d.synth import degrade_masks
+
+    sc = synth_small.scene
+    cfg = FuseConfig(voxel_size=0.01)
+    tr = degrade_masks(sc.labels, 3)
+    a = fuse(sc.geometry, tr, sc.frames, LiftConfig(), cfg.replace(kernel="numpy"))
+    monkeypatch.setenv("SAMV3D_THREADS", threads)
+    monkeypatch.setattr(kernels, "_POOL", [])
+    monkeypatch.setattr(kernels, "MIN_PIECE", 37)
+    b = fuse(sc.geometry, tr, sc.frames, LiftConfig(), cfg.replace(kernel="numba"))
+    assert len(kernels.pieces(1000)) == int(threads)
+    assert a.meta["fuse"]["grown"]["grown"] > 0
+    _same_maps(a, b)
+    for oa, ob in zip(a.objects, b.objects):
+        np.testing.assert_array_equal(oa.obb.R, ob.obb.R)
+        np.testing.assert_array_equal(oa.centroid, ob.centroid)
