@@ -1102,25 +1102,26 @@ def _pt_compact(key, T, nxt, head, n, n_vox):
 
 
 @_njit
-def _pt_emit(key, T, head, nxt, n_vox, n_rows, split):
-    # the table sorted by (voxel, code): split -> instance rows (vox, code, (9, R) payload) and
-    # background rows (vox, signature, weight); else all rows (vox, code, (9, R))
+def _pt_count(key, head, nxt, v0, v1, split):
+    # rows of voxels v0..v1: (instance, background) with split, else (all, 0)
     ni = nb = 0
-    for p in range(n_rows):
-        if key[p] >= 0:
+    for v in range(v0, v1):
+        p = head[v]
+        while p >= 0:
             if not split or (key[p] & _CODE_MASK) < _BG_FLAG:
                 ni += 1
             else:
                 nb += 1
-    iv = np.empty(ni, np.int64)
-    ic = np.empty(ni, np.int64)
-    iW = np.empty((9, ni))
-    bv = np.empty(nb, np.int64)
-    bs = np.empty(nb, np.int64)
-    bw = np.empty(nb)
+            p = nxt[p]
+    return ni, nb
+
+
+@_njit
+def _pt_emit(key, T, head, nxt, v0, v1, split, a, b, iv, ic, iW, bv, bs, bw):
+    # the rows of voxels v0..v1 sorted by (voxel, code) from entries a (instance rows: vox, code,
+    # (9, R) payload) and b (split: background rows: vox, signature, weight)
     buf = np.empty(64, np.int64)
-    a = b = 0
-    for v in range(n_vox):
+    for v in range(v0, v1):
         if head[v] < 0:
             continue
         m, buf = _voxel_rows(head, nxt, key, v, buf)
@@ -1138,7 +1139,6 @@ def _pt_emit(key, T, head, nxt, n_vox, n_rows, split):
                 for c in range(9):
                     iW[c, a] = T[p, c]
                 a += 1
-    return iv, ic, iW, bv, bs, bw
 
 
 class PairTable:
@@ -1236,9 +1236,22 @@ class PairTable:
             self.used = int(np.count_nonzero(self.ht[:, 0]))  # live keys + freed entries
 
     def rows(self, n_vox: int, split: bool):
-        """The consolidated table sorted by (voxel, code); see :func:`_pt_emit`."""
+        """The consolidated table sorted by (voxel, code): split -> instance rows (vox, code,
+        (9, R) payload) and background rows (vox, signature, weight); else all rows (vox, code,
+        (9, R)) and three empty arrays. Voxel ranges on the worker threads (:func:`_pt_emit`)."""
         self._reserve(int(n_vox), 0)
-        return _pt_emit(self.key, self.T, self.head, self.nxt, int(n_vox), self.n, bool(split))
+        rng = pieces(int(n_vox))
+        sp = bool(split)
+        cnt = in_threads(lambda a, b: _pt_count(self.key, self.head, self.nxt, a, b, sp), rng)
+        ia = np.cumsum([0] + [x for x, _ in cnt])
+        ba = np.cumsum([0] + [y for _, y in cnt])
+        ni, nb = int(ia[-1]), int(ba[-1])
+        iv, ic, iW = np.empty(ni, np.int64), np.empty(ni, np.int64), np.empty((9, ni))
+        bv, bs, bw = np.empty(nb, np.int64), np.empty(nb, np.int64), np.empty(nb)
+        idx = [(i, i) for i in range(len(rng))]
+        in_threads(lambda i, _: _pt_emit(self.key, self.T, self.head, self.nxt, rng[i][0], rng[i][1], sp, int(ia[i]),
+                                         int(ba[i]), iv, ic, iW, bv, bs, bw), idx)
+        return iv, ic, iW, bv, bs, bw
 
 
 # --------------------------------------------------------------------------------------------
