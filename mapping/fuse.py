@@ -551,11 +551,7 @@ class VoxelVotes:
             near_row = (r.pair_label < 0) & (np.asarray(near, np.int64)[np.maximum(-1 - r.pair_label, 0)] >= 0)
             self.near_vox[ids[r.pair_voxel[near_row]]] = True
         if self.hash is not None:
-            _kernels().scatter_add_rows(self.sum_xyz, ids, Sv[1:4])
-            _kernels().scatter_add_rows(self.sum_rgb, ids, Sv[4:7])
-            _kernels().scatter_add_rows(self.sum_conf, ids, Sv[7])
-            _kernels().scatter_add_rows(self.masked, ids, np.rint(r.masked).astype(np.int32))
-            _kernels().scatter_add_rows(self.count, ids, np.rint(Sv[8]).astype(np.int32))
+            _kernels().fold_sums(ids, Sv, r.masked, self.sum_xyz, self.sum_rgb, self.sum_conf, self.masked, self.count)
         else:
             self.sum_xyz[ids] += Sv[1:4].T
             self.sum_rgb[ids] += Sv[4:7].T

@@ -256,6 +256,28 @@ def _scatter_add(dst, ids, src, transpose):
             dst[r, c] += src[c, i] if transpose else src[i, c]
 
 
+@_njit
+def _fold_sums(ids, Sv, msrc, sum_xyz, sum_rgb, sum_conf, masked, count):
+    # VoxelVotes.add_reduced's five scatter_add_rows in one pass (the same additions)
+    for i in range(len(ids)):
+        r = ids[i]
+        for c in range(3):
+            sum_xyz[r, c] += Sv[1 + c, i]
+        for c in range(3):
+            sum_rgb[r, c] += Sv[4 + c, i]
+        sum_conf[r] += Sv[7, i]
+        masked[r] += np.int32(np.rint(msrc[i]))
+        count[r] += np.int32(np.rint(Sv[8, i]))
+
+
+def fold_sums(ids, Sv, msrc, sum_xyz, sum_rgb, sum_conf, masked, count) -> None:
+    """Per-voxel running sums at the unique voxel ids ``ids`` from a frame's (9, V) voxel sums
+    ``Sv`` and masked points ``msrc`` (as ``scatter_add_rows`` of ``Sv[1:4]``, ``Sv[4:7]``,
+    ``Sv[7]``, ``rint(msrc)``, ``rint(Sv[8])`` into the int32 counts), in place."""
+    c = np.ascontiguousarray
+    _fold_sums(c(ids, np.int64), c(Sv, np.float64), c(msrc, np.float64), sum_xyz, sum_rgb, sum_conf, masked, count)
+
+
 def scatter_add_rows(dst: np.ndarray, ids: np.ndarray, src: np.ndarray) -> None:
     """``dst[ids] += src.T`` for unique ``ids``; ``dst`` (N, C) or (N,), ``src`` (C, n) or (n,)."""
     if dst.ndim == 1:
@@ -1597,16 +1619,13 @@ def majority(nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @_njit
-def _flat_moments(cen, nb, use):
-    # mapping.missed._flat's numpy reference up to the eigen decomposition: over each row's
-    # neighbours k (nb -1 = none) the finite centroids where ``use``: their count, mean and
-    # covariance, each sum over k in order from 0.0 with 0.0 for the neighbours left out
-    C, K = nb.shape
-    cnt = np.zeros(C, np.int64)
-    mean = np.zeros((C, 3))
-    cov = np.zeros((C, 3, 3))
+def _flat_moments(cen, nb, use, c0, c1, cnt, mean, cov):
+    # mapping.missed._flat's numpy reference up to the eigen decomposition, rows c0..c1: over
+    # each row's neighbours k (nb -1 = none) the finite centroids where ``use``: their count,
+    # mean and covariance, each sum over k in order from 0.0 with 0.0 for the neighbours left out
+    K = nb.shape[1]
     ok = np.zeros(K, np.bool_)
-    for c in range(C):
+    for c in range(c0, c1):
         n = 0
         s0 = 0.0
         s1 = 0.0
@@ -1648,17 +1667,16 @@ def _flat_moments(cen, nb, use):
         cov[c, 0, 0], cov[c, 0, 1], cov[c, 0, 2] = a00 / d, a01 / d, a02 / d
         cov[c, 1, 0], cov[c, 1, 1], cov[c, 1, 2] = a01 / d, a11 / d, a12 / d
         cov[c, 2, 0], cov[c, 2, 1], cov[c, 2, 2] = a02 / d, a12 / d, a22 / d
-    return cnt, mean, cov
 
 
 @_njit
-def _flat_within(cen, c, nb, use, s, mean, nrm, tol):
-    # mapping.missed._flat's plane test on rows s: every used finite neighbour centroid and the
-    # voxel's own within tol of the plane (mean, normal nrm); dot products as numpy's einsum
-    # (from 0.0, i = 0, 1, 2 in order)
-    out = np.zeros(len(s), np.bool_)
+def _flat_within(cen, c, nb, use, s, mean, nrm, tol, r0, r1, out):
+    # mapping.missed._flat's plane test on rows s[r0:r1]: every used finite neighbour centroid
+    # and the voxel's own within tol of the plane (mean, normal nrm); dot products as numpy's
+    # einsum (from 0.0, i = 0, 1, 2 in order)
     K = nb.shape[1]
-    for r in range(len(s)):
+    for r in range(r0, r1):
+        out[r] = False
         i = s[r]
         m0, m1, m2 = mean[r, 0], mean[r, 1], mean[r, 2]
         n0, n1, n2 = nrm[r, 0], nrm[r, 1], nrm[r, 2]
@@ -1682,22 +1700,29 @@ def _flat_within(cen, c, nb, use, s, mean, nrm, tol):
             e += (cen[v, 1] - m1) * n1
             e += (cen[v, 2] - m2) * n2
             out[r] = abs(e) <= tol
-    return out
 
 
 def flat_within(cen, c, nb, use, s, mean, nrm, tol: float) -> np.ndarray:
     """``mapping.missed._flat``'s plane test (same result) on rows ``s`` of ``c`` / ``nb`` / ``use``
     with their planes' means and normals ``mean`` / ``nrm`` (len(s), 3)."""
     a = np.ascontiguousarray
-    return _flat_within(a(cen, np.float64), a(c, np.int64), a(nb, np.int64), a(use, np.bool_), a(s, np.int64),
-                        a(mean, np.float64), a(nrm, np.float64), float(tol))
+    args = (a(cen, np.float64), a(c, np.int64), a(nb, np.int64), a(use, np.bool_), a(s, np.int64), a(mean, np.float64),
+            a(nrm, np.float64), float(tol))
+    out = np.empty(len(s), np.bool_)
+    in_threads(lambda r0, r1: _flat_within(*args, r0, r1, out), pieces(len(s), MIN_PIECE // 4))
+    return out
 
 
 def flat_moments(cen, nb, use):
     """``(cnt, mean, cov)`` of ``mapping.missed._flat`` (same bits): ``cen`` (V, 3) centroids
-    (NaN = none), ``nb`` (C, K) neighbour ids (-1 none), ``use`` (C, K) the neighbours that count."""
+    (NaN = none), ``nb`` (C, K) neighbour ids (-1 none), ``use`` (C, K) the neighbours that count.
+    Row ranges on the worker threads."""
     c = np.ascontiguousarray
-    return _flat_moments(c(cen, np.float64), c(nb, np.int64), c(use, np.bool_))
+    cen, nb, use = c(cen, np.float64), c(nb, np.int64), c(use, np.bool_)
+    C = len(nb)
+    cnt, mean, cov = np.empty(C, np.int64), np.empty((C, 3)), np.empty((C, 3, 3))
+    in_threads(lambda a, b: _flat_moments(cen, nb, use, a, b, cnt, mean, cov), pieces(C, MIN_PIECE // 4))
+    return cnt, mean, cov
 
 
 # --------------------------------------------------------------------------------------------
