@@ -1427,8 +1427,8 @@ def fuse_points(
     for k in range(K):
         members[int(group_of_track[k])].append(k)
     merged_into, inst = _merge(n_vox, inst, bg, n_groups, cfg, frep, acc.kernel)
-    vsum = np.concatenate([acc.sum_xyz[:n_vox].T, acc.sum_rgb[:n_vox].T.astype(np.float64),
-                           acc.count[:n_vox][None].astype(np.float64)])
+    vsum = np.empty((7, n_vox))  # C-ordered (a concatenation of the transposed columns is not: the kernels copied it)
+    vsum[0:3], vsum[3:6], vsum[6] = acc.sum_xyz[:n_vox].T, acc.sum_rgb[:n_vox].T, acc.count[:n_vox]
     win = _label(acc, inst, bg, merged_into[group_of_track], n_groups, cfg, frep, vsum)
     pts = _parts(acc, inst, win, vsum, cfg, frep)
     pts, srep = _split(acc, pts, n_groups, cfg, frep)
