@@ -113,7 +113,10 @@ def main() -> None:
     px = n * H * W
     print(f"{a.folder}: {n} frames {W}x{H} ({px / 1e6:.1f} Mpx), {len(tracks.ids)} geometric masks "
           f"(segmenting took {t_seg:.1f} s, not timed below), voxel {vs * 100:.2f} cm")
-    print(f"cpu cores visible: {os.cpu_count()}, load average before: {os.getloadavg()}")
+    from samv3d.threads import n_threads
+
+    print(f"cpu cores visible: {os.cpu_count()}, samv3d worker threads: {n_threads()} (SAMV3D_THREADS), "
+          f"load average before: {os.getloadavg()}")
     fuse(geo, tracks, scene.frames, LiftConfig(), fcfg)  # warm-up (JIT compilation, caches)
     best_f, best_t, cpu_f, cpu_t = np.inf, np.inf, np.inf, np.inf
     m = None
