@@ -404,14 +404,15 @@ _SCRATCH = _Scratch()
 
 @_njit
 def _voxel_sums(kp, S, order, cb, F):
-    # pairs in key order: (9, P) sums, the voxel of each pair, the first pair of each voxel,
-    # (9, V) per-voxel sums (a voxel's pairs added in key order from 0.0) and masked points
+    # pairs in key order: (P, 9) sums (the caller's (9, P) view: rows written whole), the voxel
+    # of each pair, the first pair of each voxel, (9, V) per-voxel sums (a voxel's pairs added
+    # in key order from 0.0) and masked points
     n = len(kp)
     nv = 0
     for i in range(n):
         if i == 0 or (kp[i] >> cb) != (kp[i - 1] >> cb):
             nv += 1
-    Sp = np.empty((9, n), np.float64)
+    Sp = np.empty((n, 9), np.float64)
     pair_vox = np.empty(n, np.int64)
     vstart = np.empty(nv, np.int64)
     Sv = np.zeros((9, nv), np.float64)
@@ -426,7 +427,7 @@ def _voxel_sums(kp, S, order, cb, F):
         o = order[i]
         for c in range(9):
             x = S[o, c]
-            Sp[c, i] = x
+            Sp[i, c] = x
             Sv[c, v] += x
         if (kp[i] & lcm) >= F:
             masked[v] += S[o, 8]
@@ -450,7 +451,8 @@ def reduce_pairs(key, w, xyz, rgb, conf, rp, prim, cb: int, F: int):
                         tk, tv, us, uk, S)
         order = np.argsort(uk[:n])  # unique keys: every sort gives this order (numpy's is the fast one)
         kp = uk[order]
-        return (kp,) + _voxel_sums(kp, S, order, int(cb), int(F))
+        Sp, pair_vox, vstart, Sv, masked = _voxel_sums(kp, S, order, int(cb), int(F))
+        return kp, Sp.T, pair_vox, vstart, Sv, masked  # (9, P) view of the (P, 9) rows
     finally:
         _reset(tk, us, S, n)
 
@@ -707,7 +709,9 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
         _frame_keys(uk, ug, n, lo, by, bz, cb, code, key)
         order = np.argsort(key)  # unique keys: every sort gives this order
         kp = key[order]
-        return (M, counts, near_groups, tracks_in, cb, lo, bits, kp) + _voxel_sums(kp, S, order, int(cb), int(F))
+        Sp, pair_vox, vstart, Sv, masked = _voxel_sums(kp, S, order, int(cb), int(F))
+        # the pair sums as a (9, P) view of (P, 9) rows: PairTable.add reads a pair's sums together
+        return (M, counts, near_groups, tracks_in, cb, lo, bits, kp, Sp.T, pair_vox, vstart, Sv, masked)
     finally:
         _frame_reset(ht, us, S, n)
 
@@ -890,8 +894,8 @@ def _pt_find(ht, shift, k):
 
 
 @_njit
-def _pt_add(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, code, W):
-    # rows (vid, code) of one batch (unique) += W (9, P) into the chunk accumulator C, each
+def _pt_add(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, code, WT):
+    # rows (vid, code) of one batch (unique) += WT (P, 9) into the chunk accumulator C, each
     # key's chunk sum from 0.0 in batch order (as the buffered rows' stable-sort reduction)
     for i in range(len(vid)):
         v = vid[i]
@@ -916,7 +920,7 @@ def _pt_add(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, code, W):
             for c in range(9):
                 C[q, c] = 0.0
         for c in range(9):
-            C[q, c] += W[c, i]
+            C[q, c] += WT[i, c]
     return n, nc
 
 
@@ -1231,9 +1235,10 @@ class PairTable:
         P = len(vid)
         self._reserve(int(n_vox), P)
         n0 = self.n
+        WT = np.ascontiguousarray(np.asarray(W, np.float64).T)  # (P, 9): no copy for frame_pairs' sums
         self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cpos, self.cslot,
                                   self.T, self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
-                                  np.ascontiguousarray(code, np.int64), np.ascontiguousarray(W, np.float64))
+                                  np.ascontiguousarray(code, np.int64), WT)
         self.used += self.n - n0
 
     def consolidate(self, n_vox: int, collapse: bool = True, keep_vox: np.ndarray | None = None) -> None:
