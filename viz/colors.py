@@ -108,6 +108,10 @@ def _hashed_colors(ids: np.ndarray) -> np.ndarray:
     return out
 
 
+_LOOKUP = np.vstack([np.array([UNASSIGNED], dtype=np.uint8), TABLE])
+_LOOKUP.setflags(write=False)
+
+
 def id_colors(ids) -> np.ndarray:
     """Palette colours of instance ids.
 
@@ -125,10 +129,9 @@ def id_colors(ids) -> np.ndarray:
         if not np.all(np.isfinite(ids)) or not np.all(ids == np.round(ids)):
             raise ValueError(f"id_colors: ids must be integers, got dtype {ids.dtype}")
     ids = ids.astype(np.int64)
-    out = np.empty(ids.shape + (3,), dtype=np.uint8)
-    out[...] = UNASSIGNED
-    small = (ids >= 1) & (ids <= len(TABLE))
-    out[small] = TABLE[ids[small] - 1]
+    # one gather: row 0 of the lookup is UNASSIGNED (ids <= 0), row k the table's k-th colour;
+    # ids past the table take their hashed colour over the last row
+    out = np.take(_LOOKUP, np.clip(ids, 0, len(TABLE)), axis=0)  # a new array, also for one id
     big = ids > len(TABLE)
     if np.any(big):
         out[big] = _hashed_colors(ids[big])

@@ -58,3 +58,27 @@ def test_scalar_colors_ends_and_nan():
     # monotone in brightness-ish: the green channel grows along viridis
     g = scalar_colors(np.linspace(0, 1, 20), 0, 1)[:, 1].astype(int)
     assert np.all(np.diff(g) >= 0)
+
+
+def test_id_colors_lookup_matches_the_masked_reference():
+    """id_colors' one gather gives the colours of the per-range masks it replaced."""
+    from viz.colors import _hashed_colors
+
+    def reference(ids):
+        ids = np.asarray(ids).astype(np.int64)
+        out = np.empty(ids.shape + (3,), dtype=np.uint8)
+        out[...] = UNASSIGNED
+        small = (ids >= 1) & (ids <= len(TABLE))
+        out[small] = TABLE[ids[small] - 1]
+        big = ids > len(TABLE)
+        if np.any(big):
+            out[big] = _hashed_colors(ids[big])
+        return out
+
+    rng = np.random.default_rng(3)
+    cases = [rng.integers(-5, 300, 5000), rng.integers(-1, 65536, (40, 50)), np.array(-1), np.array(0), np.array(256),
+             np.array(257), np.array([7]), np.zeros((3, 0), np.int64), rng.integers(0, 200, 10).astype(np.int32)]
+    for ids in cases:
+        got = id_colors(ids)
+        assert got.dtype == np.uint8 and got.flags.writeable
+        assert np.array_equal(got, reference(ids))
