@@ -15,7 +15,8 @@ Stages (each timed, with the peak memory so far, in ``scene.map/meta.json``):
 5. ``consistency``: ``mapping.consistency`` checks (and with ``repair`` the flagged masks are
    repaired and fused again);
 6. ``mesh`` (optional): TSDF scene mesh, object meshes, ``scene.glb``;
-7. ``render`` (optional): orbit, top-down and per-frame renders, reprojection overlays;
+7. ``render`` (optional): orbit, top-down and per-frame renders, reprojection overlays (drawn
+   on a worker thread beside the ``consistency`` stage unless ``repair`` may replace the map);
 8. ``write``: ``scene.ply`` and ``scene.map/`` (with ``masks/``, ``consistency.json``,
    ``meshes/``, ``renders/``, ``meta.json``), all in one atomic step: an interrupted run leaves
    no output that looks complete.
