@@ -704,9 +704,6 @@ def _run_ray(jobs, out: Path, opts, address, cpus, gpus, n_actors, retries, resu
                 done, tasks = _ray.wait(tasks, num_returns=len(tasks), timeout=0.5)
             for r in tasks:
                 _ray.cancel(r, force=True)
-            if tasks:  # a forced cancel only asks for the kill: wait until those workers are gone,
-                # so that no scene's output is finished after this run has said it was interrupted
-                _ray.wait(tasks, num_returns=len(tasks), timeout=10.0)
             for a in live:
                 _ray.kill(a)
             book.doc["engine"]["model_loads"] = load_report
