@@ -804,6 +804,49 @@ def winners(iv, ic, iw, bv, bs, bw, member, n_vox: int, vote_threshold: float):
 
 
 @_njit
+def _row_moments(cen, nbrow, ok, c, cnt, mean, cov):
+    # row c's count, mean and covariance of the centroids cen[nbrow[k]] where ok[k] (nbrow -1
+    # read as 0), each sum over k in order from 0.0 with 0.0 for the neighbours left out (the
+    # numpy references' masked sums); the covariance divided by max(count, 1) as the mean
+    n = 0
+    s0 = 0.0
+    s1 = 0.0
+    s2 = 0.0
+    K = len(ok)
+    for k in range(K):
+        if ok[k]:
+            j = max(nbrow[k], 0)
+            n += 1
+            s0 += cen[j, 0]
+            s1 += cen[j, 1]
+            s2 += cen[j, 2]
+        else:
+            s0 += 0.0
+            s1 += 0.0
+            s2 += 0.0
+    d = n if n > 1 else 1
+    m0, m1, m2 = s0 / d, s1 / d, s2 / d
+    cnt[c] = n
+    mean[c, 0], mean[c, 1], mean[c, 2] = m0, m1, m2
+    a00 = a01 = a02 = a11 = a12 = a22 = 0.0
+    for k in range(K):
+        if ok[k]:
+            j = max(nbrow[k], 0)
+            x, y, z = cen[j, 0] - m0, cen[j, 1] - m1, cen[j, 2] - m2
+        else:
+            x = y = z = 0.0
+        a00 += x * x
+        a01 += x * y
+        a02 += x * z
+        a11 += y * y
+        a12 += y * z
+        a22 += z * z
+    cov[c, 0, 0], cov[c, 0, 1], cov[c, 0, 2] = a00 / d, a01 / d, a02 / d
+    cov[c, 1, 0], cov[c, 1, 1], cov[c, 1, 2] = a01 / d, a11 / d, a12 / d
+    cov[c, 2, 0], cov[c, 2, 1], cov[c, 2, 2] = a02 / d, a12 / d, a22 / d
+
+
+@_njit
 def _plane_moments(nb, cen, lab, want):
     # mapping.fuse._plane_offsets' numpy reference up to the eigen decomposition: over each
     # candidate's 27 voxels (itself, then its 26 neighbours; -1 = not observed) the count,
@@ -815,10 +858,6 @@ def _plane_moments(nb, cen, lab, want):
     cov = np.zeros((C, 3, 3))
     ok = np.zeros(27, np.bool_)
     for c in range(C):
-        n = 0
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
         for k in range(27):
             j = nb[c, k]
             o = j >= 0
@@ -827,35 +866,7 @@ def _plane_moments(nb, cen, lab, want):
                 if o and k > 0:
                     o = lab[j] == want[c]
             ok[k] = o
-            if o:
-                n += 1
-                s0 += cen[j, 0]
-                s1 += cen[j, 1]
-                s2 += cen[j, 2]
-            else:
-                s0 += 0.0
-                s1 += 0.0
-                s2 += 0.0
-        d = n if n > 1 else 1
-        m0, m1, m2 = s0 / d, s1 / d, s2 / d
-        cnt[c] = n
-        mean[c, 0], mean[c, 1], mean[c, 2] = m0, m1, m2
-        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-        for k in range(27):
-            if ok[k]:
-                j = nb[c, k]
-                x, y, z = cen[j, 0] - m0, cen[j, 1] - m1, cen[j, 2] - m2
-            else:
-                x = y = z = 0.0
-            a00 += x * x
-            a01 += x * y
-            a02 += x * z
-            a11 += y * y
-            a12 += y * z
-            a22 += z * z
-        cov[c, 0, 0], cov[c, 0, 1], cov[c, 0, 2] = a00 / d, a01 / d, a02 / d
-        cov[c, 1, 0], cov[c, 1, 1], cov[c, 1, 2] = a01 / d, a11 / d, a12 / d
-        cov[c, 2, 0], cov[c, 2, 1], cov[c, 2, 2] = a02 / d, a12 / d, a22 / d
+        _row_moments(cen, nb[c], ok, c, cnt, mean, cov)
     return cnt, mean, cov
 
 
@@ -1631,47 +1642,12 @@ def _flat_moments(cen, nb, use, c0, c1, cnt, mean, cov):
     K = nb.shape[1]
     ok = np.zeros(K, np.bool_)
     for c in range(c0, c1):
-        n = 0
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
         for k in range(K):
             j = nb[c, k]
             if j < 0:
                 j = 0
-            o = use[c, k] and np.isfinite(cen[j, 0])
-            ok[k] = o
-            if o:
-                n += 1
-                s0 += cen[j, 0]
-                s1 += cen[j, 1]
-                s2 += cen[j, 2]
-            else:
-                s0 += 0.0
-                s1 += 0.0
-                s2 += 0.0
-        d = n if n > 1 else 1
-        m0, m1, m2 = s0 / d, s1 / d, s2 / d
-        cnt[c] = n
-        mean[c, 0], mean[c, 1], mean[c, 2] = m0, m1, m2
-        a00 = a01 = a02 = a11 = a12 = a22 = 0.0
-        for k in range(K):
-            if ok[k]:
-                j = nb[c, k]
-                if j < 0:
-                    j = 0
-                x, y, z = cen[j, 0] - m0, cen[j, 1] - m1, cen[j, 2] - m2
-            else:
-                x = y = z = 0.0
-            a00 += x * x
-            a01 += x * y
-            a02 += x * z
-            a11 += y * y
-            a12 += y * z
-            a22 += z * z
-        cov[c, 0, 0], cov[c, 0, 1], cov[c, 0, 2] = a00 / d, a01 / d, a02 / d
-        cov[c, 1, 0], cov[c, 1, 1], cov[c, 1, 2] = a01 / d, a11 / d, a12 / d
-        cov[c, 2, 0], cov[c, 2, 1], cov[c, 2, 2] = a02 / d, a12 / d, a22 / d
+            ok[k] = use[c, k] and np.isfinite(cen[j, 0])
+        _row_moments(cen, nb[c], ok, c, cnt, mean, cov)
 
 
 @_njit
