@@ -1492,6 +1492,17 @@ def fit_counts(code, near, dist, d, valid, jump: float, r: int, n: int):
 
 
 @_njit
+def _insert_sorted(vals, m, x):
+    # insert x into the sorted vals[:m] (after equal values); returns the new length
+    t = m
+    while t > 0 and vals[t - 1] > x:
+        vals[t] = vals[t - 1]
+        t -= 1
+    vals[t] = x
+    return m + 1
+
+
+@_njit
 def _mode_filter_kernel(nb, cand, lab, win_row, rstart, rend, ic, iterations, majority):
     # per iteration (all candidates from the same labels, then applied): the most frequent
     # object label among a candidate's observed neighbours (ties: the smaller), taken when it
@@ -1513,12 +1524,7 @@ def _mode_filter_kernel(nb, cand, lab, win_row, rstart, rend, ic, iterations, ma
                     n_obs += 1
                     x = lab[q]
                     if x >= 0:  # insertion sort of the object labels
-                        t = m
-                        while t > 0 and vals[t - 1] > x:
-                            vals[t] = vals[t - 1]
-                            t -= 1
-                        vals[t] = x
-                        m += 1
+                        m = _insert_sorted(vals, m, x)
             b, bn = -1, 0
             t = 0
             while t < m:
@@ -1611,12 +1617,7 @@ def _majority_kernel(nl):
         for j in range(K):
             x = nl[i, j]
             if x >= 1:  # insertion sort of the labels
-                t = m
-                while t > 0 and vals[t - 1] > x:
-                    vals[t] = vals[t - 1]
-                    t -= 1
-                vals[t] = x
-                m += 1
+                m = _insert_sorted(vals, m, x)
         t = 0
         while t < m:
             e = t + 1
