@@ -114,25 +114,31 @@ def _vslot(k, shift):
 
 
 @_njit
-def _insert(tk, tv, shift, keys, n0):
+def _claim(tk, tv, h, k, n):
+    """Open-addressing find-or-insert of key ``k`` from slot ``h`` (linear probing, ``tk`` -1 =
+    empty, ``len(tk)`` a power of two): ``(slot, id)``, the id ``n`` given to ``k`` when it is new
+    (the caller then counts it)."""
     mask = len(tk) - 1
+    while True:
+        t = tk[h]
+        if t == -1:
+            tk[h] = k
+            tv[h] = n
+            return h, n
+        if t == k:
+            return h, tv[h]
+        h = (h + 1) & mask
+
+
+@_njit
+def _insert(tk, tv, shift, keys, n0):
     ids = np.empty(len(keys), np.int64)
     n = n0
     for i in range(len(keys)):
-        k = keys[i]
-        h = _vslot(k, shift)
-        while True:
-            t = tk[h]
-            if t == -1:
-                tk[h] = k
-                tv[h] = n
-                ids[i] = n
-                n += 1
-                break
-            if t == k:
-                ids[i] = tv[h]
-                break
-            h = (h + 1) & mask
+        j = _claim(tk, tv, _vslot(keys[i], shift), keys[i], n)[1]
+        ids[i] = j
+        if j == n:
+            n += 1
     return ids, n
 
 
@@ -330,27 +336,16 @@ def _group_rows(key, w, xyz, rgb, conf, rp, prim, tk, tv, us, uk, S):
     while (1 << lg) < len(tk):
         lg += 1
     shift = np.uint64(64 - lg)
-    mask = len(tk) - 1
     n = 0
     j = 0
     for r in range(R):
         k = key[r]
         if r == 0 or k != key[r - 1]:
-            h = _slot(k, shift)
-            while True:
-                t = tk[h]
-                if t == -1:
-                    tk[h] = k
-                    tv[h] = n
-                    us[n] = h
-                    uk[n] = k
-                    j = n
-                    n += 1
-                    break
-                if t == k:
-                    j = tv[h]
-                    break
-                h = (h + 1) & mask
+            h, j = _claim(tk, tv, _slot(k, shift), k, n)
+            if j == n:
+                us[n] = h
+                uk[n] = k
+                n += 1
         S[j, 0] += np.float64(w[r])
         if has_rp:
             p = rp[r]

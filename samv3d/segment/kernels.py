@@ -13,20 +13,21 @@ The kernels are serial, so results never depend on the number of threads.
 - :func:`plane_scores`: RANSAC hypothesis scores; :func:`grid_components`,
   :func:`tag_components`: union-find components numbered as scipy numbers them;
   :func:`cell_moments`, :func:`cell_residuals`: the local support fits;
-- :func:`free_edge_terms`, :func:`stable_argsort`, :func:`atom_pairs`: the over-segmentation's
-  edge features, Felzenszwalb-Huttenlocher's edge order and the atom-boundary statistics.
+- :func:`free_edge_terms`, :func:`stable_argsort`, :func:`fh_merge`, :func:`atom_pairs`: the
+  over-segmentation's edge features, Felzenszwalb-Huttenlocher's edge order and merge loop, and
+  the atom-boundary statistics.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from mapping.kernels import VoxelHash, _slot, _vslot
+from mapping.kernels import VoxelHash, _claim, _slot, _vslot
 from samv3d.jit import HAVE_NUMBA, njit
 
 __all__ = ["HAVE_NUMBA", "voxel_hash", "frame_labels", "voxel_sums", "half_neighbours", "patch_moments", "plane_scores",
            "grid_components", "tag_components", "cell_moments", "cell_residuals", "free_edge_terms", "stable_argsort",
-           "atom_pairs"]
+           "atom_pairs", "fh_merge"]
 
 _OFF = 1 << 20  # mapping.fuse.pack_keys' offset (21 bits per axis)
 
@@ -210,6 +211,17 @@ def voxel_sums(inv, c, lab, sigma, view, V: int):
 
 
 @njit
+def _offset_key(k, off):
+    # packed key k moved by the voxel offset off (3,), -1 where a coordinate leaves the grid
+    qx = ((k >> 42) & 0x1FFFFF) + off[0]
+    qy = ((k >> 21) & 0x1FFFFF) + off[1]
+    qz = (k & 0x1FFFFF) + off[2]
+    if not (0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF):
+        return -1
+    return (qx << 42) | (qy << 21) | qz
+
+
+@njit
 def _half_neighbours(keys, offs):
     # keys sorted and unique: within one offset, a neighbour's key keys[i] + delta grows with i
     # (no field carries while every coordinate stays in range), so one forward walk finds them
@@ -220,13 +232,9 @@ def _half_neighbours(keys, offs):
     for o in range(O):
         j = 0
         for i in range(V):
-            k = keys[i]
-            qx = ((k >> 42) & 0x1FFFFF) + offs[o, 0]
-            qy = ((k >> 21) & 0x1FFFFF) + offs[o, 1]
-            qz = (k & 0x1FFFFF) + offs[o, 2]
-            if not (0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF):
+            q = _offset_key(keys[i], offs[o])
+            if q < 0:
                 continue
-            q = (qx << 42) | (qy << 21) | qz
             while j < V and keys[j] < q:
                 j += 1
             if j < V and keys[j] == q:
@@ -314,6 +322,30 @@ def _find(parent, x):
 
 
 @njit
+def fh_merge(n, a, b, w, k):
+    """Felzenszwalb-Huttenlocher's merge loop over edges ``(a, b)`` already in increasing weight
+    ``w``: two components join across an edge no heavier than both their internal differences
+    plus ``k / size``; (n,) int64 root node per node. Plain Python without numba (same labels)."""
+    parent = np.arange(n)
+    size = np.ones(n, np.int64)
+    internal = np.zeros(n)
+    for t in range(len(a)):
+        ra, rb = _find(parent, a[t]), _find(parent, b[t])
+        if ra == rb:
+            continue
+        if w[t] <= min(internal[ra] + k / size[ra], internal[rb] + k / size[rb]):
+            if size[ra] < size[rb]:
+                ra, rb = rb, ra
+            parent[rb] = ra
+            size[ra] += size[rb]
+            internal[ra] = max(internal[ra], internal[rb], w[t])
+    out = np.empty(n, np.int64)
+    for i in range(n):
+        out[i] = _find(parent, i)
+    return out
+
+
+@njit
 def _union(parent, a, b):
     ra, rb = _find(parent, a), _find(parent, b)
     if ra != rb:
@@ -345,13 +377,9 @@ def _grid_components(skeys, order, offs):
     for o in range(len(offs)):
         j = 0
         for p in range(M):
-            k = skeys[p]
-            qx = ((k >> 42) & 0x1FFFFF) + offs[o, 0]
-            qy = ((k >> 21) & 0x1FFFFF) + offs[o, 1]
-            qz = (k & 0x1FFFFF) + offs[o, 2]
-            if not (0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF):
+            q = _offset_key(skeys[p], offs[o])
+            if q < 0:
                 continue
-            q = (qx << 42) | (qy << 21) | qz
             while j < M and skeys[j] < q:
                 j += 1
             if j < M and skeys[j] == q:  # the first of the sorted voxels with that key
@@ -569,20 +597,10 @@ def _atom_pairs(A, B, conv, concave, na):
             s2_in[x] += c * c
             continue
         k = min(x, y) * na + max(x, y)
-        h = _slot(k, shift)
-        while True:
-            q = tk[h]
-            if q == -1:
-                tk[h] = k
-                tv[h] = nu
-                keys[nu] = k
-                j = nu
-                nu += 1
-                break
-            if q == k:
-                j = tv[h]
-                break
-            h = (h + 1) & (cap - 1)
+        j = _claim(tk, tv, _slot(k, shift), k, nu)[1]
+        if j == nu:
+            keys[nu] = k
+            nu += 1
         ne[j] += 1
         if concave[t]:
             ncc[j] += 1.0

@@ -41,62 +41,15 @@ from scipy.sparse.csgraph import connected_components
 __all__ = ["segment_objects", "edge_features", "felzenszwalb"]
 
 
-def _fh_kernel():
-    """The union-find loop, compiled by numba when it imports (the default install); else the same
-    code in plain Python (same labels, slower: about 1 s per million edges)."""
-    try:
-        import numba
-    except ImportError:  # pragma: no cover - numba is installed where wheels exist
-        numba = None
-
-    def fh(n, a, b, w, k):
-        parent = np.arange(n)
-        size = np.ones(n, np.int64)
-        internal = np.zeros(n)
-
-        def find(x):
-            r = x
-            while parent[r] != r:
-                r = parent[r]
-            while parent[x] != r:
-                nx = parent[x]
-                parent[x] = r
-                x = nx
-            return r
-
-        for t in range(len(a)):
-            ra, rb = find(a[t]), find(b[t])
-            if ra == rb:
-                continue
-            if w[t] <= min(internal[ra] + k / size[ra], internal[rb] + k / size[rb]):
-                if size[ra] < size[rb]:
-                    ra, rb = rb, ra
-                parent[rb] = ra
-                size[ra] += size[rb]
-                internal[ra] = max(internal[ra], internal[rb], w[t])
-        out = np.empty(n, np.int64)
-        for i in range(n):
-            out[i] = find(i)
-        return out
-
-    return numba.njit(cache=True)(fh) if numba is not None else fh
-
-
-_FH = None
-
-
 def felzenszwalb(n: int, a: np.ndarray, b: np.ndarray, w: np.ndarray, k: float) -> np.ndarray:
     """Felzenszwalb-Huttenlocher segmentation of a graph of ``n`` nodes with edges ``(a, b)`` of
     weight ``w``: (n,) int64 component label (the root node) per node. Edges are visited by
     increasing weight (stable order: deterministic)."""
-    global _FH
-    if _FH is None:
-        _FH = _fh_kernel()
     from samv3d.segment import kernels as K
 
     o = K.stable_argsort(w) if K.HAVE_NUMBA else np.argsort(w, kind="stable")
-    return _FH(int(n), np.ascontiguousarray(a[o], np.int64), np.ascontiguousarray(b[o], np.int64),
-               np.ascontiguousarray(w[o], np.float64), float(k))
+    return K.fh_merge(int(n), np.ascontiguousarray(a[o], np.int64), np.ascontiguousarray(b[o], np.int64),
+                      np.ascontiguousarray(w[o], np.float64), float(k))
 
 
 def edge_features(graph, edges: np.ndarray, lightness_weight: float = 0.5, normals=None) -> tuple[np.ndarray, np.ndarray]:
