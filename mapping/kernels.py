@@ -1326,48 +1326,94 @@ def _select(x, lo, hi, k):
 
 
 @_njit
-def _silhouette_parts(kmap, core, z, W, n_masks, behind, is32):
-    # kmap (N,) local mask index per pixel (-1 none; masks exclusive), core (N,) pixels off the
-    # depth edges, z (N,) float64 depth. Components: 4-connected core pixels of one mask (union
-    # find linking to the lower index, so a component's root is its first pixel in raster
-    # order, the order OpenCV numbers them in). Per mask with >= 2 components: the largest
-    # (ties: first) is the main part; a part whose lower median depth is beyond the main
-    # part's by ``behind`` (relative) is flagged, and so are the mask's edge pixels behind it.
-    N = len(kmap)
-    parent = np.arange(N)
-    for p in range(N):
-        k = kmap[p]
-        if k < 0 or not core[p]:
-            continue
-        if p % W > 0 and kmap[p - 1] == k and core[p - 1]:
-            a, b = _uf_find(parent, p), _uf_find(parent, p - 1)
-            if a != b:
+def _core_map(d, surv, dil, H, W, jump, core):
+    # (N,) the pixels off the depth edges (mapping.lift._depth_edges): valid with no step to a
+    # valid 4-neighbour (float32 |a - b| > jump x min(a, b)); with ``dil`` (noisy depth) only
+    # the edges within a pixel of a median step count. Branch-free row passes
+    hj = np.zeros(W + 1, np.bool_)  # hj[x + 1]: a step between x and x + 1 of the row
+    up = np.zeros(W, np.bool_)
+    dn = np.zeros(W, np.bool_)
+    for y in range(H):
+        o = y * W
+        for x in range(W - 1):
+            a, b = np.float32(d[o + x]), np.float32(d[o + x + 1])
+            hj[x + 1] = surv[o + x] & surv[o + x + 1] & (abs(a - b) > jump * min(a, b))
+        for x in range(W):
+            if y + 1 < H:
+                a, b = np.float32(d[o + x]), np.float32(d[o + W + x])
+                dn[x] = surv[o + x] & surv[o + W + x] & (abs(a - b) > jump * min(a, b))
+            else:
+                dn[x] = False
+        for x in range(W):
+            core[o + x] = surv[o + x] > (hj[x] | hj[x + 1] | up[x] | dn[x])  # (valid and no step)
+        if len(dil):
+            for x in range(W):
+                core[o + x] |= not dil[o + x]
+        up, dn = dn, up
+
+
+@_njit
+def _core_runs(trk, core, H, W, rs, rl, rk, parent):
+    # the runs (row segments) of core pixels of one mask, numbered in raster order, and a union
+    # find over them (4-connected: a run and the runs of the same mask above it that share a
+    # column), linking to the lower index: a component's root is its first run, so components
+    # numbered by root come in the raster order of their first pixels (OpenCV's order)
+    above = np.full(W, -1, np.int32)
+    cur = np.full(W, -1, np.int32)
+    n = 0
+    for y in range(H):
+        r = -1
+        last = -1
+        for x in range(W):
+            p = y * W + x
+            k = trk[p]
+            if k < 0 or not core[p]:
+                r = -1
+                cur[x] = -1
+                continue
+            if r < 0 or rk[r] != k:
+                r = n
+                rs[r], rl[r], rk[r], parent[r] = p, 0, k, r
+                n += 1
+                last = -1
+            rl[r] += 1
+            cur[x] = r
+            q = above[x]
+            if q >= 0 and q != last and rk[q] == k:
+                last = q
+                a, b = _uf_find(parent, r), _uf_find(parent, q)
                 if a < b:
                     parent[b] = a
-                else:
+                elif b < a:
                     parent[a] = b
-        if p >= W and kmap[p - W] == k and core[p - W]:
-            a, b = _uf_find(parent, p), _uf_find(parent, p - W)
-            if a != b:
-                if a < b:
-                    parent[b] = a
-                else:
-                    parent[a] = b
-    # components (numbered by root, in raster order) and their sizes
-    cid = np.full(N, -1, np.int64)
+        above, cur = cur, above
+    return n
+
+
+@_njit
+def _silhouette_runs(trk, surv, d, dil, H, W, jump, n_masks, behind, is32, out, rs, rl, rk, parent, core, zs):
+    # mapping.lift._behind_silhouette's flags of exclusive masks (``trk`` (N,) track index per
+    # pixel, -1 none), over the runs of core pixels (_core_runs): the parts (4-connected
+    # components) of each mask, the largest (ties: first in raster order) the main one; with
+    # >= 2 parts, a part whose lower median depth is beyond the main part's lower median by
+    # ``behind`` (relative) is flagged in ``out`` (N,), and so are the mask's edge pixels behind
+    # it. ``rs`` .. ``zs``: (N,) scratch (_SilhouetteScratch). Returns the number of flagged masks
+    N = H * W
+    _core_map(d, surv, dil, H, W, jump, core)
+    nr = _core_runs(trk, core, H, W, rs, rl, rk, parent)
+    cid = np.empty(nr, np.int32)
+    size = np.zeros(nr, np.int64)
+    comp_mask = np.zeros(nr, np.int64)
     nc = 0
-    for p in range(N):
-        if kmap[p] >= 0 and core[p] and parent[p] == p:
-            cid[p] = nc
+    for r in range(nr):  # a root precedes its runs: components numbered in root order
+        root = _uf_find(parent, r)
+        if root == r:
+            cid[r] = nc
             nc += 1
-    size = np.zeros(nc, np.int64)
-    comp_mask = np.zeros(nc, np.int64)
-    for p in range(N):
-        if kmap[p] >= 0 and core[p]:
-            r = _uf_find(parent, p)
-            cid[p] = cid[r]
-            size[cid[p]] += 1
-            comp_mask[cid[p]] = kmap[p]
+        else:
+            cid[r] = cid[root]
+        size[cid[r]] += rl[r]
+        comp_mask[cid[r]] = rk[r]
     ncomp = np.zeros(n_masks, np.int64)
     main = np.full(n_masks, -1, np.int64)
     for c in range(nc):  # raster order of first pixels: strict > keeps the first of equal sizes
@@ -1375,62 +1421,94 @@ def _silhouette_parts(kmap, core, z, W, n_masks, behind, is32):
         ncomp[k] += 1
         if main[k] < 0 or size[c] > size[main[k]]:
             main[k] = c
-    # the main part's lower median depth per mask with >= 2 parts (a selection); another part
-    # is behind when its lower median exceeds thr, i.e. when at most (n - 1) // 2 of its n
-    # depths are <= thr (a count, no selection)
+    # the main part's lower median depth (a selection over its depths in raster order) per
+    # mask with >= 2 parts; another part is behind when at most (n - 1) // 2 of its n depths
+    # are <= thr
     start = np.zeros(n_masks + 1, np.int64)
     for k in range(n_masks):
         start[k + 1] = start[k] + (size[main[k]] if ncomp[k] >= 2 else 0)
-    zs = np.empty(start[n_masks])
     fill = start[:n_masks].copy()
-    for p in range(N):
-        c = cid[p]
-        if c >= 0:
-            k = comp_mask[c]
-            if ncomp[k] >= 2 and c == main[k]:
-                zs[fill[k]] = z[p]
+    le = np.zeros(nc, np.int64)
+    for r in range(nr):
+        k = rk[r]
+        if ncomp[k] >= 2 and cid[r] == main[k]:
+            for p in range(rs[r], rs[r] + rl[r]):
+                zs[fill[k]] = np.float64(d[p])
                 fill[k] += 1
     thr = np.zeros(n_masks)
     for k in range(n_masks):
         if ncomp[k] >= 2:
             thr[k] = _select(zs, start[k], start[k + 1], start[k] + (start[k + 1] - start[k] - 1) // 2) * (1.0 + behind)
-    le = np.zeros(nc, np.int64)
-    for p in range(N):
-        c = cid[p]
-        if c >= 0:
-            k = comp_mask[c]
-            if ncomp[k] >= 2 and c != main[k] and z[p] <= thr[k]:
-                le[c] += 1
+    for r in range(nr):
+        k = rk[r]
+        c = cid[r]
+        if ncomp[k] >= 2 and c != main[k]:
+            for p in range(rs[r], rs[r] + rl[r]):
+                if np.float64(d[p]) <= thr[k]:
+                    le[c] += 1
     any_far = np.zeros(n_masks, np.bool_)
     far = np.zeros(nc, np.bool_)
+    n_far = 0
     for c in range(nc):
         k = comp_mask[c]
         if ncomp[k] >= 2 and c != main[k] and le[c] <= (size[c] - 1) // 2:
             far[c] = True
+            if not any_far[k]:
+                n_far += 1
             any_far[k] = True
-    out = np.zeros(N, np.bool_)
-    for p in range(N):
-        k = kmap[p]
-        if k < 0 or not any_far[k]:
-            continue
-        c = cid[p]
-        if c >= 0:
-            out[p] = far[c]
-        else:  # an edge pixel of the mask: behind the main part (compared at the depth's precision)
+    if n_far == 0:
+        return 0
+    for p in range(N):  # the edge pixels of a flagged mask: behind its main part (at the depth's precision)
+        k = trk[p]
+        if k >= 0 and any_far[k]:
             t = thr[k]
             if is32:
                 t = np.float64(np.float32(t))
-            out[p] = z[p] > t
-    return out
+            out[p] = np.float64(d[p]) > t
+    for r in range(nr):  # its core pixels: their part's flag
+        if any_far[rk[r]]:
+            f = far[cid[r]]
+            for p in range(rs[r], rs[r] + rl[r]):
+                out[p] = f
+    return n_far
 
 
-def silhouette_parts(kmap: np.ndarray, core: np.ndarray, z: np.ndarray, W: int, n_masks: int, behind: float) -> np.ndarray:
-    """(N,) bool per pixel: ``mapping.lift._behind_silhouette``'s flags for exclusive masks
-    (``kmap``: local mask index per pixel, -1 none; ``core``: pixels off the depth edges;
-    ``z``: the depth, float32 or float64)."""
-    is32 = z.dtype == np.float32
-    return _silhouette_parts(np.ascontiguousarray(kmap, np.int64), np.ascontiguousarray(core, np.bool_),
-                             np.ascontiguousarray(z, np.float64), int(W), int(n_masks), float(behind), bool(is32))
+def silhouette_flags(trk: np.ndarray, surv: np.ndarray, d: np.ndarray, dil: np.ndarray | None, jump: float,
+                     behind: float) -> np.ndarray:
+    """(H, W) bool: ``mapping.lift._behind_silhouette``'s flags of exclusive masks per pixel
+    (``trk`` (H * W,) int32 track index of each pixel's mask, -1 none; ``surv`` (H, W) the
+    valid pixels; ``d`` (H, W) depth, float32 or float64; ``dil`` (H, W) bool or None: with
+    noisy depth, the pixels within a pixel of a step of the median depth), computed over the
+    runs of pixels off the depth edges (the edges found on the fly, float32 as
+    ``_depth_edges``)."""
+    H, W = d.shape
+    out = np.zeros(H * W, np.bool_)
+    if len(trk):
+        _silhouette_runs(np.ascontiguousarray(trk, np.int32), np.ascontiguousarray(surv, np.bool_).reshape(-1),
+                         np.ascontiguousarray(d).reshape(-1),
+                         np.zeros(0, np.bool_) if dil is None else np.ascontiguousarray(dil, np.bool_).reshape(-1),
+                         H, W, np.float32(jump), int(trk.max()) + 1, float(behind), d.dtype == np.float32, out,
+                         *_SILHOUETTE.get(H * W))
+    return out.reshape(H, W)
+
+
+class _SilhouetteScratch(threading.local):
+    """Per-thread (N,) scratch of :func:`silhouette_flags` (runs, union find, core pixels, the
+    main parts' depths), reused from frame to frame: fresh pages of several MB per frame cost
+    more than the pass itself."""
+
+    def __init__(self) -> None:
+        self.N = -1
+
+    def get(self, N: int):
+        if N > self.N:
+            self.N = N
+            self.bufs = (np.empty(N, np.int64), np.empty(N, np.int32), np.empty(N, np.int32), np.empty(N, np.int32),
+                         np.empty(N, np.bool_), np.empty(N, np.float64))
+        return self.bufs
+
+
+_SILHOUETTE = _SilhouetteScratch()
 
 
 # --------------------------------------------------------------------------------------------

@@ -352,6 +352,23 @@ def _relative_depth_noise(d: np.ndarray, valid: np.ndarray) -> float:
     return float(np.median(lap) / (0.6745 * np.sqrt(6.0)))
 
 
+def _silhouette_thresholds(d, valid, jump):
+    """``(behind, steps)`` of :func:`_behind_silhouette`: the relative depth beyond which a part
+    is behind (``jump``, or the depth's noise where larger) and, with noisy depth, (H, W) bool
+    the pixels within a pixel of a step of the 5x5 median depth (the only edges that count;
+    None otherwise)."""
+    import cv2
+
+    noise = 3.0 * np.sqrt(2.0) * _relative_depth_noise(d, valid)
+    behind = max(jump, noise)  # a part (or cut pixel) is behind only beyond the noise too
+    if noise <= jump:
+        return behind, None
+    # noisy depth: keep only the raw steps within a pixel of a step of the median depth
+    ds = cv2.medianBlur(np.where(valid, d, 0).astype(np.float32), 5)
+    steps = _depth_edges(ds, valid & (ds > 0), jump)
+    return behind, cv2.dilate(steps.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+
 def _behind_silhouette(d, valid, mpix, mk, W, jump, kernel: str = "auto"):
     """(P,) bool over the (pixel, mask) pairs: the pixel lies in a part of its mask that is cut
     off from the mask's largest part by depth discontinuities and lies behind it (median depth
@@ -364,35 +381,28 @@ def _behind_silhouette(d, valid, mpix, mk, W, jump, kernel: str = "auto"):
     face-on surface into pieces at thresholds near 1 %, while real steps survive a median.
 
     ``kernel``: ``"numpy"`` (the reference: one ``cv2.connectedComponents`` per mask), ``"numba"``
-    (:func:`mapping.kernels.silhouette_parts`: one union-find pass over the frame, same flags;
-    exclusive masks only, overlapping ones take the reference) or ``"auto"`` (numba when it
-    imports)."""
+    (:func:`mapping.kernels.silhouette_flags`: one union-find pass over the runs of the frame's
+    pixels, same flags; exclusive masks only, overlapping ones take the reference) or ``"auto"``
+    (numba when it imports)."""
     import cv2
 
     out = np.zeros(len(mpix), dtype=bool)
     if len(mpix) == 0:
         return out
-    edge = _depth_edges(d, valid, jump)
-    noise = 3.0 * np.sqrt(2.0) * _relative_depth_noise(d, valid)
-    behind = max(jump, noise)  # a part (or cut pixel) is behind only beyond the noise too
-    if noise > jump:
-        # noisy depth: keep only the raw steps within a pixel of a step of the median depth
-        ds = cv2.medianBlur(np.where(valid, d, 0).astype(np.float32), 5)
-        steps = _depth_edges(ds, valid & (ds > 0), jump)
-        edge &= cv2.dilate(steps.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    df = d.reshape(-1)
-    ef = edge.reshape(-1)
+    behind, steps = _silhouette_thresholds(d, valid, jump)
     if kernel != "numpy":
         from mapping import kernels
 
         if kernels.available():
-            kmap = np.full(df.shape[0], -1, np.int64)
-            uk = np.flatnonzero(np.bincount(mk))  # (track indices: small, so no sort)
-            local = np.full(int(uk[-1]) + 1, -1, np.int64)
-            local[uk] = np.arange(len(uk))
-            kmap[mpix] = local[mk]
-            if np.count_nonzero(kmap >= 0) == len(mpix):  # exclusive masks
-                return kernels.silhouette_parts(kmap, ~ef, df, W, len(uk), behind)[mpix]
+            trk = np.full(d.size, -1, np.int32)
+            trk[mpix] = mk
+            if np.count_nonzero(trk >= 0) == len(mpix):  # exclusive masks
+                return kernels.silhouette_flags(trk, valid, d, steps, jump, behind).reshape(-1)[mpix]
+    edge = _depth_edges(d, valid, jump)
+    if steps is not None:
+        edge &= steps
+    df = d.reshape(-1)
+    ef = edge.reshape(-1)
     order = np.argsort(mk, kind="stable")
     ks = mk[order]
     starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
@@ -601,6 +611,12 @@ def _bleeds_past_silhouette(fr: _FrameData):
         jump = float(cfg.mask_silhouette_jump)
     else:  # in pixel footprints: slope * z / f
         jump = float(cfg.mask_silhouette_slope) / (0.5 * float(fr.K[0, 0] + fr.K[1, 1]))
+    from mapping import kernels
+
+    trk = fr.track_map()
+    if trk is not None and kernels.available():  # exclusive masks: the compiled pass, per pixel
+        behind, steps = _silhouette_thresholds(fr.d, fr.surviving, jump)
+        return kernels.silhouette_flags(trk, fr.surviving, fr.d, steps, jump, behind)
     return fr.pixel_flags(_behind_silhouette(fr.d, fr.surviving, fr.mpix, fr.mk, fr.W, jump))
 
 

@@ -341,18 +341,20 @@ def test_pair_table_matches_the_sorted_table_over_consolidations(flush):
 
 
 @needs_numba
-@pytest.mark.parametrize("seed,noise", [(0, 0.0), (1, 0.0), (2, 0.004)])
-def test_silhouette_kernel_matches_numpy(seed, noise):
+@pytest.mark.parametrize("seed,noise,dtype", [(0, 0.0, np.float32), (1, 0.0, np.float32), (2, 0.004, np.float32),
+                                              (3, 0.0, np.float64), (4, 0.004, np.float64)])
+def test_silhouette_kernel_matches_numpy(seed, noise, dtype):
     # random blocky depth (steps), exclusive masks that bleed across the steps (several parts
     # each, some in front, some behind, equal-size ties), invalid pixels; noisy depth takes the
-    # median-step path. The union-find kernel flags the same (pixel, mask) pairs as one
-    # cv2.connectedComponents per mask
+    # median-step path; float32 and float64 depth. The union-find kernel over the pixel runs
+    # flags the same (pixel, mask) pairs as one cv2.connectedComponents per mask
     from mapping.lift import _behind_silhouette
 
     rng = np.random.default_rng(seed)
     H, W = 60, 80
     d = np.kron(rng.uniform(1.0, 3.0, (6, 8)), np.ones((10, 10))).astype(np.float32)
     d *= (1 + noise * rng.normal(size=d.shape)).astype(np.float32)
+    d = d.astype(dtype) * (1 + 1e-9 * rng.normal(size=d.shape)) if dtype == np.float64 else d
     valid = rng.random((H, W)) > 0.03
     lab = np.kron(rng.integers(0, 5, (12, 16)), np.ones((5, 5), np.int64))
     lab[rng.random((H, W)) < 0.02] = 0
