@@ -121,6 +121,27 @@ def oriented_box(points: np.ndarray) -> OrientedBox:
     return _box(P, P.mean(axis=0))
 
 
+#: rows per piece of an (N, 3) @ (3, 3) product: OpenBLAS runs a product of up to 2^18
+#: multiply-adds on the calling thread; a larger one on its worker threads, which on these skinny
+#: products cost far more than they save (a 230 k-point box: 1.9 ms on one thread, 60 ms on two
+#: of a loaded 2-core machine). A multiple of OpenBLAS's row blocks, so every row is computed by
+#: the same kernel as in one product (OpenBLAS splits the rows, not the sums: the same bits).
+_PRODUCT_ROWS = 1 << 13
+
+
+def _rows_product(Q: np.ndarray, V: np.ndarray) -> np.ndarray:
+    """``Q @ V`` for (N, 3) ``Q`` and (3, 3) ``V``, in pieces of :data:`_PRODUCT_ROWS` rows (the
+    last one takes the remainder: a product of a few rows is not a matrix product to numpy)."""
+    n, P = len(Q), _PRODUCT_ROWS
+    if n < 2 * P:
+        return Q @ V
+    out = np.empty((n, V.shape[1]), np.result_type(Q, V))
+    starts = list(range(0, n - P + 1, P))
+    for a, b in zip(starts, starts[1:] + [n]):
+        np.matmul(Q[a:b], V, out=out[a:b])
+    return out
+
+
 def _box(P: np.ndarray, mu: np.ndarray, minmax: Callable | None = None) -> OrientedBox:
     """:func:`oriented_box` of the non-empty points ``P`` (float32 or float64: float64 arithmetic
     either way) with their mean ``mu``; ``minmax(L)``: the column minima and maxima of ``L``
@@ -138,10 +159,33 @@ def _box(P: np.ndarray, mu: np.ndarray, minmax: Callable | None = None) -> Orien
             V[:, j] = -V[:, j]
     if np.linalg.det(V) < 0:
         V[:, 2] = -V[:, 2]
-    L = Q @ V
+    L = _rows_product(Q, V)
     lo, hi = (L.min(axis=0), L.max(axis=0)) if minmax is None else minmax(L)
     center = mu + V @ ((lo + hi) / 2)
     return OrientedBox(center, V, hi - lo)
+
+
+def stable_order(key: np.ndarray) -> np.ndarray:
+    """``np.argsort(key, kind="stable")`` of a 1-D int array (the same permutation: a stable
+    sort's is unique), by numpy's 16-bit radix sort when the keys fit after clamping: keys at
+    or above 2^16 - 1 are only allowed as one shared largest value (``np.iinfo(int64).max``-style
+    "last" markers), which maps to 2^16 - 1."""
+    key = np.asarray(key)
+    if len(key) and key.dtype.kind in "iu":
+        lo = key.min()
+        big = key >= 0xFFFF
+        if lo >= 0 and (not big.any() or (key[big] == key.max()).all()):
+            k16 = np.where(big, 0xFFFF, key).astype(np.uint16)
+            return np.argsort(k16, kind="stable")
+    return np.argsort(key, kind="stable")
+
+
+def _sorted_runs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(x, return_index=True, return_counts=True)`` of a sorted 1-D array (no sort)."""
+    if not len(x):
+        return x.copy(), np.zeros(0, np.intp), np.zeros(0, np.intp)
+    st = np.flatnonzero(np.r_[True, x[1:] != x[:-1]])
+    return x[st], st, np.diff(np.r_[st, len(x)])
 
 
 def _run_stats(xyz: np.ndarray, offsets: np.ndarray):
@@ -446,16 +490,16 @@ class InstanceMap:
         score = np.asarray(score, dtype=np.float32)
         check_shape("score", score, (M,))
         # packed order: objects by id, unassigned last (stable inside each group)
-        sort_key = np.where(inst > 0, inst, np.iinfo(np.int64).max)
-        order = np.argsort(sort_key, kind="stable")
-        xyz, rgb, inst, score = xyz[order], rgb[order], inst[order], score[order]
+        order = stable_order(np.where(inst > 0, inst, np.iinfo(np.int64).max))
+        # (N, 3) rows gathered with np.take: fancy indexing of 2-D arrays is ~3x slower
+        xyz, rgb, inst, score = np.take(xyz, order, axis=0), np.take(rgb, order, axis=0), inst[order], score[order]
         attrs = {}
         for k, a in (point_attrs or {}).items():
             a = np.asarray(a)
             if len(a) != M:
                 raise ValueError(f"point_attrs[{k!r}] has {len(a)} entries, expected {M}")
             attrs[k] = a[order]
-        ids, starts, counts = np.unique(inst[inst > 0], return_index=True, return_counts=True)
+        ids, starts, counts = _sorted_runs(inst[: int(np.count_nonzero(inst > 0))])  # objects first, sorted
         offsets = np.concatenate([starts, [int(counts.sum())]]).astype(np.int64) if len(ids) else np.zeros(1, np.int64)
         objects = []
         stats, minmax = _run_stats(xyz, offsets)

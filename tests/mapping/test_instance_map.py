@@ -117,3 +117,25 @@ def test_voxel_iou():
     # negative coordinates floor correctly
     assert voxel_iou([[-0.01, 0, 0]], [[-0.09, 0.0, 0.0]], vs) == 1.0
     assert voxel_iou([[-0.01, 0, 0]], [[0.01, 0.0, 0.0]], vs) == 0.0
+
+
+def test_stable_order_is_numpys_stable_argsort():
+    from mapping.instance_map import stable_order
+
+    rng = np.random.default_rng(3)
+    big = np.iinfo(np.int64).max
+    for keys in (rng.integers(1, 150, 5000), np.where(rng.random(5000) < 0.3, big, rng.integers(1, 150, 5000)),
+                 rng.integers(0, 0xFFFF, 5000), np.r_[rng.integers(1, 70000, 50), [big, big]],  # ids past 16 bits
+                 rng.integers(-3, 5, 100), np.zeros(0, np.int64), np.full(7, big)):
+        keys = np.asarray(keys, np.int64)
+        np.testing.assert_array_equal(stable_order(keys), np.argsort(keys, kind="stable"))
+
+
+def test_rows_product_same_bits_as_one_product():
+    from mapping.instance_map import _PRODUCT_ROWS, _rows_product
+
+    rng = np.random.default_rng(4)
+    for n in (5, 2 * _PRODUCT_ROWS - 1, 2 * _PRODUCT_ROWS, 2 * _PRODUCT_ROWS + 1, 3 * _PRODUCT_ROWS + 17, 100_003):
+        Q = (rng.random((n, 3)) - 0.5) * 7.0
+        V = np.linalg.eigh(Q.T @ Q)[1][:, ::-1]  # a reversed view, as in the boxes
+        np.testing.assert_array_equal(_rows_product(Q, V), Q @ V)
