@@ -51,7 +51,7 @@ import numpy as np
 
 from mapping.associate import associate_masks, cooccurrence, overlap_scores, union_find_merge
 from mapping.config import FuseConfig, LiftConfig
-from mapping.instance_map import InstanceMap
+from mapping.instance_map import InstanceMap, stable_order
 from mapping.lift import FramePixels, LiftedPoints, lift_frames
 from mapping.missed import against_label, extend_unopposed
 from samv3d.scene import Cameras, Frames, Geometry, Tracks
@@ -852,6 +852,33 @@ def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
     return out
 
 
+class _Neighbours:
+    """:func:`_neighbour_ids` that keeps the table of its first query (sorted unique voxels) and
+    reads later queries of those voxels from it: the growth's later passes ask about voxels of
+    its first, the part offsets about voxels of the majority filter (the same ids either way)."""
+
+    def __init__(self, acc: "VoxelVotes") -> None:
+        self.acc = acc
+        self.vox: np.ndarray | None = None
+        self.nb: np.ndarray | None = None
+
+    def __call__(self, vox: np.ndarray) -> np.ndarray:
+        vox = np.asarray(vox, np.int64)
+        if self.vox is None:
+            nb = _neighbour_ids(self.acc, vox)
+            if len(vox) and bool((vox[1:] > vox[:-1]).all()):
+                self.vox, self.nb = vox, nb
+            return nb
+        pos = np.minimum(np.searchsorted(self.vox, vox), len(self.vox) - 1)
+        hit = self.vox[pos] == vox
+        if hit.all():
+            return self.nb[pos]
+        out = np.empty((len(vox), 26), np.int64)
+        out[hit] = self.nb[pos[hit]]
+        out[~hit] = _neighbour_ids(self.acc, vox[~hit])
+        return out
+
+
 def _owner_centroids(iv, iP, win_row, vsum, kernel: str = "numpy") -> np.ndarray:
     """(V, 3) centroid of each voxel's *owner*: the winning instance's points, else its points
     outside every instance row (the background part); NaN where the owner has no points.
@@ -871,17 +898,18 @@ def _owner_centroids(iv, iP, win_row, vsum, kernel: str = "numpy") -> np.ndarray
 
 
 def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.ndarray, want: np.ndarray,
-                   query: np.ndarray) -> np.ndarray:
+                   query: np.ndarray, neighbours=None) -> np.ndarray:
     """Distance of points ``query`` (C, 3) from a local surface plane near voxels ``vox`` (C,).
 
     The plane is fitted (PCA) through the centroids ``cen`` (V, 3; NaN = none) of voxel ``vox``
     itself and of its 26 neighbours labelled ``want`` (C,) in ``lab``; the result is ``nan`` where
     no plane fits (fewer than 5 centroids, or an edge or corner: the smallest eigenvalue above a
-    quarter of the middle one). Conventions: world coordinates, geometry units.
+    quarter of the middle one). Conventions: world coordinates, geometry units. ``neighbours``:
+    the look-up of the 26 neighbours (default :func:`_neighbour_ids`).
     """
     if len(vox) == 0:
         return np.zeros(0)
-    nb = np.concatenate([vox[:, None], _neighbour_ids(acc, vox)], axis=1)  # (C, 27)
+    nb = np.concatenate([vox[:, None], (neighbours or (lambda v: _neighbour_ids(acc, v)))(vox)], axis=1)  # (C, 27)
     if acc.kernel == "numba":  # the moments compiled (same bits), the eigen solve where a plane can fit
         cnt, mean, cov = _kernels().plane_moments(nb, cen, lab, want)
         out = np.full(len(vox), np.nan)
@@ -911,7 +939,7 @@ def _sorted_unique(x: np.ndarray) -> np.ndarray:
     return x[np.r_[True, x[1:] != x[:-1]]] if len(x) else x
 
 
-def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
+def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority, neighbours=None):
     """3D majority hole filling over the observed-voxel graph (26-neighbourhood).
 
     An unassigned (or differently labelled) voxel with instance votes takes object label ``L``
@@ -922,10 +950,11 @@ def _mode_filter(acc, iv, ic, lab, win_row, iterations, majority):
     weakly supported object voxels also erodes true object rims with exact masks).
     Only voxels with a vote for a label other than their own are visited: the others cannot
     change (a voxel only takes a label it has votes for), so the result is the same as visiting
-    every voxel. Returns new labels and winner rows, and a count.
+    every voxel. Returns new labels and winner rows, and a count. ``neighbours``: the look-up of
+    the 26 neighbours (default :func:`_neighbour_ids`).
     """
     cand = _sorted_unique(iv[ic != lab[iv]])
-    nb = _neighbour_ids(acc, cand)
+    nb = (neighbours or (lambda v: _neighbour_ids(acc, v)))(cand)
     if acc.kernel == "numba":  # the iterations compiled (same labels and rows)
         lab, win_row = np.ascontiguousarray(lab, np.int64), np.ascontiguousarray(win_row, np.int64)
         filled = _kernels().mode_filter(nb, cand, lab, win_row, iv, ic, len(lab), iterations, majority)
@@ -1158,12 +1187,13 @@ def _merge(n_vox: int, inst: InstanceRows, bg: BackgroundRows, n_groups: int, cf
 
 
 def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_final_track: np.ndarray,
-           n_groups: int, cfg: FuseConfig, frep: dict, vsum: np.ndarray) -> Winners:
+           n_groups: int, cfg: FuseConfig, frep: dict, vsum: np.ndarray, neighbours=None) -> Winners:
     """Step 4: the winning instance of every voxel (:func:`_winners`), then the 3D majority
     hole filling (:func:`_mode_filter`), then objects extended over unopposed voxels of their
     surface (``mapping.missed``). ``group_of_final_track``: (K,) the (merged) group of each
     track, to know which background votes count against which group; ``vsum``: (7, V)
-    per-voxel sums (x y z r g b points)."""
+    per-voxel sums (x y z r g b points); ``neighbours``: the majority filter's look-up of the 26
+    neighbours (a :class:`_Neighbours`, kept for :func:`_parts`)."""
     n_sig = len(acc.signatures)
     member = np.ones((n_sig + 1, n_groups + 1), dtype=bool)  # last row: collapsed "any" votes
     if cfg.presence_aware_background:
@@ -1175,7 +1205,7 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
     win = _winners(inst, bg, member, acc.n, cfg.vote_threshold, acc.kernel)
     if cfg.smooth_iterations > 0 and len(inst.vox):
         lab, row, frep["smoothed"] = _mode_filter(acc, inst.vox, inst.code, win.label, win.row,
-                                                 int(cfg.smooth_iterations), float(cfg.smooth_majority))
+                                                 int(cfg.smooth_iterations), float(cfg.smooth_majority), neighbours)
         on = row >= 0
         r_on = row[on]
         win.score[on] = win.row_share[r_on]
@@ -1193,7 +1223,7 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
                 member[sidx, group_of_final_track[t] + 1] = False
         win = win.owners(inst, vsum, acc.kernel)
         lab, grown, frep["grown"] = extend_unopposed(
-            win.label, lambda v: _neighbour_ids(acc, v), win.owner_centroids, opposed,
+            win.label, _Neighbours(acc), win.owner_centroids, opposed,
             lambda v, c: against_label(bg.vox, bg.sig, bg.weight, member, v, c),
             acc.voxel_size, int(cfg.grow_iterations), acc.kernel)
         win.score[grown] = 0.0
@@ -1202,11 +1232,12 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
 
 
 def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray, cfg: FuseConfig,
-           frep: dict) -> MapPoints:
+           frep: dict, neighbours=None) -> MapPoints:
     """Step 5: the map's points: the winner of each voxel, minority instances whose share passes
     ``part_share`` (seen in ``part_min_views`` frames) or that lie off the surface owning the
     voxel (``part_offset_voxels``), and the rest of the voxel's points as an unassigned point
-    when it is substantial. ``vsum``: (7, V) per-voxel sums (x y z r g b points)."""
+    when it is substantial. ``vsum``: (7, V) per-voxel sums (x y z r g b points); ``neighbours``:
+    the look-up of the 26 neighbours (:func:`_label`'s)."""
     iv, ic, iP = inst.vox, inst.code, inst.payload
     iw = iP[0]
     n_vox = acc.n
@@ -1223,7 +1254,7 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
         win = win.owners(inst, vsum, acc.kernel)  # (the growth changes labels, not the winning rows)
         own_c = win.owner_centroids
         cv = iv[cand]
-        d = _plane_offsets(acc, own_c, win.label, cv, win.label[cv], (iP[1:4, cand] / iP[7, cand]).T)
+        d = _plane_offsets(acc, own_c, win.label, cv, win.label[cv], (iP[1:4, cand] / iP[7, cand]).T, neighbours)
         off = cand[d >= cfg.part_offset_voxels * float(acc.voxel_size)]
         part[off] = True
         frep["offset_parts"] = int(len(off))
@@ -1298,7 +1329,8 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
     size), per-object frames, scores and provenance."""
     e_grp = pts.group
     K = len(track_ids)
-    final = np.unique(e_grp[e_grp >= 0])
+    gsz = np.bincount(e_grp[e_grp >= 0], minlength=n_groups)  # groups are 0..n_groups-1
+    final = np.flatnonzero(gsz)  # np.unique of the groups, without a sort
     reps_all = [[] for _ in range(n_groups)]
     for g in range(n_groups):
         reps_all[int(merged_into[g])].extend(members[g])
@@ -1306,7 +1338,7 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
     if consistent and (len(track_ids) == 0 or track_ids.max() <= np.iinfo(np.int32).max):
         oid_of_group[final] = track_ids[final]  # group g == track g when consistent
     else:
-        sz = np.bincount(e_grp[e_grp >= 0], minlength=n_groups)[final]
+        sz = gsz[final]
         order = final[np.lexsort((final, -sz))]
         oid_of_group[order] = np.arange(1, len(order) + 1)
     instance = np.where(e_grp >= 0, oid_of_group[np.maximum(e_grp, 0)], -1)
@@ -1326,7 +1358,7 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
     # per-object np.sum over a run adds the same values in the same (pairwise) order as over
     # the boolean selection ``instance == o``, without a pass over all points per object
     on = np.flatnonzero(instance > 0)
-    srt = on[np.argsort(instance[on], kind="stable")]
+    srt = on[stable_order(instance[on])]
     ids_s = instance[srt]
     den_s, ww_s = pts.denominator[srt], pts.win_weight[srt]
     for g in final.tolist():
@@ -1429,8 +1461,9 @@ def fuse_points(
     merged_into, inst = _merge(n_vox, inst, bg, n_groups, cfg, frep, acc.kernel)
     vsum = np.empty((7, n_vox))  # C-ordered (a concatenation of the transposed columns is not: the kernels copied it)
     vsum[0:3], vsum[3:6], vsum[6] = acc.sum_xyz[:n_vox].T, acc.sum_rgb[:n_vox].T, acc.count[:n_vox]
-    win = _label(acc, inst, bg, merged_into[group_of_track], n_groups, cfg, frep, vsum)
-    pts = _parts(acc, inst, win, vsum, cfg, frep)
+    nbrs = _Neighbours(acc)  # the majority filter's candidates hold the part-offset candidates
+    win = _label(acc, inst, bg, merged_into[group_of_track], n_groups, cfg, frep, vsum, nbrs)
+    pts = _parts(acc, inst, win, vsum, cfg, frep, nbrs)
     pts, srep = _split(acc, pts, n_groups, cfg, frep)
     ids = _assign_ids(pts, n_groups, members, merged_into, track_ids, consistent, tf, srep)
     _masked_report(acc, pts, ids.instance, frep)
