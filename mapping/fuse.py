@@ -406,17 +406,16 @@ def reduce_frame(px: FramePixels, voxel_size: float, use_confidence: bool = True
                                  use_confidence, background_weight)
     if out is None:
         return _empty_votes()
-    M, c, near_groups, tracks_in, cb, lo, bits, kp, Sp, pair_vox, vstart, Sv, masked_v = out
+    M, c, near_groups, tracks_in, label, gk, Sp, pair_vox, Sv, masked_v = out
     counts = None
     if len(tracks_in):
         counts = np.stack([tracks_in, np.full(len(tracks_in), px.frame), c[tracks_in]], axis=1).astype(np.int64)
-    F = len(near_groups)
     near = None
     if near_groups[-1] > 0:  # near misses: one background group per near-miss track (and frame)
         near = [int(g) - 1 for g in near_groups]
-    lc = kp & ((1 << cb) - 1)
-    return _frame_votes(M, counts, [tracks_in.astype(np.int64)] * F, near, F, tracks_in, cb, lo, bits, kp >> cb, lc,
-                        lc >= F, Sp, pair_vox, vstart, Sv, masked_v)
+    # (the labels, voxel keys and pair rows of _frame_votes made in the kernel)
+    return FrameVotes(M, counts, [tracks_in.astype(np.int64)] * len(near_groups), gk, masked_v, Sv, pair_vox, label, Sp,
+                      near)
 
 
 class VoxelVotes:
@@ -537,7 +536,6 @@ class VoxelVotes:
             self.track_frame_counts.append(r.track_frame_counts)
         near = r.near if r.near is not None else [-1] * len(r.present)
         sids = np.array([self._signature(p, n) for p, n in zip(r.present, near)], np.int64)
-        pcode = np.where(r.pair_label > 0, r.pair_label, BG_FLAG | sids[np.maximum(-1 - r.pair_label, 0)])
         Sv = r.voxel_sums
         if self.pairs is not None and self.n_frames == 1:
             # the chunk fills up to flush_rows before its first fold whatever the scene: room
@@ -558,9 +556,10 @@ class VoxelVotes:
             self.sum_conf[ids] += Sv[7]
             self.masked[ids] += np.rint(r.masked).astype(np.int32)
             self.count[ids] += np.rint(Sv[8]).astype(np.int32)
-        if self.pairs is not None:
-            self.pairs.add(ids[r.pair_voxel], pcode, r.pair_sums, self.n)
+        if self.pairs is not None:  # (the codes made in the kernel)
+            self.pairs.add_frame(ids, r.pair_voxel, r.pair_label, sids, r.pair_sums, self.n)
         else:
+            pcode = np.where(r.pair_label > 0, r.pair_label, BG_FLAG | sids[np.maximum(-1 - r.pair_label, 0)])
             self._vk.append((ids[r.pair_voxel] << _CODE_BITS) | pcode)
             self._vw.append(r.pair_sums)
         self._buffered += r.pair_sums.shape[1]

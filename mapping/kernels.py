@@ -645,11 +645,11 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
     masks); ``near`` (H, W) int32 near-miss tracks or None; ``rgb`` (H, W, 3) uint8 or None
     (grey); ``weight`` (H, W) float32 or None (1); ``scores`` (K,) float32.
 
-    Returns None for a frame with no kept pixel, else ``(M, counts, near_groups, tracks_in, cb,
-    lo, bits, kp, Sp, pair_vox, vstart, Sv, masked)``: the points, (K,) points per track, the
-    sorted near-miss tracks + 1 of the background groups, the tracks with points, the label
-    code bits, the lowest voxel and the per-axis bits of the local keys, then
-    :func:`reduce_pairs`' arrays.
+    Returns None for a frame with no kept pixel, else ``(M, counts, near_groups, tracks_in,
+    label, voxel_keys, Sp, pair_vox, Sv, masked)``: the points, (K,) points per track, the
+    sorted near-miss tracks + 1 of the background groups, the tracks with points, then the
+    ``mapping.fuse.FrameVotes`` arrays (``pair_label``, ``voxel_keys``, ``pair_sums``,
+    ``pair_voxel``, ``voxel_sums``, ``masked``).
     """
     H, W = keep.shape
     keep = np.ascontiguousarray(keep).reshape(-1)
@@ -705,10 +705,43 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
         order = np.argsort(key)  # unique keys: every sort gives this order
         kp = key[order]
         Sp, pair_vox, vstart, Sv, masked = _voxel_sums(kp, S, order, int(cb), int(F))
+        label, gk, ok = _frame_labels(kp, vstart, int(cb), int(F), tracks_in, lo, by, bz, Sp)
+        if not ok:
+            raise ValueError("voxel coordinates exceed +-2^20 voxels per axis: the voxel size is too small for this scene")
         # the pair sums as a (9, P) view of (P, 9) rows: PairTable.add reads a pair's sums together
-        return (M, counts, near_groups, tracks_in, cb, lo, bits, kp, Sp.T, pair_vox, vstart, Sv, masked)
+        return (M, counts, near_groups, tracks_in, label, gk, Sp.T, pair_vox, Sv, masked)
     finally:
         _frame_reset(ht, us, S, n)
+
+
+@_njit
+def _frame_labels(kp, vstart, cb, F, tracks_in, lo, by, bz, Sp):
+    # what mapping.fuse._frame_votes derives from the sorted local pair keys, in one pass: per
+    # pair its label (track k + 1 for code F + i of tracks_in[i] = k, -1 - i for background
+    # group i) and its last two sums made (points, views = 1); per voxel its world key as
+    # fuse.pack_keys packs it (21 bits per axis, x major), False when out of the +-2^20 range
+    P = len(kp)
+    V = len(vstart)
+    lcm = (np.int64(1) << cb) - 1
+    label = np.empty(P, np.int64)
+    for i in range(P):
+        lc = kp[i] & lcm
+        label[i] = tracks_in[lc - F] + 1 if lc >= F else -1 - lc
+        Sp[i, 7] = Sp[i, 8]
+        Sp[i, 8] = 1.0
+    gk = np.empty(V, np.int64)
+    my = (np.int64(1) << by) - 1
+    mz = (np.int64(1) << bz) - 1
+    ok = True
+    for v in range(V):
+        kv = kp[vstart[v]] >> cb
+        x = (kv >> (by + bz)) + lo[0] + 1048576
+        y = ((kv >> bz) & my) + lo[1] + 1048576
+        z = (kv & mz) + lo[2] + 1048576
+        if min(x, y, z) < 0 or max(x, y, z) > 0x1FFFFF:
+            ok = False
+        gk[v] = (x << 42) | (y << 21) | z
+    return label, gk, ok
 
 
 @_njit
@@ -903,9 +936,31 @@ def _pt_find(ht, shift, k):
 def _pt_add(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, code, WT):
     # rows (vid, code) of one batch (unique) += WT (P, 9) into the chunk accumulator C, each
     # key's chunk sum from 0.0 in batch order (as the buffered rows' stable-sort reduction)
-    for i in range(len(vid)):
-        v = vid[i]
-        k = (v << _CODE_BITS) | code[i]
+    return _pt_add_rows(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, vid, WT, code, code, code)
+
+
+@_njit
+def _pt_add_frame(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, ids, pair_vox, label, sids, WT):
+    # _pt_add of a mapping.fuse.FrameVotes: row i's voxel ids[pair_vox[i]], its code the label
+    # (> 0: a track) or _BG_FLAG | the signature id sids[-1 - label] of its background group
+    return _pt_add_rows(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, ids, pair_vox, WT, label, sids,
+                        np.zeros(0, np.int64))
+
+
+@_njit
+def _pt_add_rows(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, ids, pair_vox, WT, label, sids, code):
+    # the rows of _pt_add (``code`` given: voxel ids[i], code code[i]; ``pair_vox`` only counts
+    # them) or of _pt_add_frame
+    has_code = len(code) > 0
+    for i in range(len(pair_vox)):
+        if has_code:
+            v = ids[i]
+            c0 = code[i]
+        else:
+            v = ids[pair_vox[i]]
+            lb = label[i]
+            c0 = lb if lb > 0 else (_BG_FLAG | sids[max(-1 - lb, 0)])
+        k = (v << _CODE_BITS) | c0
         h = _pt_find(ht, shift, k)
         if ht[h, 0] == 0:
             ht[h, 0] = k
@@ -1245,6 +1300,20 @@ class PairTable:
         self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cpos, self.cslot,
                                   self.T, self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
                                   np.ascontiguousarray(code, np.int64), WT)
+        self.used += self.n - n0
+
+    def add_frame(self, ids: np.ndarray, pair_vox: np.ndarray, label: np.ndarray, sids: np.ndarray, W: np.ndarray,
+                  n_vox: int) -> None:
+        """:meth:`add` of a frame's pairs (``mapping.fuse.FrameVotes``): voxel ``ids[pair_vox]``,
+        code the ``label`` when > 0 (a track), else ``_BG_FLAG | sids[-1 - label]``."""
+        P = len(pair_vox)
+        self._reserve(int(n_vox), P)
+        n0 = self.n
+        WT = np.ascontiguousarray(np.asarray(W, np.float64).T)
+        c = np.ascontiguousarray
+        self.n, self.nc = _pt_add_frame(self.ht, self.shift, self.key, self.nxt, self.head, self.cpos, self.cslot,
+                                        self.T, self.C, self.n, self.nc, c(ids, np.int64), c(pair_vox, np.int64),
+                                        c(label, np.int64), c(sids, np.int64), WT)
         self.used += self.n - n0
 
     def consolidate(self, n_vox: int, collapse: bool = True, keep_vox: np.ndarray | None = None) -> None:

@@ -506,6 +506,7 @@ class _FrameData:
             self.mpix, self.mk = np.zeros(0, np.int64), np.zeros(0, np.int32)
         self._code = None
         self._fit = None
+        self._fit_maps = None
         self._trk = None
         self._tracks = None
         self.surviving = self.valid  # pixels that passed the point filters (set by _apply_filters)
@@ -631,8 +632,20 @@ def _near_mask_boundary(fr: _FrameData):
 FIT_MARGIN = 2.0
 
 
+def _fit_maps(code: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_mask_fit`'s maps of a code map: ``near`` (H, W) the code dilated by ``r`` px
+    (Chebyshev; uncovered pixels take a mask within ``r`` px, the highest code) and ``dist``
+    (H, W) float32 the Chebyshev distance of a covered pixel to the nearest uncovered one (1 on
+    the mask's edge), clipped at ``r + 1``."""
+    import cv2
+
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    near = cv2.dilate(code, k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return near, np.minimum(cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3), r + 1)
+
+
 def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r: int,
-              kernel: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+              kernel: str = "auto", maps: tuple | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Which masks look eroded or dilated, over the local mask codes of ``code`` (index 0
     unused): ``(eroded (n + 1,) bool, dilation (n + 1,) int px, 0 when not dilated)``.
 
@@ -646,15 +659,11 @@ def _mask_fit(code: np.ndarray, d: np.ndarray, valid: np.ndarray, jump: float, r
     (an object on the table) count for none.
 
     ``kernel``: ``"numpy"`` (the reference), ``"numba"`` (:func:`mapping.kernels.fit_counts`:
-    the counts in one pass over the pixel pairs, same numbers) or ``"auto"``."""
-    import cv2
-
+    the counts in one pass over the pixel pairs, same numbers) or ``"auto"``. ``maps``:
+    :func:`_fit_maps` of ``code`` when already made."""
     jump = float(jump)  # (a Python float: float32 arithmetic with the float32 depth)
     n = int(code.max()) if code.size else 0
-    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    near = cv2.dilate(code, k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    # Chebyshev distance of a covered pixel to the nearest uncovered one (1 on the mask's edge)
-    dist = np.minimum(cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3), r + 1)
+    near, dist = _fit_maps(code, r) if maps is None else maps
     from mapping import kernels
 
     if kernel != "numpy" and kernels.available():
@@ -702,7 +711,8 @@ def _frame_mask_fit(fr: _FrameData):
     if fr._fit is None:
         slope = float(fr.cfg.mask_silhouette_slope) or 6.0
         jump = fr.cfg.mask_silhouette_jump or slope / (0.5 * float(fr.K[0, 0] + fr.K[1, 1]))
-        fr._fit = _mask_fit(fr.code_map(), fr.d, fr.valid, float(jump), r)
+        fr._fit_maps = _fit_maps(fr.code_map(), r)
+        fr._fit = _mask_fit(fr.code_map(), fr.d, fr.valid, float(jump), r, maps=fr._fit_maps)
     return fr._fit
 
 
@@ -712,11 +722,9 @@ def _dilated_rim(fr: _FrameData):
     fit = _frame_mask_fit(fr)
     if fit is None or not fit[1].any():
         return None
-    import cv2
-
     code = fr.code_map()
-    dist = cv2.distanceTransform((code > 0).astype(np.uint8), cv2.DIST_C, 3)
-    return (code > 0) & (dist <= fit[1][code.astype(np.int64)])
+    # (a dilation is at most mask_fit_px: the distance clipped at mask_fit_px + 1 compares alike)
+    return (code > 0) & (fr._fit_maps[1] <= fit[1][code.astype(np.int64)])
 
 
 def _near_masks(fr: _FrameData) -> np.ndarray | None:
@@ -724,14 +732,11 @@ def _near_masks(fr: _FrameData) -> np.ndarray | None:
     ``mask_fit_px`` (Chebyshev; the best-scored on top wins, as in the code map) that
     looks eroded (:func:`_eroded_masks`), else -1; None when off. Such a pixel is a *near miss*
     of that mask: an eroded mask leaves a rim of its object uncovered (``mapping.missed``)."""
-    import cv2
-
     fit = _frame_mask_fit(fr)
     if fit is None or not fit[0].any():
         return None
-    eroded, r, code = fit[0], _fit_radius(fr), fr.code_map()
-    near = cv2.dilate(code, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                      borderValue=0).astype(np.int64)
+    eroded, code = fit[0], fr.code_map()
+    near = fr._fit_maps[0].astype(np.int64)
     uk = fr.mask_tracks()
     sel = (code == 0) & (near > 0) & eroded[near]
     return np.where(sel, uk[np.maximum(near - 1, 0)], -1).astype(np.int32)
