@@ -1016,12 +1016,31 @@ def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int, kernel: str =
         raise ValueError("scene too large for the connectivity grid; increase voxel_size")
     cell = (((g[:, 0] << b[1]) | g[:, 1]) << b[2]) | g[:, 2]
     node_key = (L << sum(b)) | cell
-    nodes, inv = np.unique(node_key, return_inverse=True)
+    nodes, inv = _unique_inverse(node_key)
     if kernel == "numba":
         comp, ncomp = _kernels().node_components(nodes, b)
     else:
         comp, ncomp = _node_components(nodes, b)
     return _keep_largest(sel, L, inv, comp, ncomp, lab, rep)
+
+
+def _unique_inverse(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(k, return_inverse=True)`` of 1-D int64 keys ``k >= 0``: one ``np.sort`` of
+    ``k << b | index`` (numpy's vectorised sort of distinct values, no argsort; 44 -> ~20 ms on 0.8 M
+    keys) when key and index fit in 63 bits, else ``np.unique``. The unique keys and the inverse
+    do not depend on how the sort orders equal keys: the same arrays."""
+    n = len(k)
+    ib = _bits(n)
+    if n == 0 or int(k.min()) < 0 or _bits(int(k.max())) + ib > 63:
+        return np.unique(k, return_inverse=True)
+    s = np.sort((k << ib) | np.arange(n, dtype=np.int64))
+    ks = s >> ib
+    first = np.empty(n, bool)
+    first[0] = True
+    np.not_equal(ks[1:], ks[:-1], out=first[1:])
+    inv = np.empty(n, np.intp)
+    inv[s & ((1 << ib) - 1)] = np.cumsum(first) - 1
+    return ks[first], inv
 
 
 def _node_components(nodes: np.ndarray, b) -> tuple[np.ndarray, int]:

@@ -298,3 +298,17 @@ def test_fuse_config_rejects_bad_values(kw, msg):
     with pytest.raises(ValueError, match=msg):
         FuseConfig(**kw)
     assert FuseConfig(part_offset_voxels=None).part_offset_voxels is None
+
+
+def test_unique_inverse_is_numpys():
+    from mapping.fuse import _unique_inverse
+
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 2, 7, 1000, 50_000):
+        for hi in (3, 1 << 20, 1 << 44, 1 << 62):  # the last: key and index do not fit, np.unique's path
+            k = rng.integers(0, hi, n, dtype=np.int64)
+            u, inv = np.unique(k, return_inverse=True)
+            u2, inv2 = _unique_inverse(k)
+            assert u2.dtype == u.dtype and inv2.dtype == inv.dtype and inv2.shape == inv.shape
+            np.testing.assert_array_equal(u2, u)
+            np.testing.assert_array_equal(inv2, inv)
