@@ -53,6 +53,7 @@ from mapping.associate import associate_masks, cooccurrence, overlap_scores, uni
 from mapping.config import FuseConfig, LiftConfig
 from mapping.instance_map import InstanceMap, stable_order
 from mapping.lift import FramePixels, LiftedPoints, lift_frames
+from mapping import missed
 from mapping.missed import against_label, extend_unopposed
 from samv3d.scene import Cameras, Frames, Geometry, Tracks
 
@@ -913,6 +914,7 @@ def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.
         cnt, mean, cov = _kernels().plane_moments(nb, cen, lab, want)
         out = np.full(len(vox), np.nan)
         sel = np.flatnonzero(cnt >= 5)
+        sel = sel[~_surely_not_planar(cov[sel])]  # NaN there whatever the solve (~3 in 5 rows)
         if len(sel):
             evals, evecs = _kernels().eigh(cov[sel])  # numpy's, in pieces on the worker threads
             d = np.abs(np.einsum("ci,ci->c", query[sel] - mean[sel], evecs[:, :, 0]))
@@ -931,6 +933,36 @@ def _plane_offsets(acc: "VoxelVotes", cen: np.ndarray, lab: np.ndarray, vox: np.
     d = np.abs(np.einsum("ci,ci->c", query - mean, evecs[:, :, 0]))
     planar = (cnt >= 5) & (evals[:, 0] <= 0.25 * evals[:, 1])
     return np.where(planar, d, np.nan)
+
+
+def _surely_not_planar(cov: np.ndarray) -> np.ndarray:
+    """(C,) bool: the (C, 3, 3) covariances whose smallest eigenvalue surely exceeds a quarter of
+    the middle one (no plane for :func:`_plane_offsets`, whatever the eigen solve gives). A
+    closed-form estimate of the eigenvalues (Smith's) only picks a shift ``t`` between ``l1 / 4``
+    and ``l0``; Sylvester's law of inertia certifies ``l0 > t`` (``cov - t I`` positive definite)
+    and ``l1 < 4 t`` (``cov - 4 t I`` has two eigenvalues below 0), every minor clear of 0 by
+    ``1e-12 trace**k`` (``mapping.missed.shifted_minors``)."""
+    if not len(cov):
+        return np.zeros(0, bool)
+    a, d, f = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    q = (a + d + f) / 3
+    p1 = cov[:, 0, 1] ** 2 + cov[:, 0, 2] ** 2 + cov[:, 1, 2] ** 2
+    p = np.sqrt(((a - q) ** 2 + (d - q) ** 2 + (f - q) ** 2 + 2 * p1) / 6)
+    with np.errstate(all="ignore"):  # p = 0 (a multiple of I): NaN estimates, no row left out
+        r = np.clip(missed.shifted_minors(cov, q)[2] / p**3 / 2, -1.0, 1.0)  # det((cov - q I) / p) / 2
+        phi = np.arccos(r) / 3
+    l2 = q + 2 * p * np.cos(phi)
+    l0 = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    l1 = 3 * q - l0 - l2
+    t = (l0 + l1 / 4) / 2
+    m1, m2, m3, tr = missed.shifted_minors(cov, t)
+    eps = 1e-12
+    pd = (m1 > eps * tr) & (m2 > eps * tr**2) & (m3 > eps * tr**3)
+    n1, n2, n3, _ = missed.shifted_minors(cov, 4 * t)
+    clear = (np.abs(n1) > eps * tr) & (np.abs(n2) > eps * tr**2) & (np.abs(n3) > eps * tr**3)
+    sg = np.stack([np.ones_like(n1), np.sign(n1), np.sign(n2), np.sign(n3)])
+    below = (sg[1:] != sg[:-1]).sum(0)  # eigenvalues of cov below 4 t
+    return (l0 > l1 / 4) & (t > 0) & pd & clear & (below >= 2)
 
 
 def _sorted_unique(x: np.ndarray) -> np.ndarray:

@@ -106,14 +106,41 @@ def _flat(cen: np.ndarray, c: np.ndarray, nb: np.ndarray, use: np.ndarray, tol: 
     return (cnt >= MIN_SUPPORT) & (evals[:, 1] >= spread * spread) & (res <= tol) & (d <= tol)
 
 
+def shifted_minors(cov: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The leading principal minors of ``cov - t I`` for (C, 3, 3) symmetric ``cov`` and (C,)
+    shifts ``t``, and the traces of ``cov``. Their signs give the number of eigenvalues of
+    ``cov`` below ``t`` (Sylvester's law of inertia: the sign changes of ``1, m1, m2, m3``)
+    where none is near 0: the callers ask for ``|m_k| > 1e-12 trace**k``, far above the rounding
+    of the minors and of the covariance sums (~1e-15 trace**k)."""
+    a, b, c2 = cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2]
+    d, e, f = cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]
+    A, D, F = a - t, d - t, f - t
+    m2 = A * D - b * b
+    m3 = A * (D * F - e * e) - b * (b * F - e * c2) + c2 * (b * e - D * c2)
+    return A, m2, m3, a + d + f
+
+
+def _thick(cov: np.ndarray, tol: float) -> np.ndarray:
+    """(C,) bool: the (C, 3, 3) covariances whose smallest eigenvalue surely exceeds ``tol**2``,
+    so that :func:`_flat` is False there whatever the eigen solve gives: the mean square distance
+    of the centroids from any plane through their mean is at least that eigenvalue, so one of
+    them lies farther than ``tol``. Certified by Sylvester's criterion: ``cov - t I`` positive
+    definite (:func:`shifted_minors` all above their margins) with ``t = tol**2 + 1e-9 trace``."""
+    tr = np.trace(cov, axis1=1, axis2=2)
+    m1, m2, m3, tr = shifted_minors(cov, tol * tol + 1e-9 * tr)
+    return (m1 > 1e-12 * tr) & (m2 > 1e-12 * tr * tr) & (m3 > 1e-12 * tr * tr * tr)
+
+
 def _flat_compiled(cen, c, nb, use, tol, spread) -> np.ndarray:
     """:func:`_flat` with the moments and the plane test compiled (``mapping.kernels.flat_moments``,
     ``flat_within``: the same float64 operations in numpy's order) around numpy's eigen solve,
-    which runs only on the rows with ``MIN_SUPPORT`` neighbours (each matrix on its own: the same
-    bits on a subset); the plane test only where the patch is wide enough."""
+    which runs only on the rows with ``MIN_SUPPORT`` neighbours that :func:`_thick` does not rule
+    out (each matrix on its own: the same bits on a subset); the plane test only where the patch
+    is wide enough."""
     out = np.zeros(len(c), bool)
     cnt, mean, cov = _kernels().flat_moments(cen, nb, use)
     s = np.flatnonzero(cnt >= MIN_SUPPORT)
+    s = s[~_thick(cov[s], tol)]  # (about 3 in 4 of the rows on a real capture)
     if not len(s):
         return out
     evals, evecs = _kernels().eigh(cov[s])

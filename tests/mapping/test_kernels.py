@@ -512,3 +512,28 @@ def test_labelling_pieces_on_threads_give_the_same_map(synth_small, monkeypatch,
     for oa, ob in zip(a.objects, b.objects):
         np.testing.assert_array_equal(oa.obb.R, ob.obb.R)
         np.testing.assert_array_equal(oa.centroid, ob.centroid)
+
+
+def test_eigen_solve_skips_are_certain():
+    """The rows the compiled surface tests leave out of numpy's eigen solve (mapping.missed._thick,
+    mapping.fuse._surely_not_planar) are rows where its eigenvalues would fail the test anyway:
+    random covariances, and ones built on either side of the thresholds by 1e-12."""
+    from mapping.fuse import _surely_not_planar
+    from mapping.missed import _thick
+
+    rng = np.random.default_rng(7)
+    R = np.linalg.qr(rng.normal(size=(3000, 3, 3)))[0]
+    tol = 0.003
+    lam = np.sort(rng.random((3000, 3)) ** 3 * 1e-4, axis=1)
+    k = np.arange(3000) % 4
+    lam[k == 1, 0] = tol * tol * (1 + rng.choice([-1e-12, 1e-12, 0.0], (k == 1).sum()))
+    lam[k == 2, 0] = lam[k == 2, 1] / 4 * (1 + rng.choice([-1e-12, 1e-12, 0.0], (k == 2).sum()))
+    lam[k == 3, 1] = lam[k == 3, 0] * rng.choice([1.0, 1 + 1e-12, 1.5], (k == 3).sum())  # (near-)equal pairs
+    lam = np.sort(lam, axis=1)
+    cov = np.einsum("cij,cj,ckj->cik", R, lam, R)
+    cov = np.concatenate([cov, np.zeros((5, 3, 3)), np.tile(np.eye(3) * 1e-6, (5, 1, 1))])
+    w = np.linalg.eigh(cov)[0]
+    thick = _thick(cov, tol)
+    assert (w[thick, 0] > tol * tol).all() and 0.05 < thick.mean() < 0.9
+    flat = _surely_not_planar(cov)
+    assert (w[flat, 0] > 0.25 * w[flat, 1]).all() and 0.05 < flat.mean() < 0.9
