@@ -27,6 +27,15 @@ def _subsample_cells(cells: np.ndarray, keep_every: int) -> np.ndarray:
     return (h % np.uint64(keep_every)) == 0
 
 
+def _lex_sorted(cells: np.ndarray, labels: np.ndarray) -> bool:
+    """Whether the rows are sorted by cell, then label (``np.lexsort((labels, cells))`` would
+    give the identity)."""
+    if len(cells) < 2:
+        return True
+    c0, c1 = cells[:-1], cells[1:]
+    return bool(((c1 > c0) | ((c1 == c0) & (labels[1:] >= labels[:-1]))).all())
+
+
 def cooccurrence(cells: np.ndarray, labels: np.ndarray, max_pairs: int = 20_000_000):
     """Pairwise intersections of label supports.
 
@@ -51,8 +60,9 @@ def cooccurrence(cells: np.ndarray, labels: np.ndarray, max_pairs: int = 20_000_
     labels = np.asarray(labels, dtype=np.int64)
     if cells.shape != labels.shape or cells.ndim != 1:
         raise ValueError(f"cells and labels must be (R,) arrays, got {cells.shape} and {labels.shape}")
-    order = np.lexsort((labels, cells))
-    cells, labels = cells[order], labels[order]
+    if not _lex_sorted(cells, labels):  # (fusion's support rows come sorted: lexsort's identity)
+        order = np.lexsort((labels, cells))
+        cells, labels = cells[order], labels[order]
     sample = 1
     while True:
         if len(cells):
@@ -66,7 +76,12 @@ def cooccurrence(cells: np.ndarray, labels: np.ndarray, max_pairs: int = 20_000_
         sample *= max(2, int(np.ceil(n_pairs / max_pairs)))
         keep = _subsample_cells(cells, sample)
         cells, labels = cells[keep], labels[keep]
-    ul, cnt = np.unique(labels, return_counts=True)
+    if len(labels) and 0 <= labels.min() and labels.max() < 4 * len(labels) + 1024:  # np.unique's counts, no sort
+        cnt = np.bincount(labels)
+        ul = np.flatnonzero(cnt)
+        cnt = cnt[ul]
+    else:
+        ul, cnt = np.unique(labels, return_counts=True)
     sizes = dict(zip(ul.tolist(), cnt.tolist()))
     if n_pairs == 0:
         z = np.zeros(0, np.int64)

@@ -65,3 +65,20 @@ def test_associate_masks_groups_and_orders_by_size():
     group, rep = associate_masks(r[:, 0], r[:, 1], 6, [{0}, {0}, {1}, {1}, {2}, {2}], threshold=0.5)
     assert group.tolist() == [1, 0, 1, 0, 1, 0]
     assert rep["groups"] == 2
+
+
+def test_cooccurrence_same_for_sorted_and_shuffled_rows():
+    # sorted rows skip the lexsort, small labels are counted by bincount: the same results
+    rng = np.random.default_rng(1)
+    pairs = np.unique(np.stack([rng.integers(0, 300, 4000), rng.integers(0, 40, 4000)], 1), axis=0)
+    perm = rng.permutation(len(pairs))
+    big = pairs.copy()
+    big[:, 1] = big[:, 1] * 10**9  # labels too large for the bincount
+    for p in (pairs, big):
+        r0 = cooccurrence(p[:, 0], p[:, 1])
+        r1 = cooccurrence(p[perm, 0], p[perm, 1])
+        for x, y in zip(r0, r1):
+            if isinstance(x, np.ndarray):
+                np.testing.assert_array_equal(x, y)
+            else:
+                assert x == y
