@@ -83,6 +83,10 @@ class GeometricConfig:
         Parts of a structure segment whose colour differs from the segment's median by more than
         this (CIE Lab, lightness half-weighted) and that form patches of at least
         ``min_cluster_voxels`` are given back to the objects (a magazine on a table). 0: off.
+    rim_rings : int
+        Rings of structure voxels at an object's foot that go to the object when their colour is
+        the object's (within ``color_merge``) and not the structure's (beyond ``color_release``):
+        a box's bottom centimetre inside a table's noise band (``structure.release_rims``). 0: off.
     support_band : float
         Atoms of the over-segmentation that continue a support (at least 60 % of their voxels
         within ``support_band`` x the local rms of the support's *local* surface, fitted over
@@ -109,6 +113,11 @@ class GeometricConfig:
         Fragments (objects of fewer voxels) touching a larger object join the neighbour they
         share most boundary with (colour-weighted), so a cupboard or a far shelf is not confetti of
         hundreds of ids; small objects touching no larger one (a mug on a table) stay. 0: off.
+    dust_radius : float
+        Islands of 4 to ``min_cluster_voxels`` - 1 voxels join the nearest object of their colour
+        (within ``color_merge``) whose voxels come within this many voxels, instead of being
+        dropped: a face one view sees at a grazing angle scatters off the rest of its object
+        (``objects.adopt_dust``). 0: off.
     max_objects : int
         Keep at most this many objects (largest first); when it bites it is logged and recorded
         in ``meta["capped"]``. 0: no limit.
@@ -137,6 +146,8 @@ class GeometricConfig:
     near_share: float = 0.5
     grow_steps: int = 0
     color_release: float = 22.0
+    rim_rings: int = 2
+    dust_radius: float = 8.0
     support_band: float = 3.0
     concave_tol: float = 0.2
     color_tol: float = 18.0
@@ -458,6 +469,16 @@ def _objects(graph, seg, segments, up, config: GeometricConfig, use_color: bool,
         obj, dropped = merge_small(graph, obj, config.min_object_voxels, raised=raised)
         stats["fragments_dropped"] = dropped
         stats["fragments_merged"] = n_before - dropped - (int(obj.max()) + 1)
+    if config.dust_radius > 0 and config.min_cluster_voxels > 1:
+        from samv3d.segment.objects import adopt_dust
+
+        stats["dust_adopted"] = adopt_dust(graph, obj, config.min_cluster_voxels, config.dust_radius,
+                                           color_delta=config.color_merge if use_color else np.inf)
+    if segments and use_color and config.rim_rings > 0:
+        from samv3d.segment.structure import release_rims
+
+        stats["rim_voxels_to_objects"] = release_rims(graph, seg, segments, obj, rings=config.rim_rings,
+                                                      object_delta=config.color_merge, structure_delta=config.color_release)
     return obj
 
 

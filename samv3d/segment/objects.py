@@ -348,3 +348,62 @@ def merge_small(graph, obj: np.ndarray, min_voxels: int, color_gate: float = 25.
         _, inv = np.unique(obj[sel], return_inverse=True)
         obj[sel] = inv.reshape(-1)
     return obj, dropped
+
+
+def adopt_dust(graph, obj: np.ndarray, min_voxels: int, radius: float, color_delta: float = 12.0,
+               lightness_weight: float = 0.5, min_island: int = 4) -> int:
+    """Objects of ``min_island`` to fewer than ``min_voxels`` voxels (which would be dropped) join the nearest
+    object of ``min_voxels`` or more within ``radius`` voxels (centre to centre) when their mean
+    colours agree within ``color_delta`` (CIE Lab, lightness weighted): a face of a box seen by
+    one view only, at a grazing angle, scatters with the depth noise into islands a few voxels
+    off the rest of it. Smaller islands carry no shape (most are single voxels of noise: 25 k of
+    the 35 k fragments on TUM fr1/rpy) and stay out: pairs within the radius cost time.
+    ``obj`` changes in place; returns the number of fragments that joined."""
+    from scipy.spatial import cKDTree
+
+    if obj.max(initial=-1) < 0:
+        return 0
+    K = int(obj.max()) + 1
+    sel = obj >= 0
+    cnt = np.bincount(obj[sel], minlength=K)
+    big = cnt >= min_voxels
+    small_v = np.nonzero(sel & ((cnt >= min_island) & ~big)[np.maximum(obj, 0)])[0]
+    big_v = np.nonzero(sel & big[np.maximum(obj, 0)])[0]
+    if not len(small_v) or not len(big_v):
+        return 0
+    lab = graph.lab.astype(np.float64)
+    mean = np.stack([np.bincount(obj[sel], weights=lab[sel, c], minlength=K) for c in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+    # per fragment the nearest kept object of its colour: each kept object's voxels are searched
+    # only from the voxels of the fragments of its colour (objects in id order, a tie keeps the
+    # lower id)
+    frags = np.nonzero((cnt >= min_island) & ~big)[0]
+    kept = np.nonzero(big)[0]
+    w = np.array([lightness_weight, 1.0, 1.0])
+    same = np.sqrt((((mean[frags][:, None, :] - mean[kept][None, :, :]) * w) ** 2).sum(2)) < color_delta
+    lo = np.full((K, 3), np.iinfo(np.int64).max)
+    hi = np.full((K, 3), np.iinfo(np.int64).min)
+    np.minimum.at(lo, obj[sel], graph.ijk[sel])
+    np.maximum.at(hi, obj[sel], graph.ijk[sel])
+    same &= np.all((lo[frags][:, None] <= hi[kept][None] + radius) & (lo[kept][None] <= hi[frags][:, None] + radius), 2)
+    fpos = np.full(K, -1)
+    fpos[frags] = np.arange(len(frags))
+    sv_frag = fpos[obj[small_v]]
+    best_d = np.full(len(frags), np.inf)
+    best_o = np.full(len(frags), -1)
+    by_obj = np.argsort(obj[big_v], kind="stable")
+    starts = np.searchsorted(obj[big_v][by_obj], kept)
+    ends = np.r_[starts[1:], len(big_v)]
+    for c in np.nonzero(same.any(0))[0]:
+        q = np.nonzero(same[sv_frag, c])[0]
+        members = big_v[by_obj[starts[c]:ends[c]]]
+        d, _ = cKDTree(graph.ijk[members].astype(np.float64)).query(graph.ijk[small_v[q]].astype(np.float64),
+                                                                    distance_upper_bound=radius)
+        dmin = np.full(len(frags), np.inf)
+        np.minimum.at(dmin, sv_frag[q], d)
+        better = dmin < best_d
+        best_d[better], best_o[better] = dmin[better], kept[c]
+    ok = best_o >= 0
+    remap = np.arange(K)
+    remap[frags[ok]] = best_o[ok]
+    obj[sel] = remap[obj[sel]]
+    return int(ok.sum())

@@ -365,6 +365,61 @@ def absorb_fragments(graph, seg: np.ndarray, segments: list[dict], obj: np.ndarr
     return absorbed
 
 
+def release_rims(graph, seg: np.ndarray, segments: list[dict], obj: np.ndarray, rings: int = 2,
+                 object_delta: float = 12.0, structure_delta: float = 22.0, lightness_weight: float = 0.5) -> int:
+    """Structure voxels at an object's foot go to the object when their colour says so: where a
+    box stands on a table or leans on a wall, its bottom centimetre lies inside the plane's noise
+    band (and its voxels mix the two surfaces' normals), so geometry cannot tell them apart but
+    colour can. A structure voxel (not a leg) touching an object voxel joins the touching object
+    whose mean colour is nearest, when that colour is within ``object_delta`` of its own and its
+    segment's median colour is farther than ``structure_delta`` (CIE Lab, lightness weighted by
+    ``lightness_weight``), for ``rings`` rings (each ring may reach the voxels the last one took).
+    Lightness counts half, so a shadow beside a light object stays structure; beside a dark one it
+    can move, and colour bled over a blurred edge (motion blur, JPEG chroma) gives an object a
+    voxel of its support now and then: on the 7-Scenes kitchen the red gamepad gains its blurred
+    edge while the magazine and the chairs gain their feet.
+    ``seg`` / ``obj`` change in place; returns the number of voxels moved."""
+    if not segments or obj.max(initial=-1) < 0:
+        return 0
+    K = int(obj.max()) + 1
+    lab = graph.lab.astype(np.float64)
+    w = np.array([lightness_weight, 1.0, 1.0])
+    sel = obj >= 0
+    cnt = np.bincount(obj[sel], minlength=K)
+    omean = np.stack([np.bincount(obj[sel], weights=lab[sel, c], minlength=K) for c in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+    smed = np.full((len(segments), 3), np.nan)
+    eligible = np.zeros(len(segments) + 1, bool)  # index -1 (no segment): never
+    for k, sg in enumerate(segments):
+        mem = seg == k
+        if sg.get("role") != "leg" and mem.any():
+            smed[k] = np.median(lab[mem], axis=0)
+            eligible[k] = True
+    e = graph.edges
+    a2, b2 = np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]]
+    moved = 0
+    for _ in range(rings):
+        m = eligible[seg[a2]] & (seg[a2] >= 0) & (obj[b2] >= 0)
+        a, o = a2[m], obj[b2[m]]
+        if not len(a):
+            break
+        d_obj = np.sqrt((((lab[a] - omean[o]) * w) ** 2).sum(1))
+        order = np.lexsort((o, d_obj, a))  # per voxel: the nearest colour first (ties: lower id)
+        a, o, d_obj = a[order], o[order], d_obj[order]
+        first = np.r_[True, a[1:] != a[:-1]]
+        a, o, d_obj = a[first], o[first], d_obj[first]
+        d_seg = np.sqrt((((lab[a] - smed[seg[a]]) * w) ** 2).sum(1))
+        take = (d_obj < object_delta) & (d_seg > structure_delta)
+        if not take.any():
+            break
+        seg[a[take]] = -1
+        obj[a[take]] = o[take]
+        moved += int(take.sum())
+    if moved:
+        for k, sg in enumerate(segments):
+            sg["n_voxels"] = int((seg == k).sum())
+    return moved
+
+
 def snap_up(segments: list[dict], up: np.ndarray, max_deg: float = 45.0) -> np.ndarray:
     """``up`` replaced by the normal of the largest segment (by area) within ``max_deg`` of it (the
     floor or a table top is level to better than the cameras' mean orientation), signed like ``up``;

@@ -238,3 +238,71 @@ def test_small_raised_object_beside_a_whole_one_of_another_colour_stays_apart():
     g, vox, o, part, raised = _boxes_on_a_table(range(9, 10))  # 1 x 8 x 2 = 16 voxels
     out, dropped = merge_small(g, o, min_voxels=200, raised=raised)
     assert dropped == 0 and np.all(out[vox[part == 2]] == out[vox[part == 1]][0])
+
+
+def _box_on_table_graph():
+    """A grey table top (30 x 20 voxels, k = 0) with a blue box (6 x 6 x 4 voxels, k = 1..4) on it,
+    the box's bottom layer (k = 1) left inside the table segment as the noise band leaves it, and
+    the table voxels under the box (mixed voxels: blue too); a darker grey patch (a shadow) beside
+    the box. (graph, voxel of each ijk, ijk, colour part: 0 table, 1 box, 2 shadow)."""
+    ijk = np.array([(i, j, 0) for i in range(30) for j in range(20)] +
+                   [(i, j, k) for i in range(10, 16) for j in range(6, 12) for k in range(1, 5)])
+    part = np.zeros(len(ijk), int)
+    part[(ijk[:, 0] >= 10) & (ijk[:, 0] < 16) & (ijk[:, 1] >= 6) & (ijk[:, 1] < 12)] = 1
+    part[(ijk[:, 2] == 0) & (ijk[:, 0] >= 16) & (ijk[:, 0] < 19) & (ijk[:, 1] >= 6) & (ijk[:, 1] < 12)] = 2
+    lab = np.array([[70.0, 2.0, 15.0], [27.0, 31.0, -52.0], [48.0, 2.0, 12.0]])[part]
+    g = VoxelGraph.build((ijk + 0.5) * 0.01, lab.astype(np.float32), np.full(len(ijk), 0.001),
+                         np.tile([0, 0, 1.0], (len(ijk), 1)), 0.01, origin=np.zeros(3))
+    return g, g.lookup(ijk), ijk, part
+
+
+def test_box_foot_inside_the_table_band_goes_to_the_box_by_colour_not_the_shadow():
+    """Seed 7 of bench_segment_room: 6 % of a blue box's pixels went to the table, its bottom
+    centimetre being inside the table's noise band. Colour tells them apart: the blue foot (ring 1)
+    and the blue mixed voxels under it (ring 2) join the box; the grey table and a shadow beside
+    the box (darker only: lightness counts half) stay structure."""
+    from samv3d.segment.structure import release_rims
+
+    g, vox, ijk, part = _box_on_table_graph()
+    for rings, want_under in ((1, False), (2, True)):
+        seg = np.full(len(g), -1)
+        obj = np.full(len(g), -1)
+        in_table = ijk[:, 2] <= 1
+        seg[vox[in_table]] = 0
+        obj[vox[~in_table]] = 0
+        segments = [{"normal": [0.0, 0.0, 1.0], "offset": -0.005, "role": "horizontal_surface", "n_voxels": int(in_table.sum())}]
+        moved = release_rims(g, seg, segments, obj, rings=rings)
+        foot = vox[(part == 1) & (ijk[:, 2] == 1)]
+        under = vox[(part == 1) & (ijk[:, 2] == 0)]
+        assert np.all(obj[foot] == 0) and np.all(seg[foot] == -1)
+        assert np.all(obj[under] == 0) == want_under and np.all(seg[under] == 0) != want_under
+        assert np.all(seg[vox[part == 0]] == 0) and np.all(seg[vox[part == 2]] == 0)  # table, shadow
+        assert moved == len(foot) + want_under * len(under)
+        assert segments[0]["n_voxels"] == int((seg == 0).sum())
+
+
+def test_dust_of_a_box_joins_it_past_a_nearer_object_of_another_colour():
+    """Seed 7 of bench_segment_room: the face of a blue box that only one view sees, at a grazing
+    angle, is islands of 11 and 4 voxels 5-7 voxels off the rest of the box, 3 voxels from a magenta
+    box; ``min_cluster_voxels`` dropped them (67 of the box's pixels in that view). A blue island
+    joins the blue box within the radius; one beyond it, and a grey one, do not."""
+    from samv3d.segment.objects import adopt_dust
+
+    blue_box = [(i, j, k) for i in range(0, 5) for j in range(0, 5) for k in range(0, 4)]  # 100
+    magenta = [(i, j, k) for i in range(9, 14) for j in range(0, 5) for k in range(0, 4)]  # 100
+    near = [(i, j, 0) for i in range(9, 12) for j in range(7, 11)]  # 12: 3 from magenta, >= 5 from blue
+    far = [(i, j, 0) for i in range(0, 3) for j in range(16, 20)]  # 12: 12 from the blue box
+    grey = [(i, j, 0) for i in range(0, 3) for j in range(7, 11)]  # 12: 3 from the blue box, grey
+    ijk = np.array(blue_box + magenta + near + far + grey)
+    part = np.repeat([0, 1, 2, 3, 4], [len(blue_box), len(magenta), len(near), len(far), len(grey)])
+    lab = np.array([[27.0, 31.0, -52.0], [40.0, 52.0, -33.0], [26.0, 30.0, -49.0], [27.0, 31.0, -52.0],
+                    [60.0, 0.0, 0.0]])[part]
+    g = VoxelGraph.build((ijk + 0.5) * 0.01, lab.astype(np.float32), np.full(len(ijk), 0.001),
+                         np.tile([0, 0, 1.0], (len(ijk), 1)), 0.01, origin=np.zeros(3))
+    vox = g.lookup(ijk)
+    obj = np.full(len(g), -1)
+    obj[vox] = part
+    assert adopt_dust(g, obj, min_voxels=30, radius=8.0) == 1
+    assert np.all(obj[vox[part == 2]] == 0)  # joined the blue box, not the nearer magenta one
+    assert np.all(obj[vox[part == 3]] == 3) and np.all(obj[vox[part == 4]] == 4)
+    assert np.all(obj[vox[part == 1]] == 1)
