@@ -367,41 +367,39 @@ def adopt_dust(graph, obj: np.ndarray, min_voxels: int, radius: float, color_del
     sel = obj >= 0
     cnt = np.bincount(obj[sel], minlength=K)
     big = cnt >= min_voxels
-    small_v = np.nonzero(sel & ((cnt >= min_island) & ~big)[np.maximum(obj, 0)])[0]
-    big_v = np.nonzero(sel & big[np.maximum(obj, 0)])[0]
-    if not len(small_v) or not len(big_v):
-        return 0
-    lab = graph.lab.astype(np.float64)
-    mean = np.stack([np.bincount(obj[sel], weights=lab[sel, c], minlength=K) for c in range(3)], 1) / np.maximum(cnt, 1)[:, None]
-    # per fragment the nearest kept object of its colour: each kept object's voxels are searched
-    # only from the voxels of the fragments of its colour (objects in id order, a tie keeps the
-    # lower id)
     frags = np.nonzero((cnt >= min_island) & ~big)[0]
     kept = np.nonzero(big)[0]
+    if not len(frags) or not len(kept):
+        return 0
+    # the voxels grouped by object (ids in order): object k's are order[start[k]:start[k] + cnt[k]]
+    vox = np.nonzero(sel)[0]
+    order = vox[np.argsort(obj[vox], kind="stable")]
+    start = np.r_[0, np.cumsum(cnt)[:-1]]
+    ijk = graph.ijk[order].astype(np.float64)
+    lab = graph.lab[order].astype(np.float64)
+    has = np.nonzero(cnt)[0]
+    lo, hi, mean = (np.zeros((K, 3)) for _ in range(3))
+    lo[has] = np.minimum.reduceat(ijk, start[has])
+    hi[has] = np.maximum.reduceat(ijk, start[has])
+    mean[has] = np.add.reduceat(lab, start[has]) / cnt[has, None]
+    # per fragment the nearest kept object of its colour and within reach (bounding boxes): each
+    # kept object's voxels are searched only from those fragments' voxels (objects in id order,
+    # a tie keeps the lower id)
     w = np.array([lightness_weight, 1.0, 1.0])
     same = np.sqrt((((mean[frags][:, None, :] - mean[kept][None, :, :]) * w) ** 2).sum(2)) < color_delta
-    lo = np.full((K, 3), np.iinfo(np.int64).max)
-    hi = np.full((K, 3), np.iinfo(np.int64).min)
-    np.minimum.at(lo, obj[sel], graph.ijk[sel])
-    np.maximum.at(hi, obj[sel], graph.ijk[sel])
     same &= np.all((lo[frags][:, None] <= hi[kept][None] + radius) & (lo[kept][None] <= hi[frags][:, None] + radius), 2)
-    fpos = np.full(K, -1)
-    fpos[frags] = np.arange(len(frags))
-    sv_frag = fpos[obj[small_v]]
     best_d = np.full(len(frags), np.inf)
     best_o = np.full(len(frags), -1)
-    by_obj = np.argsort(obj[big_v], kind="stable")
-    starts = np.searchsorted(obj[big_v][by_obj], kept)
-    ends = np.r_[starts[1:], len(big_v)]
     for c in np.nonzero(same.any(0))[0]:
-        q = np.nonzero(same[sv_frag, c])[0]
-        members = big_v[by_obj[starts[c]:ends[c]]]
-        d, _ = cKDTree(graph.ijk[members].astype(np.float64)).query(graph.ijk[small_v[q]].astype(np.float64),
-                                                                    distance_upper_bound=radius)
-        dmin = np.full(len(frags), np.inf)
-        np.minimum.at(dmin, sv_frag[q], d)
-        better = dmin < best_d
-        best_d[better], best_o[better] = dmin[better], kept[c]
+        fi = np.nonzero(same[:, c])[0]
+        n = cnt[frags[fi]]
+        first = np.r_[0, np.cumsum(n)[:-1]]
+        rows = np.repeat(start[frags[fi]] - first, n) + np.arange(int(n.sum()))  # their voxels, fragment by fragment
+        k = kept[c]
+        d, _ = cKDTree(ijk[start[k] : start[k] + cnt[k]]).query(ijk[rows], distance_upper_bound=radius)
+        dmin = np.minimum.reduceat(d, first)
+        better = dmin < best_d[fi]
+        best_d[fi[better]], best_o[fi[better]] = dmin[better], k
     ok = best_o >= 0
     remap = np.arange(K)
     remap[frags[ok]] = best_o[ok]
