@@ -1357,6 +1357,98 @@ class PairTable:
 
 
 # --------------------------------------------------------------------------------------------
+# lifting: a frame's mask pixels and track map (mapping.lift._FrameData), the flying pixels
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _mask_pixels(bits, start, y0, x0, h, w, ks, W, mpix, mk, trk):
+    # the set pixels of each mask crop (``bits[start[i]:]``, h[i] x w[i] at (y0[i], x0[i]))
+    # in mask order, row-major within a crop: flat pixel and track (a branch-free compaction:
+    # every pixel written, the count moved by its bit); then the track map (the last mask
+    # written wins) and whether no pixel has two masks
+    n = 0
+    for i in range(len(ks)):
+        s = start[i]
+        k = ks[i]
+        for r in range(h[i]):
+            o = (y0[i] + r) * W + x0[i]
+            q = s + r * w[i]
+            for c in range(w[i]):
+                mpix[n] = o + c
+                mk[n] = k
+                n += np.int64(bits[q + c])
+    exclusive = True
+    for j in range(n):
+        p = mpix[j]
+        exclusive &= trk[p] < 0
+        trk[p] = mk[j]
+    return n, exclusive
+
+
+def mask_pixels(masks, H: int, W: int):
+    """``mapping.lift._mask_pixels`` of masks at the geometry's resolution (``(k, y0, x0, crop)``
+    each) and the track map: ``(mpix (P,) int64, mk (P,) int32, trk (H * W,) int32 track of
+    each pixel's mask (-1: none), exclusive)``; ``trk`` is that of ``_FrameData.track_map``
+    where no pixel has two masks (``exclusive``)."""
+    m = len(masks)
+    y0, x0, h, w, ks = (np.empty(m, np.int64) for _ in range(5))
+    for i, (k, a, b, crop) in enumerate(masks):
+        ks[i], y0[i], x0[i], h[i], w[i] = k, a, b, crop.shape[0], crop.shape[1]
+    start = np.zeros(m + 1, np.int64)
+    np.cumsum(h * w, out=start[1:])
+    bits = np.concatenate([np.asarray(c, bool).reshape(-1) for _, _, _, c in masks]) if m else np.zeros(0, bool)
+    P = int(np.count_nonzero(bits))
+    # (one slot more: the compaction writes past the last set pixel)
+    mpix, mk, trk = np.empty(P + 1, np.int64), np.empty(P + 1, np.int32), np.full(H * W, -1, np.int32)
+    _n, exclusive = _mask_pixels(bits, start, y0, x0, h, w, ks.astype(np.int32), int(W), mpix, mk, trk)
+    return mpix[:P], mk[:P], trk, bool(exclusive)
+
+
+@_njit
+def _fill_row(d, valid, o, W, buf):
+    # buf[1:W + 1]: the row's float32 depths, +inf where invalid (buf[0], buf[W + 1] stay +inf)
+    for x in range(W):
+        buf[x + 1] = np.float32(d[o + x]) if valid[o + x] else np.float32(np.inf)
+
+
+@_njit
+def _closer_neighbour(d, valid, scale, H, W, out):
+    # mapping.lift._closer_neighbour: a valid pixel with a valid 4-neighbour closer than
+    # d x scale (float32 neighbour depths, +inf for none; d x scale in the depth's dtype), in
+    # branch-free row passes over three padded rows
+    up = np.full(W + 2, np.inf, np.float32)
+    cur = np.full(W + 2, np.inf, np.float32)
+    dn = np.full(W + 2, np.inf, np.float32)
+    _fill_row(d, valid, 0, W, cur)
+    for y in range(H):
+        o = y * W
+        if y + 1 < H:
+            _fill_row(d, valid, o + W, W, dn)
+        else:
+            dn[:] = np.inf
+        for x in range(W):
+            a, b = cur[x], cur[x + 2]
+            c, e = up[x + 1], dn[x + 1]
+            m = a if a < b else b
+            m2 = c if c < e else e
+            m = m if m < m2 else m2
+            out[o + x] = valid[o + x] & (m < d[o + x] * scale[0])
+        up, cur, dn = cur, dn, up
+
+
+def closer_neighbour(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
+    """``mapping.lift._closer_neighbour`` (the far side of a depth edge: a valid 4-neighbour
+    closer than ``(1 - jump) * d``), one pass; ``d`` (H, W) float32 or float64."""
+    H, W = d.shape
+    out = np.empty(H * W, np.bool_)
+    dc = np.ascontiguousarray(d)
+    _closer_neighbour(dc.reshape(-1), np.ascontiguousarray(valid, np.bool_).reshape(-1),
+                      np.array([1.0 - jump], dc.dtype), H, W, out)
+    return out.reshape(H, W)
+
+
+# --------------------------------------------------------------------------------------------
 # lifting: mask parts behind the silhouette (mapping.lift._behind_silhouette), one pass per frame
 # --------------------------------------------------------------------------------------------
 

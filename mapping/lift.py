@@ -281,8 +281,17 @@ def _mask_pixels(masks, mask_size: tuple[int, int], H: int, W: int):
     return np.concatenate(flats), np.concatenate(ks)
 
 
+def _kernels_available() -> bool:
+    """Whether lifting's compiled passes (``mapping.kernels``, numba) run; else their numpy
+    references here (same bits)."""
+    from mapping import kernels
+
+    return kernels.available()
+
+
 def _closer_neighbour(d: np.ndarray, valid: np.ndarray, jump: float) -> np.ndarray:
-    """(H, W) bool: a valid 4-neighbour is closer than ``(1 - jump) * d`` (far side of an edge)."""
+    """(H, W) bool: a valid 4-neighbour is closer than ``(1 - jump) * d`` (far side of an edge);
+    the numpy reference of ``mapping.kernels.closer_neighbour``."""
     big = np.where(valid, d, np.inf).astype(np.float32)
     nmin = np.full(d.shape, np.inf, dtype=np.float32)
     np.minimum(nmin[:, 1:], big[:, :-1], out=nmin[:, 1:])
@@ -499,15 +508,20 @@ class _FrameData:
         if cfg.depth_min > 0 or np.isfinite(cfg.depth_max):
             with np.errstate(invalid="ignore"):
                 self.in_range = (self.d >= cfg.depth_min) & (self.d <= cfg.depth_max)
+        self._trk = None
         # (pixel, track) pairs of the frame's masks, at the geometry's resolution
-        if masks is not None:
+        if masks is not None and tuple(mask_size) == (self.H, self.W) and _kernels_available():
+            from mapping import kernels  # (one compiled pass, the track map with it)
+
+            self.mpix, self.mk, trk, exclusive = kernels.mask_pixels(masks, self.H, self.W)
+            self._trk = (trk if exclusive else None,)
+        elif masks is not None:
             self.mpix, self.mk = _mask_pixels(masks, mask_size, self.H, self.W)
         else:
             self.mpix, self.mk = np.zeros(0, np.int64), np.zeros(0, np.int32)
         self._code = None
         self._fit = None
         self._fit_maps = None
-        self._trk = None
         self._tracks = None
         self.surviving = self.valid  # pixels that passed the point filters (set by _apply_filters)
 
@@ -580,7 +594,13 @@ def _pass_confidence_percentile(fr: _FrameData, keep: np.ndarray):
 
 def _pass_not_flying(fr: _FrameData, keep: np.ndarray):
     j = fr.cfg.flying_pixel_jump
-    return ~_closer_neighbour(fr.d, fr.valid_in_range, float(j)) if j > 0 else None
+    if not j > 0:
+        return None
+    if _kernels_available():
+        from mapping import kernels
+
+        return ~kernels.closer_neighbour(fr.d, fr.valid_in_range, float(j))
+    return ~_closer_neighbour(fr.d, fr.valid_in_range, float(j))
 
 
 #: Filters that remove points, in the order they run; a point is counted by the first that removes it.

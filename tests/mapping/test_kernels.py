@@ -537,3 +537,54 @@ def test_eigen_solve_skips_are_certain():
     assert (w[thick, 0] > tol * tol).all() and 0.05 < thick.mean() < 0.9
     flat = _surely_not_planar(cov)
     assert (w[flat, 0] > 0.25 * w[flat, 1]).all() and 0.05 < flat.mean() < 0.9
+
+
+@needs_numba
+@pytest.mark.parametrize("overlap", [False, True])
+def test_mask_pixels_kernel_matches_numpy(overlap):
+    # random rectangular crops of random bits (touching the frame's edges), exclusive or not:
+    # the same (pixel, track) pairs in the same order as lift._mask_pixels, and the track map
+    # of _FrameData.track_map where no pixel has two masks
+    from mapping.lift import _mask_pixels
+
+    rng = np.random.default_rng(3 + overlap)
+    H, W = 40, 56
+    owner = rng.integers(0, 6, (H, W))
+    masks = []
+    for k in range(6):
+        y0, x0 = int(rng.integers(0, H - 5)), int(rng.integers(0, W - 5))
+        h, w = int(rng.integers(1, H - y0 + 1)), int(rng.integers(1, W - x0 + 1))
+        crop = rng.random((h, w)) < 0.6
+        if not overlap:
+            crop &= owner[y0 : y0 + h, x0 : x0 + w] == k
+        masks.append((3 * k, y0, x0, crop))
+    if overlap:  # (a mask over another one's pixels)
+        masks.append((20,) + masks[0][1:])
+    mpix, mk = _mask_pixels(masks, (H, W), H, W)
+    a, b, trk, exclusive = kernels.mask_pixels(masks, H, W)
+    np.testing.assert_array_equal(a, mpix)
+    np.testing.assert_array_equal(b, mk)
+    assert a.dtype == mpix.dtype and b.dtype == mk.dtype
+    ref = np.full(H * W, -1, np.int32)
+    ref[mpix] = mk
+    assert exclusive == (np.count_nonzero(ref >= 0) == len(mpix)) == (not overlap)
+    if exclusive:
+        np.testing.assert_array_equal(trk, ref)
+    assert kernels.mask_pixels([], H, W)[3] and len(kernels.mask_pixels([], H, W)[0]) == 0
+
+
+@needs_numba
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_closer_neighbour_kernel_matches_numpy(dtype):
+    from mapping.lift import _closer_neighbour
+
+    rng = np.random.default_rng(7)
+    d = np.kron(rng.uniform(0.5, 3, (8, 10)), np.ones((6, 6))) * (1 + 0.02 * rng.normal(size=(48, 60)))
+    d = d.astype(dtype)
+    d[rng.random(d.shape) < 0.05] = np.nan
+    valid = np.isfinite(d) & (rng.random(d.shape) > 0.05)
+    for jump in (0.05, 0.01):
+        a = kernels.closer_neighbour(d, valid, jump)
+        b = _closer_neighbour(d, valid, jump)
+        assert 50 < b.sum() < b.size - 50
+        np.testing.assert_array_equal(a, b)
