@@ -536,6 +536,8 @@ def _frame_group(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, rgb, conf, 
                         us[n] = h
                         uk[n] = key
                         ug[n] = gc
+                        for c in range(9):  # (a new key's sums from 0.0: no zeroing pass after the frame)
+                            S[n, c] = 0.0
                         j = n
                         n += 1
                         break
@@ -589,11 +591,9 @@ def _frame_keys(uk, ug, n, lo, by, bz, cb, code, out):
 
 
 @_njit
-def _frame_reset(ht, us, S, n):
+def _frame_reset(ht, us, n):
     for i in range(n):
         ht[us[i], 0] = -1
-        for c in range(9):
-            S[i, c] = 0.0
 
 
 class _FrameScratch(threading.local):
@@ -601,7 +601,7 @@ class _FrameScratch(threading.local):
     several MB per frame cost more than the arithmetic): the sums of up to one pair per point and
     a hash sized by the pairs of the frames so far (about 8 slots per pair, so that a frame's
     4x4x4 voxel blocks rarely share slots; grown when a frame fills half of it). The hash is left
-    empty (keys -1) and the sums zero after each frame."""
+    empty (keys -1) after each frame; a key's sums are zeroed as the key is made."""
 
     def __init__(self) -> None:
         self.R = 0
@@ -614,7 +614,7 @@ class _FrameScratch(threading.local):
             self.us = np.empty(R, np.int64)
             self.uk = np.empty(R, np.int64)
             self.ug = np.empty(R, np.int64)
-            self.S = np.zeros((R, 9), np.float64)
+            self.S = np.empty((R, 9), np.float64)
         return self.us, self.uk, self.ug, self.S
 
     def table(self, pairs: int):
@@ -682,7 +682,7 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
                              np.zeros(W, np.int64), counts, near_seen, lo, hi)
             if n >= 0:
                 break
-            _frame_reset(ht, us, S, -1 - n)  # half full: a bigger hash, the frame again
+            _frame_reset(ht, us, -1 - n)  # half full: a bigger hash, the frame again
             n = 0
             ht = _FRAME.table(len(ht) // 4)  # twice the slots
             counts[:], near_seen[:] = 0, False
@@ -702,8 +702,16 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
             raise ValueError("frame spans too many voxels / labels for the packed keys; use a larger voxel_size")
         key = np.empty(n, np.int64)
         _frame_keys(uk, ug, n, lo, by, bz, cb, code, key)
-        order = np.argsort(key)  # unique keys: every sort gives this order
-        kp = key[order]
+        ib = _bits(n)
+        if bx + by + bz + cb + ib <= 63:  # unique keys: the argsort order, by one sort of key << ib | index
+            key <<= ib
+            key |= np.arange(n)
+            key.sort()
+            order = key & ((1 << ib) - 1)
+            kp = key >> ib
+        else:  # pragma: no cover - frames spanning over 2^(63 - ib) keys
+            order = np.argsort(key)  # unique keys: every sort gives this order
+            kp = key[order]
         Sp, pair_vox, vstart, Sv, masked = _voxel_sums(kp, S, order, int(cb), int(F))
         label, gk, ok = _frame_labels(kp, vstart, int(cb), int(F), tracks_in, lo, by, bz, Sp)
         if not ok:
@@ -711,7 +719,7 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
         # the pair sums as a (9, P) view of (P, 9) rows: PairTable.add reads a pair's sums together
         return (M, counts, near_groups, tracks_in, label, gk, Sp.T, pair_vox, Sv, masked)
     finally:
-        _frame_reset(ht, us, S, n)
+        _frame_reset(ht, us, n)
 
 
 @_njit

@@ -588,3 +588,30 @@ def test_closer_neighbour_kernel_matches_numpy(dtype):
         b = _closer_neighbour(d, valid, jump)
         assert 50 < b.sum() < b.size - 50
         np.testing.assert_array_equal(a, b)
+
+
+@needs_numba
+def test_frame_pass_regrows_its_hash_with_the_same_votes(synth_small):
+    # a frame pass whose hash fills half up starts over on a bigger one (its scratch sums are
+    # zeroed key by key as keys are made): the same votes as with a hash big enough at once
+    import threading
+
+    from mapping.fuse import reduce_frame
+    from mapping.lift import lift_frames
+    from samv3d.scene import Tracks
+
+    sc = synth_small.scene
+    px = next(lift_frames(sc.geometry, Tracks.from_label_maps(sc.labels, consistent=True), sc.frames, LiftConfig(),
+                          points=False))
+    out = {}
+
+    def run(name, pairs):
+        kernels._FRAME.pairs = pairs  # (per thread: a fresh scratch)
+        out[name] = (reduce_frame(px, 0.01, True, 0.5, "numba"), len(kernels._FRAME.ht))
+
+    for name, pairs in (("small", 1), ("big", 10**5)):
+        t = threading.Thread(target=run, args=(name, pairs))
+        t.start()
+        t.join()
+    assert 128 < out["small"][1] < out["big"][1]  # (from 128 slots: regrown)
+    _same_votes(out["small"][0], out["big"][0])
