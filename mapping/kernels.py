@@ -1728,6 +1728,39 @@ def fit_counts(code, near, dist, d, valid, jump: float, r: int, n: int):
                        np.float32(jump), int(r), int(n))
 
 
+@_njit
+def _near_tracks(code, near, eroded, uk, out):
+    for p in range(len(code)):
+        n = np.int64(near[p])
+        out[p] = np.int32(uk[n - 1]) if (code[p] == 0 and n > 0 and eroded[n]) else np.int32(-1)
+
+
+def near_tracks(code: np.ndarray, near: np.ndarray, eroded: np.ndarray, uk: np.ndarray) -> np.ndarray:
+    """``mapping.lift._near_masks``' map in one pass: (H, W) int32 ``uk[near - 1]`` where the
+    pixel is uncovered (``code`` 0) and ``near`` (the code dilated) is an ``eroded`` mask, -1
+    elsewhere."""
+    out = np.empty(code.size, np.int32)
+    _near_tracks(np.ascontiguousarray(code).reshape(-1), np.ascontiguousarray(near).reshape(-1),
+                 np.ascontiguousarray(eroded, np.bool_), np.ascontiguousarray(uk, np.int64), out)
+    return out.reshape(code.shape)
+
+
+@_njit
+def _dilated_rim(code, dist, dil, out):
+    for p in range(len(code)):
+        c = np.int64(code[p])
+        out[p] = c > 0 and dist[p] <= dil[c]
+
+
+def dilated_rim(code: np.ndarray, dist: np.ndarray, dil: np.ndarray) -> np.ndarray:
+    """``mapping.lift._dilated_rim``'s map in one pass: (H, W) bool covered pixels (``code`` > 0)
+    whose ``dist`` to the mask's edge is at most their mask's dilation ``dil[code]``."""
+    out = np.empty(code.size, np.bool_)
+    _dilated_rim(np.ascontiguousarray(code).reshape(-1), np.ascontiguousarray(dist).reshape(-1),
+                 np.ascontiguousarray(dil, np.int64), out)
+    return out.reshape(code.shape)
+
+
 # --------------------------------------------------------------------------------------------
 # labelling: the 3D majority filter (mapping.fuse._mode_filter)
 # --------------------------------------------------------------------------------------------

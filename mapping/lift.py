@@ -744,6 +744,10 @@ def _dilated_rim(fr: _FrameData):
         return None
     code = fr.code_map()
     # (a dilation is at most mask_fit_px: the distance clipped at mask_fit_px + 1 compares alike)
+    if _kernels_available():
+        from mapping import kernels
+
+        return kernels.dilated_rim(code, fr._fit_maps[1], fit[1])
     return (code > 0) & (fr._fit_maps[1] <= fit[1][code.astype(np.int64)])
 
 
@@ -756,8 +760,12 @@ def _near_masks(fr: _FrameData) -> np.ndarray | None:
     if fit is None or not fit[0].any():
         return None
     eroded, code = fit[0], fr.code_map()
-    near = fr._fit_maps[0].astype(np.int64)
     uk = fr.mask_tracks()
+    if _kernels_available():
+        from mapping import kernels
+
+        return kernels.near_tracks(code, fr._fit_maps[0], eroded, uk)
+    near = fr._fit_maps[0].astype(np.int64)
     sel = (code == 0) & (near > 0) & eroded[near]
     return np.where(sel, uk[np.maximum(near - 1, 0)], -1).astype(np.int32)
 

@@ -615,3 +615,28 @@ def test_frame_pass_regrows_its_hash_with_the_same_votes(synth_small):
         t.join()
     assert 128 < out["small"][1] < out["big"][1]  # (from 128 slots: regrown)
     _same_votes(out["small"][0], out["big"][0])
+
+
+@needs_numba
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_near_and_dilated_rim_kernels_match_numpy(dtype):
+    # lift._near_masks / _dilated_rim's maps against their numpy expressions, with the code map
+    # as uint16 and as float32 (many masks)
+    from mapping.lift import _fit_maps
+
+    rng = np.random.default_rng(9)
+    code = np.kron(rng.integers(0, 7, (10, 12)), np.ones((5, 5), np.int64)).astype(dtype)
+    near, dist = _fit_maps(code, 3)
+    eroded = rng.random(7) < 0.5
+    eroded[0] = False
+    uk = np.sort(rng.choice(40, 6, replace=False)).astype(np.int64)
+    ni = near.astype(np.int64)
+    ref = np.where((code == 0) & (ni > 0) & eroded[ni], uk[np.maximum(ni - 1, 0)], -1).astype(np.int32)
+    a = kernels.near_tracks(code, near, eroded, uk)
+    assert a.dtype == np.int32 and (ref >= 0).sum() > 20
+    np.testing.assert_array_equal(a, ref)
+    dil = rng.integers(0, 4, 7)
+    ref = (code > 0) & (dist <= dil[code.astype(np.int64)])
+    b = kernels.dilated_rim(code, dist, dil)
+    assert 20 < ref.sum() < ref.size - 20
+    np.testing.assert_array_equal(b, ref)
