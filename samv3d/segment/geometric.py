@@ -117,7 +117,7 @@ class GeometricConfig:
         Islands of 4 to ``min_cluster_voxels`` - 1 voxels join the nearest object of their colour
         (within ``color_merge``) whose voxels come within this many voxels, instead of being
         dropped: a face one view sees at a grazing angle scatters off the rest of its object
-        (``objects.adopt_dust``). 0: off.
+        (``objects.adopt_dust``; with colour only: without it nothing says whose island it is). 0: off.
     max_objects : int
         Keep at most this many objects (largest first); when it bites it is logged and recorded
         in ``meta["capped"]``. 0: no limit.
@@ -469,11 +469,11 @@ def _objects(graph, seg, segments, up, config: GeometricConfig, use_color: bool,
         obj, dropped = merge_small(graph, obj, config.min_object_voxels, raised=raised)
         stats["fragments_dropped"] = dropped
         stats["fragments_merged"] = n_before - dropped - (int(obj.max()) + 1)
-    if config.dust_radius > 0 and config.min_cluster_voxels > 1:
+    if config.dust_radius > 0 and use_color and config.min_cluster_voxels > 1:  # colour is the evidence
         from samv3d.segment.objects import adopt_dust
 
         stats["dust_adopted"] = adopt_dust(graph, obj, config.min_cluster_voxels, config.dust_radius,
-                                           color_delta=config.color_merge if use_color else np.inf)
+                                           color_delta=config.color_merge)
     if segments and use_color and config.rim_rings > 0:
         from samv3d.segment.structure import release_rims
 
