@@ -1904,6 +1904,62 @@ def _majority_kernel(nl):
     return best, best_n
 
 
+@_njit
+def _grow_votes(nb, lab):
+    # mapping.missed._neighbour_votes without the (C, K) label array: per row the most frequent
+    # label >= 1 of the neighbours lab[nb] (nb -1: none; ties: the smaller), its count and the
+    # number of labelled neighbours
+    C, K = nb.shape
+    best = np.full(C, -1, np.int64)
+    best_n = np.zeros(C, np.int64)
+    n_lab = np.zeros(C, np.int64)
+    vals = np.empty(K, np.int64)
+    for i in range(C):
+        m = 0
+        for j in range(K):
+            v = nb[i, j]
+            if v >= 0 and lab[v] >= 1:
+                m = _insert_sorted(vals, m, lab[v])
+        n_lab[i] = m
+        t = 0
+        while t < m:
+            e = t + 1
+            while e < m and vals[e] == vals[t]:
+                e += 1
+            if e - t > best_n[i]:
+                best[i], best_n[i] = vals[t], e - t
+            t = e
+    return best, best_n, n_lab
+
+
+def grow_votes(nb: np.ndarray, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``mapping.missed._neighbour_votes`` (same values): the most frequent label >= 1 among the
+    neighbours ``lab[nb]`` of each row of ``nb`` (C, K) (-1 none; ties: the smaller), its count and
+    the number of labelled neighbours."""
+    return _grow_votes(np.ascontiguousarray(nb, np.int64), np.ascontiguousarray(lab, np.int64))
+
+
+@_njit
+def _grow_use(nb, lab, idx, best):
+    K = nb.shape[1]
+    use = np.zeros((len(idx), K), np.bool_)
+    for r in range(len(idx)):
+        i = idx[r]
+        for j in range(K):
+            v = nb[i, j]
+            if v >= 0:
+                x = lab[v]
+                use[r, j] = x == best[i] or x == -1
+    return use
+
+
+def grow_use(nb: np.ndarray, lab: np.ndarray, idx: np.ndarray, best: np.ndarray) -> np.ndarray:
+    """(len(idx), K) bool: the neighbours of rows ``idx`` of ``nb`` labelled ``best`` of the row or
+    unassigned (-1), as ``mapping.missed.extend_unopposed``'s ``use`` from the label array."""
+    c = np.ascontiguousarray
+    return _grow_use(c(nb, np.int64), c(lab, np.int64), c(idx, np.int64), c(best, np.int64))
+
+
 def majority(nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``mapping.missed._majority`` (same result): the most frequent label >= 1 of each row of
     ``nl`` (C, K) (ties: the smaller; -1 where none) and its count."""

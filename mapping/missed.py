@@ -150,6 +150,17 @@ def _flat_compiled(cen, c, nb, use, tol, spread) -> np.ndarray:
     return out
 
 
+def _neighbour_votes(nb: np.ndarray, lab: np.ndarray, kernel: str):
+    """The neighbours' labels ``nl`` (``lab[nb]``, -2 where ``nb`` is -1), their most frequent label
+    >= 1 and its count (:func:`_majority`) and the number of labelled neighbours. ``kernel="numba"``:
+    in one pass (``mapping.kernels.grow_votes``, same values) and ``nl`` None."""
+    if kernel == "numba":
+        return (*_kernels().grow_votes(nb, lab), None)
+    nl = np.where(nb >= 0, lab[np.maximum(nb, 0)], -2)
+    best, best_n = _majority(nl)
+    return best, best_n, (nl >= 1).sum(axis=1), nl
+
+
 def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndarray], centroids: np.ndarray,
                      opposed: np.ndarray, against: Callable[[np.ndarray, np.ndarray], np.ndarray],
                      voxel_size: float, iterations: int, kernel: str = "numpy") -> tuple[np.ndarray, np.ndarray, dict]:
@@ -159,8 +170,8 @@ def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndar
     (len(vox), 26) neighbour voxel ids (-1 none); ``centroids``: (V, 3); ``against(vox, code)``:
     background weight at ``vox`` counted against ``code``; ``opposed``: (V,) bool, voxels never taken (with an
     instance vote, or a background vote against every object). Returns the new labels, the (V,)
-    bool grown mask and a report. ``kernel="numba"``: the majority and the surface moments compiled
-    (``mapping.kernels.majority`` / ``flat_moments``; same result).
+    bool grown mask and a report. ``kernel="numba"``: the neighbours' majority and the surface
+    moments compiled (``mapping.kernels.grow_votes`` / ``grow_use`` / ``flat_moments``; same result).
     """
     lab = lab.copy()
     grown = np.zeros(len(lab), bool)
@@ -176,18 +187,18 @@ def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndar
             cand = np.flatnonzero((lab < 0) & ~opposed)
             rep["unopposed"] = int(len(cand))
             nb = neighbours(cand)
-            touch = ((nb >= 0) & (lab[np.maximum(nb, 0)] > 0)).any(axis=1)
-            cand, nb = cand[touch], nb[touch]
         else:
             nbf = neighbours(frontier).reshape(-1)
             nbf = nbf[nbf >= 0]
             cand = np.unique(nbf[(lab[nbf] < 0) & ~opposed[nbf]])
             nb = neighbours(cand)
+        best, best_n, n_lab, nl = _neighbour_votes(nb, lab, kernel)
+        if frontier is None:  # those touching an object
+            touch = n_lab > 0
+            cand, nb, best, best_n, n_lab = cand[touch], nb[touch], best[touch], best_n[touch], n_lab[touch]
+            nl = None if nl is None else nl[touch]
         if not len(cand):
             break
-        nl = np.where(nb >= 0, lab[np.maximum(nb, 0)], -2)
-        best, best_n = _majority(nl) if kernel != "numba" else _kernels().majority(nl)
-        n_lab = (nl >= 1).sum(axis=1)
         ok = (best >= 1) & (2 * best_n > n_lab)
         idx = np.flatnonzero(ok)
         rep["no_majority"] += int(len(cand) - len(idx))
@@ -196,7 +207,10 @@ def extend_unopposed(lab: np.ndarray, neighbours: Callable[[np.ndarray], np.ndar
             rep["opposed"] += int((w > 0).sum())
             idx = idx[w <= 0]
         if len(idx):
-            use = (nl[idx] == best[idx, None]) | (nl[idx] == -1)
+            if nl is None:
+                use = _kernels().grow_use(nb, lab, idx, best)
+            else:
+                use = (nl[idx] == best[idx, None]) | (nl[idx] == -1)
             flat = _flat(centroids, cand[idx], nb[idx], use, tol, SPREAD_VOXELS * float(voxel_size), kernel)
             rep["off_surface"] += int((~flat).sum())
             idx = idx[flat]

@@ -640,3 +640,32 @@ def test_near_and_dilated_rim_kernels_match_numpy(dtype):
     b = kernels.dilated_rim(code, dist, dil)
     assert 20 < ref.sum() < ref.size - 20
     np.testing.assert_array_equal(b, ref)
+
+
+@needs_numba
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_growth_compiled_matches_numpy(seed):
+    """mapping.missed.extend_unopposed with numba kernels (the neighbours' majority and surface
+    use in one pass) == its numpy path: labels, grown voxels and report."""
+    from mapping.missed import extend_unopposed
+
+    rng = np.random.default_rng(seed)
+    n = 24  # a 24^3 grid with a tilted plane of voxels, partly labelled
+    g = np.stack(np.meshgrid(np.arange(n), np.arange(n), np.arange(n), indexing="ij"), -1).reshape(-1, 3)
+    g = g[g[:, 2] == np.rint(0.3 * g[:, 0] + 0.2 * g[:, 1] + 3)]  # a tilted plane's voxels
+    V = len(g)
+    index = {tuple(x): i for i, x in enumerate(g.tolist())}
+    offs = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)]
+    NB = np.array([[index.get((x + a, y + b, z + c), -1) for a, b, c in offs] for x, y, z in g.tolist()], np.int64)
+    cen = np.stack([g[:, 0], g[:, 1], 0.3 * g[:, 0] + 0.2 * g[:, 1] + 3], 1) * 0.01  # on the plane
+    cen[rng.random(V) < 0.2, 2] += 0.006  # some off it
+    cen[rng.random(V) < 0.03] = np.nan
+    lab = np.where(rng.random(V) < 0.5, rng.integers(1, 4, V), -1)
+    lab[(g[:, 0] < 8) & (rng.random(V) < 0.9)] = 1
+    opposed = (lab > 0) | (rng.random(V) < 0.1)
+    bgw = rng.random(V) * (rng.random(V) < 0.1)
+    out = [extend_unopposed(lab, lambda v: NB[v], cen, opposed, lambda v, c: bgw[v] * (c == 2), 0.01, 4, k)
+           for k in ("numpy", "numba")]
+    np.testing.assert_array_equal(out[0][0], out[1][0])
+    np.testing.assert_array_equal(out[0][1], out[1][1])
+    assert out[0][2] == out[1][2] and out[0][2]["grown"] > 20
