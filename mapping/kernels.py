@@ -249,7 +249,8 @@ def neighbour_ids(h: VoxelHash, vkeys: np.ndarray) -> np.ndarray:
     pieces on the worker threads."""
     vkeys = np.ascontiguousarray(vkeys, dtype=np.int64)
     out = np.full((len(vkeys), 26), -1, np.int64)
-    in_threads(lambda a, b: _neighbours(h.tk, h.tv, h.shift, vkeys[a:b], out[a:b]), pieces(len(vkeys)))
+    # 26 probes a voxel: worth a piece from 16 k voxels (the labelling asks about 50-100 k)
+    in_threads(lambda a, b: _neighbours(h.tk, h.tv, h.shift, vkeys[a:b], out[a:b]), pieces(len(vkeys), MIN_PIECE // 4))
     return out
 
 
