@@ -1032,12 +1032,25 @@ def _vmax(v, w, n):
 
 def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int, kernel: str = "numpy") -> tuple[np.ndarray, dict]:
     """Keep each label's largest 3D-connected part; others -> -1. Returns new labels + report.
-    ``kernel="numba"``: the components by :func:`mapping.kernels.node_components` (same numbering
-    as scipy's ``connected_components``, so the same parts are kept)."""
-    sel = np.flatnonzero(lab > 0)
+    ``kernel="numba"``: the nodes by :func:`mapping.kernels.split_nodes` and the components by
+    :func:`mapping.kernels.node_components` (same keys; same numbering as scipy's
+    ``connected_components``, so the same parts are kept)."""
     rep = {"parts_dropped": 0, "voxels_dropped": 0, "per_label": {}}
-    if len(sel) == 0 or gap <= 0:
+    if gap <= 0 or not (lab > 0).any():
         return lab, rep
+    sel, L, b, node_key = (_kernels().split_nodes if kernel == "numba" else _split_nodes)(vkey, lab, gap)
+    nodes, inv = _unique_inverse(node_key)
+    if kernel == "numba":
+        comp, ncomp = _kernels().node_components(nodes, b)
+    else:
+        comp, ncomp = _node_components(nodes, b)
+    return _keep_largest(sel, L, inv, comp, ncomp, lab, rep)
+
+
+def _split_nodes(vkey: np.ndarray, lab: np.ndarray, gap: int):
+    """The labelled points ``sel`` (``lab > 0``), their labels, the bits per axis of the cells of
+    ``gap`` voxels and the node keys ``label << sum(bits) | cell`` (cells from the grid's corner)."""
+    sel = np.flatnonzero(lab > 0)
     g = unpack_keys(vkey[sel]) // gap
     for j in range(3):  # column by column: numpy's axis-0 min / max of (N, 3) crawl
         g[:, j] -= g[:, j].min()
@@ -1047,13 +1060,7 @@ def _split_components(vkey: np.ndarray, lab: np.ndarray, gap: int, kernel: str =
     if sum(b) + lb > 63:
         raise ValueError("scene too large for the connectivity grid; increase voxel_size")
     cell = (((g[:, 0] << b[1]) | g[:, 1]) << b[2]) | g[:, 2]
-    node_key = (L << sum(b)) | cell
-    nodes, inv = _unique_inverse(node_key)
-    if kernel == "numba":
-        comp, ncomp = _kernels().node_components(nodes, b)
-    else:
-        comp, ncomp = _node_components(nodes, b)
-    return _keep_largest(sel, L, inv, comp, ncomp, lab, rep)
+    return sel, L, b, (L << sum(b)) | cell
 
 
 def _unique_inverse(k: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -2085,6 +2085,58 @@ def run_stats(x: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.ndarra
 
 
 @_njit
+def _split_bounds(vkey, lab, gap):
+    # mapping.fuse._split_nodes' grid: per axis the min and max of floor(coordinate / gap) over
+    # the points with lab > 0 (coordinates unpacked from the packed keys), their count, max label
+    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
+    n = 0
+    mL = 0
+    for i in range(len(lab)):
+        if lab[i] > 0:
+            n += 1
+            mL = max(mL, lab[i])
+            k = vkey[i]
+            for j in range(3):
+                c = (((k >> (42 - 21 * j)) & _AX) - (1 << 20)) // gap
+                lo[j] = min(lo[j], c)
+                hi[j] = max(hi[j], c)
+    return n, lo, hi, mL
+
+
+@_njit
+def _split_keys(vkey, lab, gap, lo, b0, b1, b2, n):
+    # the points with lab > 0: their index, label and node key label << (b0 + b1 + b2) | cell
+    sel = np.empty(n, np.int64)
+    L = np.empty(n, np.int64)
+    key = np.empty(n, np.int64)
+    m = 0
+    for i in range(len(lab)):
+        if lab[i] > 0:
+            k = vkey[i]
+            g0 = (((k >> 42) & _AX) - (1 << 20)) // gap - lo[0]
+            g1 = (((k >> 21) & _AX) - (1 << 20)) // gap - lo[1]
+            g2 = ((k & _AX) - (1 << 20)) // gap - lo[2]
+            sel[m] = i
+            L[m] = lab[i]
+            key[m] = (lab[i] << (b0 + b1 + b2)) | (((g0 << b1) | g1) << b2) | g2
+            m += 1
+    return sel, L, key
+
+
+def split_nodes(vkey: np.ndarray, lab: np.ndarray, gap: int):
+    """``mapping.fuse._split_nodes`` (same arrays) in two passes over the points: ``(sel, labels,
+    bits, node keys)``."""
+    vkey, lab = np.ascontiguousarray(vkey, np.int64), np.ascontiguousarray(lab, np.int64)
+    n, lo, hi, mL = _split_bounds(vkey, lab, int(gap))
+    b = [max(1, int(hi[j] - lo[j] + 1).bit_length()) for j in range(3)]
+    if sum(b) + max(1, int(mL).bit_length()) > 63:
+        raise ValueError("scene too large for the connectivity grid; increase voxel_size")
+    sel, L, key = _split_keys(vkey, lab, int(gap), lo, b[0], b[1], b[2], n)
+    return sel, L, b, key
+
+
+@_njit
 def _node_components(nodes, b0, b1, b2):
     # nodes: sorted unique keys label << (b0+b1+b2) | x << (b1+b2) | y << b2 | z. Two nodes of a
     # label are joined when their cells are 26-neighbours. A neighbour's key is the node's key

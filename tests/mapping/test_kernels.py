@@ -431,6 +431,21 @@ def test_split_components_kernel_matches_scipy(gap):
 
 
 @needs_numba
+@pytest.mark.parametrize("gap", [1, 2, 3])
+def test_split_nodes_kernel_matches_numpy(gap):
+    # negative coordinates (floor division), a grid far from the origin, one labelled point
+    from mapping.fuse import _split_nodes, pack_keys
+
+    rng = np.random.default_rng(10 + gap)
+    for g in (rng.integers(-40, 25, (3000, 3)), rng.integers(0, 9, (500, 3)) + [5000, -70000, 123], np.array([[-7, 3, 1]])):
+        vkey = pack_keys(g)
+        lab = rng.choice([-1, 1, 2, 900], len(g), p=[0.3, 0.3, 0.3, 0.1]) if len(g) > 1 else np.array([4])
+        a, b = _split_nodes(vkey, lab, gap), kernels.split_nodes(vkey, lab, gap)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+
+
+@needs_numba
 @pytest.mark.parametrize("seed", [0, 1])
 def test_growth_kernels_match_numpy(seed):
     """mapping.missed's surface test and neighbour majority: compiled == numpy (flat patches,
