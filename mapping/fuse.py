@@ -1530,8 +1530,9 @@ def fuse_points(
     frep["time_total_s"] = time.perf_counter() - t0
     e_sum = pts.sums
     n_e = np.maximum(e_sum[6], 1.0)
-    xyz = (e_sum[0:3] / n_e).T.astype(np.float32)
-    rgb = np.clip(np.rint(e_sum[3:6] / n_e), 0, 255).T.astype(np.uint8)
+    # C-ordered (N, 3) rows as from_points keeps them (a transposed astype is F-ordered: copied there)
+    xyz = np.ascontiguousarray((e_sum[0:3] / n_e).T, dtype=np.float32)
+    rgb = np.ascontiguousarray(np.clip(np.rint(e_sum[3:6] / n_e), 0, 255).T, dtype=np.uint8)
     vconf = acc.sum_conf[:n_vox] / np.maximum(acc.count[:n_vox], 1)
     m = InstanceMap.from_points(
         xyz, rgb, ids.instance, pts.score.astype(np.float32), voxel_size,
