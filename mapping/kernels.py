@@ -2193,21 +2193,34 @@ def node_components(nodes: np.ndarray, bits) -> tuple[np.ndarray, int]:
 
 
 @_njit
-def _part_used(part, iv, iP, vsum, r0, r1, v0, v1, rest_share, frac, used, rest_ok):
-    # voxels v0..v1 (their rows r0..r1): per-voxel sums over the part rows in row order from
-    # 0.0 (as np.bincount), whether the voxel's rest (its points outside the parts) is an
-    # unassigned point; returns the part rows and the rest points
+def _voxel_used(part, iv, iP, r, r1, v, u):
+    # the part rows of voxel v, from its first row r (rows sorted by voxel): their sums of x y z
+    # r g b points into u, each from 0.0 in row order (as np.bincount); returns the row after them
+    for j in range(7):
+        u[j] = 0.0
+    while r < r1 and iv[r] == v:
+        if part[r]:
+            for j in range(7):
+                u[j] += iP[1 + j, r]
+        r += 1
+    return r
+
+
+@_njit
+def _part_used(part, iv, iP, vsum, r0, r1, v0, v1, rest_share, frac, rest_ok):
+    # voxels v0..v1 (their rows r0..r1): whether the voxel's rest (its points outside the
+    # parts) is an unassigned point; returns the part rows and the rest points
     npr = 0
     for r in range(r0, r1):
         if part[r]:
             npr += 1
-            v = iv[r]
-            for j in range(7):
-                used[j, v] += iP[1 + j, r]
     nrv = 0
+    u = np.empty(7)
+    r = r0
     for v in range(v0, v1):
-        rn = vsum[6, v] - used[6, v]
-        ok = rn > 0.5 and (not (used[6, v] > 0) or (rest_share and rn >= frac * vsum[6, v]))
+        r = _voxel_used(part, iv, iP, r, r1, v, u)
+        rn = vsum[6, v] - u[6]
+        ok = rn > 0.5 and (not (u[6] > 0) or (rest_share and rn >= frac * vsum[6, v]))
         rest_ok[v] = ok
         if ok:
             nrv += 1
@@ -2215,7 +2228,7 @@ def _part_used(part, iv, iP, vsum, r0, r1, v0, v1, rest_share, frac, used, rest_
 
 
 @_njit
-def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, used, rest_ok, r0, r1, v0, v1, ep, er,
+def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_ok, r0, r1, v0, v1, ep, er,
                vox, grp, sums, score, ww, den):
     # the part rows r0..r1 from entry ep, the rests of voxels v0..v1 from entry er (elementwise
     # as the numpy reference)
@@ -2236,12 +2249,15 @@ def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, us
                 den[e] = iP[0, r] / (s if s > 1e-12 else 1e-12)
             e += 1
     e = er
+    u = np.empty(7)
+    r = r0
     for v in range(v0, v1):
+        r = _voxel_used(part, iv, iP, r, r1, v, u)
         if rest_ok[v]:
             vox[e] = v
             grp[e] = -1
             for j in range(7):
-                sums[j, e] = vsum[j, v] - used[j, v]
+                sums[j, e] = vsum[j, v] - u[j]
             score[e] = win_score[v]
             e += 1
 
@@ -2256,14 +2272,13 @@ def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, r
     vsum, row_share = c(vsum, np.float64), c(row_share, np.float64)
     win_score, win_den = c(win_score, np.float64), c(win_den, np.float64)
     V = vsum.shape[1]
-    used = np.zeros((7, V))
-    rest_ok = np.zeros(V, np.bool_)
+    rest_ok = np.zeros(V, np.bool_)  # (the part rows' per-voxel sums are made twice, per voxel: no (7, V) array)
     rng = [(a, b, int(np.searchsorted(iv, a)), int(np.searchsorted(iv, b))) for a, b in pieces(V)]
     idx = [(i, i) for i in range(len(rng))]
 
     def count(i, _):
         v0, v1, r0, r1 = rng[i]
-        return _part_used(part, iv, iP, vsum, r0, r1, v0, v1, bool(rest_share), float(frac), used, rest_ok)
+        return _part_used(part, iv, iP, vsum, r0, r1, v0, v1, bool(rest_share), float(frac), rest_ok)
 
     cnt = in_threads(count, idx)
     ep = np.cumsum([0] + [a for a, _ in cnt])
@@ -2274,7 +2289,7 @@ def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, r
 
     def emit(i, _):
         v0, v1, r0, r1 = rng[i]
-        _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, used, rest_ok, r0, r1, v0, v1,
+        _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_ok, r0, r1, v0, v1,
                    int(ep[i]), int(er[i]), vox, grp, sums, score, ww, den)
 
     in_threads(emit, idx)
