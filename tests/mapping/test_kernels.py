@@ -684,3 +684,18 @@ def test_growth_compiled_matches_numpy(seed):
     np.testing.assert_array_equal(out[0][0], out[1][0])
     np.testing.assert_array_equal(out[0][1], out[1][1])
     assert out[0][2] == out[1][2] and out[0][2]["grown"] > 20
+
+
+def test_frame_pass_out_of_range_voxels_raise_as_numpy():
+    # voxel coordinates beyond +-2^20 (a tiny voxel size): the compiled frame pass takes the
+    # voxel range over the points then, and refuses the frame as the numpy reference does
+    from mapping.fuse import reduce_batch, reduce_frame
+    from mapping.lift import lift_frames
+    from samv3d.synth import wall_scene
+
+    g, tr = wall_scene()
+    px = next(lift_frames(g, tr, None, LiftConfig(), points=False))
+    _same_votes(reduce_batch(px.points(), 1e-3, True, 1.0, "numpy"), reduce_frame(px, 1e-3, True, 1.0, "numba"))
+    for fn in (lambda: reduce_batch(px.points(), 5e-7, True, 1.0, "numpy"), lambda: reduce_frame(px, 5e-7, True, 1.0, "numba")):
+        with pytest.raises(ValueError, match="exceed"):
+            fn()
