@@ -1882,6 +1882,21 @@ def owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
 
 
 @_njit
+def _sorted_mode(vals, m):
+    # the most frequent value of the sorted vals[:m] and its count (ties: the smaller; (-1, 0) if none)
+    best, best_n = -1, 0
+    t = 0
+    while t < m:
+        e = t + 1
+        while e < m and vals[e] == vals[t]:
+            e += 1
+        if e - t > best_n:
+            best, best_n = vals[t], e - t
+        t = e
+    return best, best_n
+
+
+@_njit
 def _majority_kernel(nl):
     # mapping.missed._majority: the most frequent label >= 1 of each row (ties: the smaller)
     C, K = nl.shape
@@ -1894,14 +1909,7 @@ def _majority_kernel(nl):
             x = nl[i, j]
             if x >= 1:  # insertion sort of the labels
                 m = _insert_sorted(vals, m, x)
-        t = 0
-        while t < m:
-            e = t + 1
-            while e < m and vals[e] == vals[t]:
-                e += 1
-            if e - t > best_n[i]:
-                best[i], best_n[i] = vals[t], e - t
-            t = e
+        best[i], best_n[i] = _sorted_mode(vals, m)
     return best, best_n
 
 
@@ -1922,14 +1930,7 @@ def _grow_votes(nb, lab):
             if v >= 0 and lab[v] >= 1:
                 m = _insert_sorted(vals, m, lab[v])
         n_lab[i] = m
-        t = 0
-        while t < m:
-            e = t + 1
-            while e < m and vals[e] == vals[t]:
-                e += 1
-            if e - t > best_n[i]:
-                best[i], best_n[i] = vals[t], e - t
-            t = e
+        best[i], best_n[i] = _sorted_mode(vals, m)
     return best, best_n, n_lab
 
 
