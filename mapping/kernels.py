@@ -1779,6 +1779,21 @@ def _insert_sorted(vals, m, x):
 
 
 @_njit
+def _sorted_mode(vals, m):
+    # the most frequent value of the sorted vals[:m] and its count (ties: the smaller; (-1, 0) if none)
+    best, best_n = -1, 0
+    t = 0
+    while t < m:
+        e = t + 1
+        while e < m and vals[e] == vals[t]:
+            e += 1
+        if e - t > best_n:
+            best, best_n = vals[t], e - t
+        t = e
+    return best, best_n
+
+
+@_njit
 def _mode_filter_kernel(nb, cand, lab, win_row, rstart, rend, ic, iterations, majority):
     # per iteration (all candidates from the same labels, then applied): the most frequent
     # object label among a candidate's observed neighbours (ties: the smaller), taken when it
@@ -1801,15 +1816,7 @@ def _mode_filter_kernel(nb, cand, lab, win_row, rstart, rend, ic, iterations, ma
                     x = lab[q]
                     if x >= 0:  # insertion sort of the object labels
                         m = _insert_sorted(vals, m, x)
-            b, bn = -1, 0
-            t = 0
-            while t < m:
-                e = t + 1
-                while e < m and vals[e] == vals[t]:
-                    e += 1
-                if e - t > bn:
-                    b, bn = vals[t], e - t
-                t = e
+            b, bn = _sorted_mode(vals, m)
             best[i] = -1
             v = cand[i]
             if b >= 0 and b != lab[v] and n_obs >= 6 and bn > majority * n_obs:
@@ -1879,21 +1886,6 @@ def owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # labelling: objects extended over unopposed voxels (mapping.missed)
 # --------------------------------------------------------------------------------------------
-
-
-@_njit
-def _sorted_mode(vals, m):
-    # the most frequent value of the sorted vals[:m] and its count (ties: the smaller; (-1, 0) if none)
-    best, best_n = -1, 0
-    t = 0
-    while t < m:
-        e = t + 1
-        while e < m and vals[e] == vals[t]:
-            e += 1
-        if e - t > best_n:
-            best, best_n = vals[t], e - t
-        t = e
-    return best, best_n
 
 
 @_njit
