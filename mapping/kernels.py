@@ -1889,23 +1889,6 @@ def owner_centroids(iv, iP, win_row, vsum) -> np.ndarray:
 
 
 @_njit
-def _majority_kernel(nl):
-    # mapping.missed._majority: the most frequent label >= 1 of each row (ties: the smaller)
-    C, K = nl.shape
-    best = np.full(C, -1, np.int64)
-    best_n = np.zeros(C, np.int64)
-    vals = np.empty(K, np.int64)
-    for i in range(C):
-        m = 0
-        for j in range(K):
-            x = nl[i, j]
-            if x >= 1:  # insertion sort of the labels
-                m = _insert_sorted(vals, m, x)
-        best[i], best_n[i] = _sorted_mode(vals, m)
-    return best, best_n
-
-
-@_njit
 def _grow_votes(nb, lab):
     # mapping.missed._neighbour_votes without the (C, K) label array: per row the most frequent
     # label >= 1 of the neighbours lab[nb] (nb -1: none; ties: the smaller), its count and the
@@ -1952,12 +1935,6 @@ def grow_use(nb: np.ndarray, lab: np.ndarray, idx: np.ndarray, best: np.ndarray)
     unassigned (-1), as ``mapping.missed.extend_unopposed``'s ``use`` from the label array."""
     c = np.ascontiguousarray
     return _grow_use(c(nb, np.int64), c(lab, np.int64), c(idx, np.int64), c(best, np.int64))
-
-
-def majority(nl: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``mapping.missed._majority`` (same result): the most frequent label >= 1 of each row of
-    ``nl`` (C, K) (ties: the smaller; -1 where none) and its count."""
-    return _majority_kernel(np.ascontiguousarray(nl, np.int64))
 
 
 @_njit

@@ -448,9 +448,9 @@ def test_split_nodes_kernel_matches_numpy(gap):
 @needs_numba
 @pytest.mark.parametrize("seed", [0, 1])
 def test_growth_kernels_match_numpy(seed):
-    """mapping.missed's surface test and neighbour majority: compiled == numpy (flat patches,
+    """mapping.missed's surface test and neighbour votes (grow_votes, grow_use): compiled == numpy (flat patches,
     curved ones, lines, NaN centroids, missing neighbours)."""
-    from mapping.missed import _flat, _majority
+    from mapping.missed import _flat, _neighbour_votes
 
     rng = np.random.default_rng(seed)
     V, C = 5000, 3000
@@ -467,10 +467,15 @@ def test_growth_kernels_match_numpy(seed):
         b = _flat(cen, c, nb, use, tol, 0.001, "numba")
         np.testing.assert_array_equal(a, b)
     assert 0 < a.sum() < C
-    nl = rng.integers(-2, 7, size=(C, 26))
-    nl[:50] = -1
-    for x, y in zip(_majority(nl), kernels.majority(nl)):
+    lab = rng.integers(-1, 7, size=V)  # -1 unassigned, 0 none, objects 1..6
+    nb[:50] = -1
+    best, best_n, n_lab, nl = _neighbour_votes(nb, lab, "numpy")
+    assert (best >= 1).any() and (best[:50] == -1).all()
+    for x, y in zip((best, best_n, n_lab), _neighbour_votes(nb, lab, "numba")[:3]):
         np.testing.assert_array_equal(x, y)
+    idx = np.flatnonzero(best >= 1)
+    np.testing.assert_array_equal(kernels.grow_use(nb, lab, idx, best),
+                                  (nl[idx] == best[idx, None]) | (nl[idx] == -1))
 
 
 @needs_numba
