@@ -8,7 +8,7 @@ number of threads. ``available()`` says whether numba imports; ``FuseConfig.kern
 - :class:`VoxelHash`: open-addressing hash of packed voxel keys -> voxel ids (replaces the
   sorted key array that takes an ``np.insert`` per frame);
 - :func:`neighbour_ids`: the 26 grid neighbours of voxels through the hash;
-- :func:`scatter_add_rows`: per-voxel running sums;
+- :func:`fold_sums`: per-voxel running sums;
 - :func:`frame_pairs`: one frame's kept depth pixels + track map -> its (voxel, label) pair
   sums in one compiled pass (``mapping.fuse.reduce_frame``; the reference is the frame's
   lifted points through ``reduce_batch``);
@@ -25,7 +25,7 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "VoxelHash", "neighbour_ids", "scatter_add_rows", "reduce_sorted", "frame_pairs"]
+__all__ = ["available", "VoxelHash", "neighbour_ids", "fold_sums", "reduce_sorted", "frame_pairs"]
 
 
 _AX = (1 << 21) - 1
@@ -255,17 +255,8 @@ def neighbour_ids(h: VoxelHash, vkeys: np.ndarray) -> np.ndarray:
 
 
 @_njit
-def _scatter_add(dst, ids, src, transpose):
-    # dst (N, C) += src (C, n).T at rows ids (unique): one addition per element
-    for i in range(len(ids)):
-        r = ids[i]
-        for c in range(dst.shape[1]):
-            dst[r, c] += src[c, i] if transpose else src[i, c]
-
-
-@_njit
 def _fold_sums(ids, Sv, msrc, sum_xyz, sum_rgb, sum_conf, masked, count):
-    # VoxelVotes.add_reduced's five scatter_add_rows in one pass (the same additions)
+    # VoxelVotes.add_reduced's five per-voxel sums in one pass (one addition per element)
     for i in range(len(ids)):
         r = ids[i]
         for c in range(3):
@@ -279,18 +270,11 @@ def _fold_sums(ids, Sv, msrc, sum_xyz, sum_rgb, sum_conf, masked, count):
 
 def fold_sums(ids, Sv, msrc, sum_xyz, sum_rgb, sum_conf, masked, count) -> None:
     """Per-voxel running sums at the unique voxel ids ``ids`` from a frame's (9, V) voxel sums
-    ``Sv`` and masked points ``msrc`` (as ``scatter_add_rows`` of ``Sv[1:4]``, ``Sv[4:7]``,
-    ``Sv[7]``, ``rint(msrc)``, ``rint(Sv[8])`` into the int32 counts), in place."""
+    ``Sv`` and masked points ``msrc``, in place: ``sum_xyz[ids] += Sv[1:4].T``, ``sum_rgb[ids] +=
+    Sv[4:7].T``, ``sum_conf[ids] += Sv[7]``, and the int32 ``masked[ids] += rint(msrc)``,
+    ``count[ids] += rint(Sv[8])``."""
     c = np.ascontiguousarray
     _fold_sums(c(ids, np.int64), c(Sv, np.float64), c(msrc, np.float64), sum_xyz, sum_rgb, sum_conf, masked, count)
-
-
-def scatter_add_rows(dst: np.ndarray, ids: np.ndarray, src: np.ndarray) -> None:
-    """``dst[ids] += src.T`` for unique ``ids``; ``dst`` (N, C) or (N,), ``src`` (C, n) or (n,)."""
-    if dst.ndim == 1:
-        _scatter_add(dst.reshape(-1, 1), ids, src.reshape(1, -1), True)
-    else:
-        _scatter_add(dst, ids, src, True)
 
 
 @_njit
@@ -717,7 +701,7 @@ def frame_pairs(keep, depth, xn, yn, world_from_cam, voxel_size: float, trk, lab
         label, gk, ok = _frame_labels(kp, vstart, int(cb), int(F), tracks_in, lo, by, bz, Sp)
         if not ok:
             raise ValueError("voxel coordinates exceed +-2^20 voxels per axis: the voxel size is too small for this scene")
-        # the pair sums as a (9, P) view of (P, 9) rows: PairTable.add reads a pair's sums together
+        # the pair sums as a (9, P) view of (P, 9) rows: PairTable.add_frame reads a pair's sums together
         return (M, counts, near_groups, tracks_in, label, gk, Sp.T, pair_vox, Sv, masked)
     finally:
         _frame_reset(ht, us, n)
@@ -942,33 +926,15 @@ def _pt_find(ht, shift, k):
 
 
 @_njit
-def _pt_add(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, code, WT):
-    # rows (vid, code) of one batch (unique) += WT (P, 9) into the chunk accumulator C, each
-    # key's chunk sum from 0.0 in batch order (as the buffered rows' stable-sort reduction)
-    return _pt_add_rows(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, vid, vid, WT, code, code, code)
-
-
-@_njit
 def _pt_add_frame(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, ids, pair_vox, label, sids, WT):
-    # _pt_add of a mapping.fuse.FrameVotes: row i's voxel ids[pair_vox[i]], its code the label
-    # (> 0: a track) or _BG_FLAG | the signature id sids[-1 - label] of its background group
-    return _pt_add_rows(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, ids, pair_vox, WT, label, sids,
-                        np.zeros(0, np.int64))
-
-
-@_njit
-def _pt_add_rows(ht, shift, key, nxt, head, cpos, cslot, T, C, n, nc, ids, pair_vox, WT, label, sids, code):
-    # the rows of _pt_add (``code`` given: voxel ids[i], code code[i]; ``pair_vox`` only counts
-    # them) or of _pt_add_frame
-    has_code = len(code) > 0
+    # a mapping.fuse.FrameVotes' rows (unique) += WT (P, 9) into the chunk accumulator C, each
+    # key's chunk sum from 0.0 in row order (as the buffered rows' stable-sort reduction): row i's
+    # voxel ids[pair_vox[i]], its code the label (> 0: a track) or _BG_FLAG | the signature id
+    # sids[-1 - label] of its background group
     for i in range(len(pair_vox)):
-        if has_code:
-            v = ids[i]
-            c0 = code[i]
-        else:
-            v = ids[pair_vox[i]]
-            lb = label[i]
-            c0 = lb if lb > 0 else (_BG_FLAG | sids[max(-1 - lb, 0)])
+        v = ids[pair_vox[i]]
+        lb = label[i]
+        c0 = lb if lb > 0 else (_BG_FLAG | sids[max(-1 - lb, 0)])
         k = (v << _CODE_BITS) | c0
         h = _pt_find(ht, shift, k)
         if ht[h, 0] == 0:
@@ -1300,21 +1266,10 @@ class PairTable:
         """Room for ``n_vox`` voxels and ``rows`` more rows (slots and chunk) without regrowing."""
         self._reserve(int(n_vox), int(rows))
 
-    def add(self, vid: np.ndarray, code: np.ndarray, W: np.ndarray, n_vox: int) -> None:
-        """Rows ``(vid, code)`` (unique within the call) with (9, P) payloads ``W``."""
-        P = len(vid)
-        self._reserve(int(n_vox), P)
-        n0 = self.n
-        WT = np.ascontiguousarray(np.asarray(W, np.float64).T)  # (P, 9): no copy for frame_pairs' sums
-        self.n, self.nc = _pt_add(self.ht, self.shift, self.key, self.nxt, self.head, self.cpos, self.cslot,
-                                  self.T, self.C, self.n, self.nc, np.ascontiguousarray(vid, np.int64),
-                                  np.ascontiguousarray(code, np.int64), WT)
-        self.used += self.n - n0
-
     def add_frame(self, ids: np.ndarray, pair_vox: np.ndarray, label: np.ndarray, sids: np.ndarray, W: np.ndarray,
                   n_vox: int) -> None:
-        """:meth:`add` of a frame's pairs (``mapping.fuse.FrameVotes``): voxel ``ids[pair_vox]``,
-        code the ``label`` when > 0 (a track), else ``_BG_FLAG | sids[-1 - label]``."""
+        """A frame's pairs (``mapping.fuse.FrameVotes``, unique) with (9, P) payloads ``W``: voxel
+        ``ids[pair_vox]``, code the ``label`` when > 0 (a track), else ``_BG_FLAG | sids[-1 - label]``."""
         P = len(pair_vox)
         self._reserve(int(n_vox), P)
         n0 = self.n

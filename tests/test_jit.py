@@ -51,5 +51,5 @@ def test_entry_kernels_leave_out_kernel_only_helpers():
     from samv3d.jit import _entry_kernels
 
     names = {d.py_func.__name__ for d in _entry_kernels(mk)}
-    assert "_insert" in names and "_pt_add" in names  # called from Python
+    assert "_insert" in names and "_pt_add_frame" in names  # called from Python
     assert "_slot" not in names and "_uf_find" not in names  # only ever called from kernels
