@@ -632,13 +632,15 @@ def _bleeds_past_silhouette(fr: _FrameData):
         jump = float(cfg.mask_silhouette_jump)
     else:  # in pixel footprints: slope * z / f
         jump = float(cfg.mask_silhouette_slope) / (0.5 * float(fr.K[0, 0] + fr.K[1, 1]))
-    from mapping import kernels
-
     trk = fr.track_map()
-    if trk is not None and kernels.available():  # exclusive masks: the compiled pass, per pixel
+    if trk is not None and _kernels_available():  # exclusive masks: the compiled pass, per pixel
+        from mapping import kernels
+
         behind, steps = _silhouette_thresholds(fr.d, fr.surviving, jump)
         return kernels.silhouette_flags(trk, fr.surviving, fr.d, steps, jump, behind)
-    return fr.pixel_flags(_behind_silhouette(fr.d, fr.surviving, fr.mpix, fr.mk, fr.W, jump))
+    # overlapping masks (no track map) or no numba: the numpy reference (the compiled path of
+    # _behind_silhouette would rebuild the same track map only to find it overlapping)
+    return fr.pixel_flags(_behind_silhouette(fr.d, fr.surviving, fr.mpix, fr.mk, fr.W, jump, kernel="numpy"))
 
 
 def _near_mask_boundary(fr: _FrameData):
