@@ -848,14 +848,14 @@ def _renders_beside(m, scene: Scene, opts: MapOptions, staging: Path, stages: St
     checks): the renders colour points by instance, so they need nothing of the checks, which
     only read the map. Yields a dict that holds the bundle writers of the renders once the block
     has ended (the thread joined; its failure raised here), empty when nothing was rendered
-    beside: with ``repair`` (the checks may replace the map), without renders, with
-    ``SAMV3D_THREADS=1``. On a failure or interrupt in the block the renders are stopped at the
+    beside: with ``repair`` (the checks may replace the map), without checks (nothing to run
+    beside), without renders, with ``SAMV3D_THREADS=1``. On a failure or interrupt in the block the renders are stopped at the
     next finished view and joined before it propagates (the bundle then removes the stage).
     The renders' progress bar is off (the checks show theirs)."""
     from samv3d.threads import n_threads
 
     early: dict = {}
-    if opts.repair or not _do_render(m, opts) or n_threads() < 2:
+    if opts.repair or not opts.consistency or not _do_render(m, opts) or n_threads() < 2:
         yield early
         return
     import contextvars
