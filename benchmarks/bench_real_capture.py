@@ -196,11 +196,8 @@ def _end_to_end(a) -> tuple[float, str, float, str]:
                     f"peak RSS {peak:.0f} MB; stages (s): {stages}; load average after it {os.getloadavg()}")
         cmd = [sys.executable, str(REPO / "benchmarks" / "tsdf_pipeline.py"), a.folder, *frames, "-o",
                str(Path(tmp) / "tsdf.ply")]
-        # one OpenBLAS thread, as `samv3d map` sets it (samv3d.cli): the loader's (N, 3) @ (3, 3) products
-        # with OpenBLAS's default threads take 2-3x longer on a loaded 2-core machine
-        env2 = {"OPENBLAS_NUM_THREADS": "1", **env}
-        t, c = time.perf_counter(), child_cpu()
-        r = subprocess.run(cmd, capture_output=True, text=True, env=env2, cwd=tmp)
+        t, c = time.perf_counter(), child_cpu()  # (tsdf_pipeline.py sets one OpenBLAS thread itself)
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp)
         dt2, dc2 = time.perf_counter() - t, child_cpu() - c
     if r.returncode != 0:
         return dt, line, np.inf, f"tsdf_pipeline.py failed ({r.returncode}):\n{r.stderr[-2000:]}"

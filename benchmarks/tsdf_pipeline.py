@@ -16,12 +16,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
 import time
 from pathlib import Path
 
 t_start = time.perf_counter()
+
+# one OpenBLAS thread, as `samv3d map` sets it (samv3d.cli): the loader's (N, 3) @ (3, 3) products
+# with OpenBLAS's default threads take 2-3x longer on a loaded 2-core machine; set before numpy
+# loads, an explicit OPENBLAS_NUM_THREADS wins
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
