@@ -476,88 +476,100 @@ def _frame_group(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, rgb, conf, 
     j = 0
     pk = np.int64(-1)
     pg = np.int64(-1)
-    for p in range(len(keep)):
-        if not keep[p]:
-            continue
-        v = p // W
-        u = p - v * W
-        z = np.float64(d[p])
-        x0 = np.float32(((R[0, 0] * xn[u] + R[0, 1] * yn[v]) + R[0, 2]) * z + t[0])
-        x1 = np.float32(((R[1, 0] * xn[u] + R[1, 1] * yn[v]) + R[1, 2]) * z + t[1])
-        x2 = np.float32(((R[2, 0] * xn[u] + R[2, 1] * yn[v]) + R[2, 2]) * z + t[2])
-        g0 = np.int64(np.floor(x0 / vs))
-        g1 = np.int64(np.floor(x1 / vs))
-        g2 = np.int64(np.floor(x2 / vs))
-        l0, l1, l2 = min(l0, g0), min(l1, g1), min(l2, g2)
-        h0, h1, h2 = max(h0, g0), max(h1, g1), max(h2, g2)
-        ok = all_lab or (has_lab and lab[p])
-        k = trk[p] if ok else -2
-        if k >= 0:
-            counts[k] += 1
-            near_seen[0] = True  # (the near-miss groups are over every point, as fuse._near_groups)
-            gc = np.int64(K + 1 + k)
-        else:
-            nr = near[p] if (has_near and k == -1) else -1
-            near_seen[nr + 1] = True
-            gc = np.int64(nr + 1)
-        # voxel key of the (offset) coordinates: 21 bits per axis as fuse.pack_keys (range
-        # checked there); the hash slot by 4x4x4 blocks
-        a0, a1, a2 = (g0 + 1048576) & 0x1FFFFF, (g1 + 1048576) & 0x1FFFFF, (g2 + 1048576) & 0x1FFFFF
-        key = (a0 << 42) | (a1 << 21) | a2
-        if key != pk or gc != pg:
-            if ckey[u] == key and cgc[u] == gc:
-                j = cj[u]
+    # the products with the column's and the row's ray coordinate made once (the same float64
+    # products, added in the same order: same bits), rows and columns looped (no division per pixel)
+    ax = np.empty((W, 3))
+    for u in range(W):
+        ax[u, 0] = R[0, 0] * xn[u]
+        ax[u, 1] = R[1, 0] * xn[u]
+        ax[u, 2] = R[2, 0] * xn[u]
+    r02, r12, r22 = R[0, 2], R[1, 2], R[2, 2]
+    t0, t1, t2 = t[0], t[1], t[2]
+    for v in range(len(keep) // W):
+        b0 = R[0, 1] * yn[v]
+        b1 = R[1, 1] * yn[v]
+        b2 = R[2, 1] * yn[v]
+        for u in range(W):
+            p = v * W + u
+            if not keep[p]:
+                continue
+            z = np.float64(d[p])
+            x0 = np.float32(((ax[u, 0] + b0) + r02) * z + t0)
+            x1 = np.float32(((ax[u, 1] + b1) + r12) * z + t1)
+            x2 = np.float32(((ax[u, 2] + b2) + r22) * z + t2)
+            g0 = np.int64(np.floor(x0 / vs))
+            g1 = np.int64(np.floor(x1 / vs))
+            g2 = np.int64(np.floor(x2 / vs))
+            l0, l1, l2 = min(l0, g0), min(l1, g1), min(l2, g2)
+            h0, h1, h2 = max(h0, g0), max(h1, g1), max(h2, g2)
+            ok = all_lab or (has_lab and lab[p])
+            k = trk[p] if ok else -2
+            if k >= 0:
+                counts[k] += 1
+                near_seen[0] = True  # (the near-miss groups are over every point, as fuse._near_groups)
+                gc = np.int64(K + 1 + k)
             else:
-                blk = ((a0 >> 2) << 42) | ((a1 >> 2) << 21) | (a2 >> 2)
-                h = (np.int64((np.uint64(blk) * np.uint64(0x9E3779B97F4A7C15)) >> shift) << 6) | (
-                    ((a0 & 3) << 4) | ((a1 & 3) << 2) | (a2 & 3))
-                while True:
-                    e = ht[h, 0]
-                    if e == -1:
-                        if n == full:
-                            return -1 - n
-                        ht[h, 0] = key
-                        ht[h, 1] = (gc << 32) | n
-                        us[n] = h
-                        uk[n] = key
-                        ug[n] = gc
-                        for c in range(9):  # (a new key's sums from 0.0: no zeroing pass after the frame)
-                            S[n, c] = 0.0
-                        j = n
-                        n += 1
-                        break
-                    if e == key and (ht[h, 1] >> 32) == gc:
-                        j = ht[h, 1] & 0xFFFFFFFF
-                        break
-                    h = (h + 1) & mask
-            pk = key
-            pg = gc
-        ckey[u] = key
-        cgc[u] = gc
-        cj[u] = j
-        cf = np.float32(conf[p])
-        wt = weight[p] if has_w else np.float32(1.0)
-        cw = cf * wt if use_conf else wt
-        if k >= 0:
-            w = cw * scores[k]
-        elif k == -1:
-            w = bgw * cw
-        else:
-            w = np.float32(0.0) * cw
-        S[j, 0] += np.float64(w)
-        S[j, 1] += np.float64(x0)
-        S[j, 2] += np.float64(x1)
-        S[j, 3] += np.float64(x2)
-        if has_rgb:
-            S[j, 4] += np.float64(rgb[p, 0])
-            S[j, 5] += np.float64(rgb[p, 1])
-            S[j, 6] += np.float64(rgb[p, 2])
-        else:
-            S[j, 4] += 128.0
-            S[j, 5] += 128.0
-            S[j, 6] += 128.0
-        S[j, 7] += np.float64(cf)
-        S[j, 8] += 1.0
+                nr = near[p] if (has_near and k == -1) else -1
+                near_seen[nr + 1] = True
+                gc = np.int64(nr + 1)
+            # voxel key of the (offset) coordinates: 21 bits per axis as fuse.pack_keys (range
+            # checked there); the hash slot by 4x4x4 blocks
+            a0, a1, a2 = (g0 + 1048576) & 0x1FFFFF, (g1 + 1048576) & 0x1FFFFF, (g2 + 1048576) & 0x1FFFFF
+            key = (a0 << 42) | (a1 << 21) | a2
+            if key != pk or gc != pg:
+                if ckey[u] == key and cgc[u] == gc:
+                    j = cj[u]
+                else:
+                    blk = ((a0 >> 2) << 42) | ((a1 >> 2) << 21) | (a2 >> 2)
+                    h = (np.int64((np.uint64(blk) * np.uint64(0x9E3779B97F4A7C15)) >> shift) << 6) | (
+                        ((a0 & 3) << 4) | ((a1 & 3) << 2) | (a2 & 3))
+                    while True:
+                        e = ht[h, 0]
+                        if e == -1:
+                            if n == full:
+                                return -1 - n
+                            ht[h, 0] = key
+                            ht[h, 1] = (gc << 32) | n
+                            us[n] = h
+                            uk[n] = key
+                            ug[n] = gc
+                            for c in range(9):  # (a new key's sums from 0.0: no zeroing pass after the frame)
+                                S[n, c] = 0.0
+                            j = n
+                            n += 1
+                            break
+                        if e == key and (ht[h, 1] >> 32) == gc:
+                            j = ht[h, 1] & 0xFFFFFFFF
+                            break
+                        h = (h + 1) & mask
+                pk = key
+                pg = gc
+            ckey[u] = key
+            cgc[u] = gc
+            cj[u] = j
+            cf = np.float32(conf[p])
+            wt = weight[p] if has_w else np.float32(1.0)
+            cw = cf * wt if use_conf else wt
+            if k >= 0:
+                w = cw * scores[k]
+            elif k == -1:
+                w = bgw * cw
+            else:
+                w = np.float32(0.0) * cw
+            S[j, 0] += np.float64(w)
+            S[j, 1] += np.float64(x0)
+            S[j, 2] += np.float64(x1)
+            S[j, 3] += np.float64(x2)
+            if has_rgb:
+                S[j, 4] += np.float64(rgb[p, 0])
+                S[j, 5] += np.float64(rgb[p, 1])
+                S[j, 6] += np.float64(rgb[p, 2])
+            else:
+                S[j, 4] += 128.0
+                S[j, 5] += 128.0
+                S[j, 6] += 128.0
+            S[j, 7] += np.float64(cf)
+            S[j, 8] += 1.0
     lo[0], lo[1], lo[2] = l0, l1, l2
     hi[0], hi[1], hi[2] = h0, h1, h2
     return n
