@@ -40,7 +40,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# one OpenBLAS thread, as `samv3d map` sets it (samv3d.cli), so that lift+fuse is timed as the
+# map's fuse stage runs: OpenBLAS's default threads spin after each call (the labelling's eigh)
+# on cores the fusion's worker threads need; set before numpy loads, an explicit value wins
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
