@@ -514,16 +514,22 @@ def check_consistency(
         frames = tqdm(frames, desc="consistency", unit="frame")
     from samv3d.threads import n_threads, ordered_map
 
+    # structure is no swap partner: its points project as "no object" (label 0, as the
+    # nearest-label lookup gives a point without one), so the frames need no pass of their own
+    ptree = tree
+    if len(structure_ids):
+        lab = tree[1].copy()
+        lab[np.isin(lab, structure_ids)] = 0
+        ptree = (tree[0], lab)
+
     def project(f):
-        return projection_labels(imap, geometry, f, config.match_voxels, tree)
+        return projection_labels(imap, geometry, f, config.match_voxels, ptree)
 
     # the next frame's projection is computed on a worker thread (compiled, GIL released) while
     # this one's records are made; frames come back in order, at most two in memory
     projections = ordered_map(project, frames, min(2, n_threads()), ahead=1)
     for f, (proj, pw) in zip(range(n), projections):
         proj_flat = proj.reshape(-1)
-        if len(structure_ids):
-            proj_flat = np.where(np.isin(proj_flat, structure_ids), 0, proj_flat)
         proj_area = np.bincount(proj_flat, minlength=max(obj_ids, default=0) + 1)
         # the objects this frame masks or sees: the only ones it has to look at
         here = {oid for k in by_frame.get(f, []) for oid in t2o.get(k, [])}
@@ -594,8 +600,10 @@ def _frame_record(imap, oid: int, f: int, crop, vis: int, W: int, proj_flat, pro
             if oid not in fused_grids:
                 from mapping.neighbors import RadiusGrid
 
-                inst = np.asarray(imap.instance)
-                fused_grids[oid] = RadiusGrid(np.asarray(imap.xyz, np.float64)[inst == oid], leak_r)
+                # the object's points in map order, converted to float64 after the selection
+                # (the same values as selecting from the whole map converted)
+                sel = np.flatnonzero(np.asarray(imap.instance) == oid)
+                fused_grids[oid] = RadiusGrid(np.asarray(imap.xyz)[sel], leak_r)
             g = fused_grids[oid]
             if g.n == 0:
                 leak_px = int(okp.sum())

@@ -168,6 +168,7 @@ def render_instance_map(
     splat_scale: float = 1.0,
     edge_trim: bool = True,
     colors: np.ndarray | None = None,
+    only: np.ndarray | None = None,
 ) -> Render:
     """Render an instance map (:class:`RenderableMap`) from one camera entry.
 
@@ -186,6 +187,8 @@ def render_instance_map(
     scores : ``{id: score}`` for ``color="consistency"`` (see :func:`point_colors`)
     colors : points backend: the (M, 3) uint8 ``point_colors(imap, color, scores)``, when the
         caller computed them once for many views
+    only : points backend: (M,) bool, render only these points (as the map of just those
+        points would render with ``colors[only]``, bit for bit; see :func:`viz.splat.render_points`)
 
     Returns
     -------
@@ -204,8 +207,10 @@ def render_instance_map(
         return render_points(
             imap.xyz, camera, frame, colors=cols, ids=inst, size=size, point_size=point_size,
             voxel_size=None if point_size else getattr(imap, "voxel_size", None), mode=mode,
-            splat_scale=splat_scale, edge_trim=edge_trim,
+            splat_scale=splat_scale, edge_trim=edge_trim, only=only,
         )
+    if only is not None:
+        raise ValueError(f"render_instance_map: only= is for the points backend, not {backend!r}")
     if backend == "mesh":
         if not meshes:
             raise ValueError("render_instance_map(backend='mesh') needs meshes={id: mesh}")

@@ -554,6 +554,7 @@ def render_points(
     splat_scale: float = 1.0,
     fill_holes: bool = True,
     edge_trim: bool = True,
+    only: np.ndarray | None = None,
 ) -> Render:
     """Render a point cloud from one camera with the numpy z-buffered splatter.
 
@@ -581,6 +582,8 @@ def render_points(
         to half a footprint per side. Measured, min / median per-object IoU against
         ground-truth labels, 5 synthetic scenes x 4 views: 0.82 / 0.94 at 160x120, 0.91 / 0.97
         at 320x240, 0.90 / 0.96 at 640x480 (0.83 / 0.95 with one pass and no hole closing)
+    only : (M,) bool, optional: render only these points; the picture is that of
+        ``xyz[only]`` with ``colors[only]`` and ``ids[only]``, bit for bit, without copying them
 
     Returns
     -------
@@ -607,16 +610,22 @@ def render_points(
     # index bits, so the picture is the whole cloud's bit for bit): in front of the camera and
     # within the largest splat of the image. The others draw nothing, nor do they land in any
     # pixel at a drawn depth (trim_edges)
-    ibits = max(1, int(M - 1).bit_length())
+    if only is not None:
+        only = np.asarray(only, dtype=bool)
+        check_shape("only", only, (M,))
+    # (the index bits of the points rendered: those of ``xyz[only]`` with ``only``)
+    ibits = max(1, int((M if only is None else int(np.count_nonzero(only))) - 1).bit_length())
     pad = max_splat + 2
     if _KERNELS and _kernels.available() and not isinstance(cam, OrthoCamera):
-        keep, uv, z = _kernels.project_cull(xyz, cam.K[0], cam.cam_from_world[0], (H, W), pad)
+        keep, uv, z = _kernels.project_cull(xyz, cam.K[0], cam.cam_from_world[0], (H, W), pad, only)
         if len(keep) == M:
             keep = None
     else:
         uv, z = project_view(cam, xyz)
         with np.errstate(invalid="ignore"):
             inside = (z > 0) & np.isfinite(z) & (uv[:, 0] > -pad) & (uv[:, 0] < W + pad) & (uv[:, 1] > -pad) & (uv[:, 1] < H + pad)
+        if only is not None:
+            inside &= only
         keep = None if inside.all() else np.flatnonzero(inside)
         if keep is not None:
             uv, z = uv[keep], z[keep]

@@ -27,13 +27,16 @@ def available() -> bool:
 
 
 @_njit
-def _project_cull(P, K, T, W, H, pad):
+def _project_cull(P, K, T, W, H, pad, only):
     M = P.shape[0]
     keep = np.empty(M, np.int64)
     uv = np.empty((M, 2), np.float64)
     zz = np.empty(M, np.float64)
     n = 0
+    sub = len(only) > 0
     for i in range(M):
+        if sub and not only[i]:
+            continue
         X = np.float64(P[i, 0])
         Y = np.float64(P[i, 1])
         Z = np.float64(P[i, 2])
@@ -55,17 +58,22 @@ def _project_cull(P, K, T, W, H, pad):
     return keep[:n], uv[:n], zz[:n]
 
 
-def project_cull(xyz: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int], pad: float):
+def project_cull(xyz: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, size: tuple[int, int], pad: float,
+                 only: np.ndarray | None = None):
     """``(keep, uv, z)``: the indices (ascending) of the points in front of a pinhole camera
     (``0 < z``, finite) that project within ``pad`` pixels of the image (``-pad < u < W + pad``,
     likewise ``v``), with their pixel coordinates and depths, as
-    :func:`samv3d.camera.project` computes them (same bits)."""
+    :func:`samv3d.camera.project` computes them (same bits). ``only``: (M,) bool, the points
+    to look at (None: all); the others are never kept."""
     H, W = (int(s) for s in size)
     P = np.asarray(xyz)
     if P.dtype not in (np.float32, np.float64):
         P = P.astype(np.float64)
+    sel = np.zeros(0, np.bool_) if only is None else np.ascontiguousarray(only, dtype=np.bool_)
+    if only is not None and len(sel) != len(P):
+        raise ValueError(f"only has {len(sel)} entries for {len(P)} points")
     return _project_cull(np.ascontiguousarray(P), np.ascontiguousarray(K, dtype=np.float64),
-                         np.ascontiguousarray(cam_from_world, dtype=np.float64), float(W), float(H), float(pad))
+                         np.ascontiguousarray(cam_from_world, dtype=np.float64), float(W), float(H), float(pad), sel)
 
 
 @_njit

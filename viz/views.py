@@ -374,19 +374,26 @@ class _PointSubset:
         return {k: np.asarray(v)[self.keep] for k, v in attrs.items() if len(np.asarray(v)) == len(self.keep)}
 
 
-def _near_clipped(imap, cam_from_world: np.ndarray, box: tuple[np.ndarray, np.ndarray]):
-    """The map without the points between the camera and the framed box (nearer than the box's
-    nearest corner): from outside a scanned room those are the walls and ceiling in front of the
-    objects. The map itself when nothing is that near."""
+def _near_keep(xyz64: np.ndarray, cam_from_world: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:
+    """(M,) bool: the points of ``xyz64`` (float64) not between the camera and the framed box
+    (nearer than the box's nearest corner); None when none is that near."""
     lo, hi = box
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     R, t = cam_from_world[:3, :3], cam_from_world[:3, 3]
     near = float(np.min(corners @ R.T + t, axis=0)[2])
     if not near > 0:
-        return imap
-    z = np.asarray(imap.xyz, dtype=np.float64) @ R[2] + t[2]
+        return None
+    z = xyz64 @ R[2] + t[2]
     keep = z >= near
-    return imap if keep.all() else _PointSubset(imap, keep)
+    return None if keep.all() else keep
+
+
+def _near_clipped(imap, cam_from_world: np.ndarray, box: tuple[np.ndarray, np.ndarray]):
+    """The map without the points between the camera and the framed box (nearer than the box's
+    nearest corner): from outside a scanned room those are the walls and ceiling in front of the
+    objects. The map itself when nothing is that near."""
+    keep = _near_keep(np.asarray(imap.xyz, dtype=np.float64), cam_from_world, box)
+    return imap if keep is None else _PointSubset(imap, keep)
 
 
 def _views(imap, cams, frames, clip_box=None, **kw):
@@ -398,14 +405,18 @@ def _views(imap, cams, frames, clip_box=None, **kw):
         return
     from samv3d.threads import ordered_map
 
+    clip = clip_box is not None and kw.get("backend", "points") == "points"
+    # with the points' colours given, a clipped view renders the map's own arrays with a mask
+    # (the same picture as the clipped map's, without copying it per view), and the clipping
+    # depths come from one float64 copy of the points for all views
+    masked = clip and kw.get("colors") is not None
+    xyz64 = np.asarray(imap.xyz, dtype=np.float64) if masked else None
+
     def one(f):
-        src = imap
-        fkw = kw
-        if clip_box is not None and kw.get("backend", "points") == "points":
-            src = _near_clipped(imap, cams.cam_from_world[f], clip_box)
-            if src is not imap and kw.get("colors") is not None:
-                fkw = {**kw, "colors": np.asarray(kw["colors"])[src.keep]}
-        return render_instance_map(src, cams, f, **fkw)
+        if masked:
+            return render_instance_map(imap, cams, f, only=_near_keep(xyz64, cams.cam_from_world[f], clip_box), **kw)
+        src = _near_clipped(imap, cams.cam_from_world[f], clip_box) if clip else imap
+        return render_instance_map(src, cams, f, **kw)
 
     # a few views render at once on worker threads (the kernels, numpy and OpenCV release the
     # GIL), handed back in order

@@ -117,3 +117,24 @@ def test_shaded_meshes_of_dark_objects_stay_visible():
     lum = r.rgb[hit].astype(float).mean(axis=1)
     assert lum.mean() >= 60 and lum.max() <= 255
     assert lum.max() - lum.min() >= 5  # wall and floor are lit differently
+
+
+def test_clipped_views_render_as_the_clipped_map():
+    """The orbit's clipped views render the map with a mask (``only=``): the same picture as
+    rendering the clipped map itself (:func:`_near_clipped`), colours given or not."""
+    from viz.render import point_colors, render_instance_map
+    from viz.views import _views
+
+    m = _room()
+    box = framing_bounds(m)
+    T = look_at([0.0, 6.0, 1.5], [0.0, 0.0, 0.2], up=[0, 0, 1])
+    K = np.array([[60.0, 0, 32], [0, 60, 24], [0, 0, 1]])
+    cams = Cameras(np.stack([K, K]), np.stack([T, look_at([0.0, -6.0, 1.5], [0.0, 0.0, 0.2], up=[0, 0, 1])]),
+                   np.array([[48, 64], [48, 64]]))
+    want = [render_instance_map(_near_clipped(m, cams.cam_from_world[f], box), cams, f) for f in range(2)]
+    assert np.sum(want[0].ids == -1) == 0 and np.sum(want[1].ids == -1) > 50  # the wall: clipped in view 0 only
+    for kw in ({}, {"colors": point_colors(m)}):
+        got = list(_views(m, cams, range(2), clip_box=box, **kw))
+        for g, w in zip(got, want):
+            for x, y in zip(g, w):
+                np.testing.assert_array_equal(x, y)

@@ -129,3 +129,79 @@ def test_trim_edges_kernel_equals_numpy(seed, monkeypatch):
     for a, b in zip(got[True], got[False]):
         np.testing.assert_array_equal(a, b)
     assert (got[False][0] != index).sum() > 50
+
+
+def test_project_cull_only_keeps_the_selected_points():
+    rng = np.random.default_rng(5)
+    xyz = np.c_[rng.uniform(-4, 4, 5000), rng.uniform(-3, 3, 5000), rng.uniform(-1, 6, 5000)]
+    Km = np.array([[80.3, 0.7, 41.2], [0, 79.1, 29.8], [0, 0, 1]])
+    only = rng.random(5000) < 0.6
+    keep, uv, z = K.project_cull(xyz, Km, np.eye(4), (60, 80), 17)
+    k2, uv2, z2 = K.project_cull(xyz, Km, np.eye(4), (60, 80), 17, only)
+    sel = only[keep]
+    assert 0.5 < sel.mean() < 0.7 and len(keep) > 1000
+    np.testing.assert_array_equal(k2, keep[sel])
+    np.testing.assert_array_equal(uv2, uv[sel])
+    np.testing.assert_array_equal(z2, z[sel])
+    with pytest.raises(ValueError, match="only has"):
+        K.project_cull(xyz, Km, np.eye(4), (60, 80), 17, only[:10])
+
+
+def test_render_points_only_is_the_subset_render(monkeypatch):
+    """``only=`` renders the selected points as the subset alone renders (its index bits, its
+    colours and ids), with and without the kernels, for a pinhole and an orthographic camera."""
+    from viz.camera import OrthoCamera
+
+    rng = np.random.default_rng(6)
+    n = 20_000
+    xyz = np.c_[rng.uniform(-2, 2, n), rng.uniform(-2, 2, n), rng.uniform(0.5, 5, n)].astype(np.float32)
+    ids = rng.integers(-1, 12, n).astype(np.int32)
+    cols = rng.integers(0, 256, (n, 3)).astype(np.uint8)
+    cams = Cameras(np.array([[[70.0, 0, 40], [0, 70, 30], [0, 0, 1]]]), np.eye(4)[None], np.array([[60, 80]]))
+    ortho = OrthoCamera(np.eye(4), 15.0, 40.0, 30.0, (60, 80))
+    # a subset whose size needs fewer index bits than the whole cloud (14 vs 15): the picture
+    # must be the subset's own
+    only = xyz[:, 2] > 2.8
+    assert int(np.count_nonzero(only) - 1).bit_length() < int(n - 1).bit_length()
+    for k in (True, False):
+        monkeypatch.setattr(S, "_KERNELS", k)
+        for cam in (cams, ortho):
+            for kw in (dict(voxel_size=0.03), dict(voxel_size=0.03, mode="shaded", splat_scale=1.5), dict(point_size=3)):
+                a = S.render_points(xyz, cam, 0, colors=cols, ids=ids, only=only, **kw)
+                b = S.render_points(xyz[only], cam, 0, colors=cols[only], ids=ids[only], **kw)
+                assert (a.ids != 0).mean() > 0.3
+                for x, y in zip(a, b):
+                    np.testing.assert_array_equal(x, y)
+        # every point selected: the whole cloud's render
+        a = S.render_points(xyz, cams, 0, colors=cols, ids=ids, only=np.ones(n, bool), voxel_size=0.03)
+        b = S.render_points(xyz, cams, 0, colors=cols, ids=ids, voxel_size=0.03)
+        for x, y in zip(a, b):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_render_points_only_uses_the_subsets_index_bits(monkeypatch):
+    """Pairs of points on one pixel whose depths differ by 1.5 depth quanta of the subset's
+    z-buffer keys (14 index bits, 48 depth bits) but by 0.75 of the whole cloud's (15 / 47): the
+    nearer (later) point of every pair wins only with the subset's bits, which ``only=`` uses."""
+    H, W, f = 60, 80, 70.0
+    cams = Cameras(np.array([[[f, 0, 40], [0, f, 30], [0, 0, 1]]]), np.eye(4)[None], np.array([[H, W]]))
+    zmin, zmax = 1.0, 5.0
+    delta = 1.5 * (zmax - zmin) / (2.0**48 - 1)
+    px = np.array([(u, v) for u in range(4, 76, 4) for v in range(4, 56, 4)], float)[:300]
+    pairs = []
+    for (u, v), z in zip(px, np.random.default_rng(7).uniform(2.0, 4.0, len(px))):
+        for zz in (z, z - delta):
+            pairs.append([(u - 40) * zz / f, (v - 30) * zz / f, zz])
+    ends = [[(1 - 40) * zmin / f, (58 - 30) * zmin / f, zmin], [(1 - 40) * zmax / f, (58 - 30) * zmax / f, zmax]]
+    out = np.tile([[50.0, 50.0, 1.0]], (9000 - len(pairs) - 2, 1))  # in the subset, out of view
+    rest = np.tile([[0.0, 0.0, 3.0]], (11_000, 1))  # not in the subset: would hide every pair
+    xyz = np.concatenate([pairs, ends, out, rest])
+    only = np.arange(len(xyz)) < 9000
+    ids = np.r_[np.tile([1, 2], len(px)), np.full(len(xyz) - 2 * len(px), 3)].astype(np.int32)
+    for k in (True, False):
+        monkeypatch.setattr(S, "_KERNELS", k)
+        ref = S.render_points(xyz[only], cams, 0, ids=ids[only], point_size=1, fill_holes=False)
+        assert (ref.ids == 2).sum() == len(px) and (ref.ids == 1).sum() == 0
+        got = S.render_points(xyz, cams, 0, ids=ids, point_size=1, fill_holes=False, only=only)
+        for x, y in zip(got, ref):
+            np.testing.assert_array_equal(x, y)
