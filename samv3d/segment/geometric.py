@@ -546,28 +546,42 @@ def _frame_masks(geometry: Geometry, graph, ids: _Ids, noise, s: int, lo, vs: fl
     tracks = Tracks(np.tile([H, W], (n, 1)), all_ids, score)
     use_kernel = K.HAVE_NUMBA if kernel is None else bool(kernel)
     h = K.voxel_hash(graph.keys) if use_kernel else None
-    frames = range(n)
+    from samv3d.camera import RayTables
+    from samv3d.threads import ordered_map
+
+    tables = RayTables()
+    cams = geometry.cameras
+    rays = {}  # per frame, made on the calling thread (RayTables caches per intrinsics)
+    for f in range(n):
+        rays[f] = tables.rays(cams.K[f], H, W) if use_kernel and tuple(cams.sizes[f]) == (H, W) else None
+
+    def crops(f: int) -> list:
+        # frame f's (track index, crop) pairs in id order; the frames run on worker threads (the
+        # kernel releases the GIL) and come back in frame order, so the masks are the same whatever
+        # the number of threads
+        if rays[f] is None:
+            labels = _frame_labels_numpy(geometry, graph, ids, noise, s, lo, vs, f)
+            present = np.unique(labels)
+            return [(int(o) - 1, labels == o) for o in present[present > 0]]
+        labels, box = K.frame_labels(geometry.depth[f], rays[f][0], rays[f][1], cams.world_from_cam[f], lo, vs, h,
+                                     ids.voxel_id, s, noise[f], len(all_ids))
+        out = []
+        for o in np.nonzero(box[:, 1] >= 0)[0]:  # the tight crop Tracks.set_mask would store
+            v0, v1, u0, u1 = (int(x) for x in box[o])
+            out.append((int(o) - 1, _Crop(v0, u0, labels[v0 : v1 + 1, u0 : u1 + 1] == o)))
+        return out
+
+    done = ordered_map(crops, range(n))
     if progress:
         from tqdm import tqdm
 
-        frames = tqdm(frames, desc="geometric masks", unit="frame")
-    from samv3d.camera import RayTables
-
-    tables = RayTables()
-    for f in frames:
-        cams = geometry.cameras
-        rays = tables.rays(cams.K[f], H, W) if use_kernel and tuple(cams.sizes[f]) == (H, W) else None
-        if rays is None:
-            labels = _frame_labels_numpy(geometry, graph, ids, noise, s, lo, vs, f)
-            present = np.unique(labels)
-            for o in present[present > 0]:
-                tracks.set_mask(int(o) - 1, f, labels == o)
-            continue
-        labels, box = K.frame_labels(geometry.depth[f], rays[0], rays[1], cams.world_from_cam[f], lo, vs, h,
-                                     ids.voxel_id, s, noise[f], len(all_ids))
-        for o in np.nonzero(box[:, 1] >= 0)[0]:  # the tight crop Tracks.set_mask would store
-            v0, v1, u0, u1 = (int(x) for x in box[o])
-            tracks._crops[(int(o) - 1, f)] = _Crop(v0, u0, labels[v0 : v1 + 1, u0 : u1 + 1] == o)
+        done = tqdm(done, total=n, desc="geometric masks", unit="frame")
+    for f, pairs in enumerate(done):
+        for k, c in pairs:
+            if isinstance(c, _Crop):
+                tracks._crops[(k, f)] = c
+            else:
+                tracks.set_mask(k, f, c)
     return tracks
 
 

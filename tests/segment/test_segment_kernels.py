@@ -69,6 +69,28 @@ def test_frame_masks_kernel_matches_numpy(noisy_scene, stride):
         _same(ca.mask, cb.mask, key)
 
 
+
+@pytest.mark.parametrize("kernel", [True, False])
+def test_frame_masks_same_whatever_the_threads(noisy_scene, monkeypatch, kernel):
+    # the frames' label maps are made on worker threads: the crops (their order included) are
+    # those of one thread
+    geometry, images = noisy_scene
+    cfg = G.GeometricConfig(stride=2)
+    graph, noise, s, lo, vs = G._voxel_graph(geometry, cfg, images, None)
+    seg, segments, up = G._structure(graph, geometry, cfg, True, vs)
+    obj = G._objects(graph, seg, segments, up, cfg, True, vs, {})
+    ids = G._assign_ids(obj, seg, segments, cfg)
+    out = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("SAMV3D_THREADS", threads)
+        out[threads] = G._frame_masks(geometry, graph, ids, noise, s, lo, vs, False, kernel=kernel)
+    a, b = out["1"], out["3"]
+    assert list(a._crops) == list(b._crops) and len({f for _, f in a._crops}) == len(geometry)
+    for key, ca in a._crops.items():
+        cb = b._crops[key]
+        assert (ca.y0, ca.x0) == (cb.y0, cb.x0), key
+        _same(ca.mask, cb.mask, key)
+
 def test_grid_components_match_scipy(monkeypatch):
     from samv3d.segment import voxel_graph as VG
 
