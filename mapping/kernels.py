@@ -1338,22 +1338,25 @@ class PairTable:
 
 
 @_njit
-def _mask_pixels(bits, start, y0, x0, h, w, ks, W, mpix, mk, trk):
+def _mask_pixels(bits, start, y0, x0, h, w, ks, W, mpix, mk, trk, first):
     # the set pixels of each mask crop (``bits[start[i]:]``, h[i] x w[i] at (y0[i], x0[i]))
-    # in mask order, row-major within a crop: flat pixel and track (a branch-free compaction:
-    # every pixel written, the count moved by its bit); then the track map (the last mask
-    # written wins) and whether no pixel has two masks
+    # in mask order, row-major within a crop: flat pixel and track (a mask's pixels come in runs
+    # along its rows, so the branch on the bit is well predicted), ``first[i]`` the first of
+    # mask i's; then the track map (the last mask written wins) and whether no pixel has two masks
     n = 0
     for i in range(len(ks)):
+        first[i] = n
         s = start[i]
         k = ks[i]
         for r in range(h[i]):
             o = (y0[i] + r) * W + x0[i]
             q = s + r * w[i]
             for c in range(w[i]):
-                mpix[n] = o + c
-                mk[n] = k
-                n += np.int64(bits[q + c])
+                if bits[q + c]:
+                    mpix[n] = o + c
+                    mk[n] = k
+                    n += 1
+    first[len(ks)] = n
     exclusive = True
     for j in range(n):
         p = mpix[j]
@@ -1365,8 +1368,9 @@ def _mask_pixels(bits, start, y0, x0, h, w, ks, W, mpix, mk, trk):
 def mask_pixels(masks, H: int, W: int):
     """``mapping.lift._mask_pixels`` of masks at the geometry's resolution (``(k, y0, x0, crop)``
     each) and the track map: ``(mpix (P,) int64, mk (P,) int32, trk (H * W,) int32 track of
-    each pixel's mask (-1: none), exclusive)``; ``trk`` is that of ``_FrameData.track_map``
-    where no pixel has two masks (``exclusive``)."""
+    each pixel's mask (-1: none), exclusive, tracks)``; ``trk`` is that of
+    ``_FrameData.track_map`` where no pixel has two masks (``exclusive``), ``tracks`` the sorted
+    track indices with a pixel (``_FrameData.mask_tracks``)."""
     m = len(masks)
     y0, x0, h, w, ks = (np.empty(m, np.int64) for _ in range(5))
     for i, (k, a, b, crop) in enumerate(masks):
@@ -1375,10 +1379,11 @@ def mask_pixels(masks, H: int, W: int):
     np.cumsum(h * w, out=start[1:])
     bits = np.concatenate([np.asarray(c, bool).reshape(-1) for _, _, _, c in masks]) if m else np.zeros(0, bool)
     P = int(np.count_nonzero(bits))
-    # (one slot more: the compaction writes past the last set pixel)
-    mpix, mk, trk = np.empty(P + 1, np.int64), np.empty(P + 1, np.int32), np.full(H * W, -1, np.int32)
-    _n, exclusive = _mask_pixels(bits, start, y0, x0, h, w, ks.astype(np.int32), int(W), mpix, mk, trk)
-    return mpix[:P], mk[:P], trk, bool(exclusive)
+    mpix, mk, trk = np.empty(P, np.int64), np.empty(P, np.int32), np.full(H * W, -1, np.int32)
+    first = np.empty(m + 1, np.int64)
+    _n, exclusive = _mask_pixels(bits, start, y0, x0, h, w, ks.astype(np.int32), int(W), mpix, mk, trk, first)
+    tracks = np.unique(ks[np.diff(first) > 0])  # (= np.flatnonzero(np.bincount(mk)))
+    return mpix, mk, trk, bool(exclusive), tracks
 
 
 @_njit

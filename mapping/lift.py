@@ -509,11 +509,12 @@ class _FrameData:
             with np.errstate(invalid="ignore"):
                 self.in_range = (self.d >= cfg.depth_min) & (self.d <= cfg.depth_max)
         self._trk = None
+        self._tracks = None
         # (pixel, track) pairs of the frame's masks, at the geometry's resolution
         if masks is not None and tuple(mask_size) == (self.H, self.W) and _kernels_available():
             from mapping import kernels  # (one compiled pass, the track map with it)
 
-            self.mpix, self.mk, trk, exclusive = kernels.mask_pixels(masks, self.H, self.W)
+            self.mpix, self.mk, trk, exclusive, self._tracks = kernels.mask_pixels(masks, self.H, self.W)
             self._trk = (trk if exclusive else None,)
         elif masks is not None:
             self.mpix, self.mk = _mask_pixels(masks, mask_size, self.H, self.W)
@@ -522,7 +523,6 @@ class _FrameData:
         self._code = None
         self._fit = None
         self._fit_maps = None
-        self._tracks = None
         self.surviving = self.valid  # pixels that passed the point filters (set by _apply_filters)
 
     @property

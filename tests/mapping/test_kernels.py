@@ -580,11 +580,14 @@ def test_mask_pixels_kernel_matches_numpy(overlap):
         masks.append((3 * k, y0, x0, crop))
     if overlap:  # (a mask over another one's pixels)
         masks.append((20,) + masks[0][1:])
+    masks.insert(2, (25, 1, 1, np.zeros((3, 4), bool)))  # a crop with no pixel: not a track of the frame
     mpix, mk = _mask_pixels(masks, (H, W), H, W)
-    a, b, trk, exclusive = kernels.mask_pixels(masks, H, W)
+    a, b, trk, exclusive, tracks = kernels.mask_pixels(masks, H, W)
     np.testing.assert_array_equal(a, mpix)
     np.testing.assert_array_equal(b, mk)
     assert a.dtype == mpix.dtype and b.dtype == mk.dtype
+    want = np.flatnonzero(np.bincount(mk))  # (_FrameData.mask_tracks without the kernel)
+    assert tracks.dtype == want.dtype and tracks.tolist() == want.tolist() and 25 not in want
     ref = np.full(H * W, -1, np.int32)
     ref[mpix] = mk
     assert exclusive == (np.count_nonzero(ref >= 0) == len(mpix)) == (not overlap)
