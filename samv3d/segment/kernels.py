@@ -3,7 +3,9 @@
 Each kernel that replaces a numpy computation of the segmenter keeps that computation as its
 reference (used when numba does not import) and gives the same bits: the same float64 operations
 in the same order, integer results otherwise (tested in ``tests/segment/test_segment_kernels.py``).
-The kernels are serial, so results never depend on the number of threads.
+The kernels are serial; :func:`half_neighbours` runs its walks (one per offset) on the worker
+threads, as the segmenter runs :func:`frame_labels` per frame, each piece's results its own, so
+results never depend on the number of threads.
 
 - :func:`frame_labels`: one frame's full-resolution label map by one voxel look-up per pixel
   (unprojection, voxel key and hash probe fused), the stride fill, and each label's bounding box;
@@ -222,14 +224,12 @@ def _offset_key(k, off):
 
 
 @njit
-def _half_neighbours(keys, offs):
+def _half_walk(keys, offs, o0, o1, nb):
     # keys sorted and unique: within one offset, a neighbour's key keys[i] + delta grows with i
-    # (no field carries while every coordinate stays in range), so one forward walk finds them
+    # (no field carries while every coordinate stays in range), so one forward walk per offset
+    # (offsets o0..o1-1) finds them: nb[o, i] = j, else left -1
     V = len(keys)
-    O = len(offs)
-    nb = np.full((O, V), -1, np.int64)
-    n = 0
-    for o in range(O):
+    for o in range(o0, o1):
         j = 0
         for i in range(V):
             q = _offset_key(keys[i], offs[o])
@@ -239,6 +239,15 @@ def _half_neighbours(keys, offs):
                 j += 1
             if j < V and keys[j] == q:
                 nb[o, i] = j
+
+
+@njit
+def _half_edges(nb):
+    O, V = nb.shape
+    n = 0
+    for o in range(O):
+        for i in range(V):
+            if nb[o, i] >= 0:
                 n += 1
     e = np.empty((n, 2), np.int64)
     t = 0
@@ -252,14 +261,27 @@ def _half_neighbours(keys, offs):
     return e
 
 
+def _ranges(n: int, k: int) -> list[tuple[int, int]]:
+    step = -(-n // max(1, k)) if n else 1
+    return [(a, min(n, a + step)) for a in range(0, n, step)] or [(0, 0)]
+
+
 def half_neighbours(keys: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """(E, 2) edges ``(i, j)`` of the sorted unique packed ``keys``: voxel ``j`` is voxel ``i``'s
     grid neighbour at one of ``offsets`` (O, 3) (each offset's neighbour keys ascend with ``i``:
-    one merge walk per offset); offset by offset, ``i`` increasing within each."""
+    one merge walk per offset, the offsets shared out over the worker threads); offset by
+    offset, ``i`` increasing within each."""
+    from samv3d.threads import n_threads, ordered_map
+
     keys = np.ascontiguousarray(keys, np.int64)
     if len(keys) > 1 and not (keys[1:] > keys[:-1]).all():
         raise ValueError("half_neighbours: keys must be sorted and unique")
-    return _half_neighbours(keys, np.ascontiguousarray(offsets, np.int64))
+    offs = np.ascontiguousarray(offsets, np.int64)
+    nb = np.full((len(offs), len(keys)), -1, np.int64)
+    k = n_threads() if len(keys) >= 1 << 15 else 1
+    for _ in ordered_map(lambda r: _half_walk(keys, offs, r[0], r[1], nb), _ranges(len(offs), k), k):
+        pass
+    return _half_edges(nb)
 
 
 @njit

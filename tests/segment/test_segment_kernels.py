@@ -32,17 +32,20 @@ def _same(a, b, name=""):
     assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), name
 
 
-def test_voxel_graph_kernel_matches_numpy():
+@pytest.mark.parametrize("M, size, threads", [(20000, 0.02, "1"), (120000, 0.005, "3")])
+def test_voxel_graph_kernel_matches_numpy(monkeypatch, M, size, threads):
+    # (120 k points in 5 mm voxels: over 2^15 voxels, so the neighbour walks run in pieces on
+    # three threads)
+    monkeypatch.setenv("SAMV3D_THREADS", threads)
     rng = np.random.default_rng(0)
-    M = 20000
     xyz = np.concatenate([rng.uniform(0, 0.3, (M // 2, 3)), rng.normal(0.5, 0.05, (M // 2, 3))])
     lab = rng.uniform(0, 100, (M, 3)).astype(np.float32)
     sigma = rng.uniform(1e-3, 5e-3, M)
     view = rng.normal(size=(M, 3))
     view /= np.linalg.norm(view, axis=1, keepdims=True)
-    a = VoxelGraph.build(xyz, lab, sigma, view, 0.02, kernel=False)
-    b = VoxelGraph.build(xyz, lab, sigma, view, 0.02, kernel=True)
-    assert len(a.edges) > 0
+    a = VoxelGraph.build(xyz, lab, sigma, view, size, kernel=False)
+    b = VoxelGraph.build(xyz, lab, sigma, view, size, kernel=True)
+    assert len(a.edges) > 0 and (M < 100000 or len(a.keys) > 1 << 15)
     for f in dataclasses.fields(VoxelGraph):
         _same(getattr(a, f.name), getattr(b, f.name), f.name)
 
