@@ -215,7 +215,79 @@ def _query(pts, orig, q, cell, r2, tab, cstart, count, only, frame, mode, order)
     return out
 
 
+@_jit
+def _cell_keys(P, radius):
+    """Per point its sort key (the cell's 4x4x4 block, 19 bits per axis, then the cell's place in
+    it; cells ``floor(p / radius) + 2**20``), as the numpy layout computes it; ``bad``: a point
+    is not finite or its cell lies outside the 2**21 cells per axis."""
+    n = P.shape[0]
+    keys = np.empty(n, np.int64)
+    bad = False
+    lo = -float(_OFF)
+    hi = float(_LIM - _OFF)
+    for i in range(n):
+        fx = np.floor(P[i, 0] / radius)
+        fy = np.floor(P[i, 1] / radius)
+        fz = np.floor(P[i, 2] / radius)
+        if not (fx >= lo and fx < hi and fy >= lo and fy < hi and fz >= lo and fz < hi):
+            bad = True
+            keys[i] = 0
+            continue
+        gx = np.int64(fx) + _OFF
+        gy = np.int64(fy) + _OFF
+        gz = np.int64(fz) + _OFF
+        keys[i] = ((((gx >> 2) << 38) | ((gy >> 2) << 19) | (gz >> 2)) << 6) | ((gx & 3) << 4) | ((gy & 3) << 2) | (gz & 3)
+    return keys, bad
+
+
+@_jit
+def _layout(keys, order, P, cnt, onl):
+    """The points, counts and frames in key order, each block's cell starts (``cstart``) and the
+    blocks' keys (21 bits per axis), as the numpy layout builds them."""
+    n = len(order)
+    pts = np.empty((n, 3), np.float64)
+    count = np.empty(n, np.int64)
+    only = np.empty(n, np.int64)
+    nb = 0
+    prev = np.int64(-1)
+    for j in range(n):
+        i = order[j]
+        pts[j, 0] = P[i, 0]
+        pts[j, 1] = P[i, 1]
+        pts[j, 2] = P[i, 2]
+        count[j] = cnt[i]
+        only[j] = onl[i]
+        bk = keys[i] >> 6
+        if j == 0 or bk != prev:
+            nb += 1
+            prev = bk
+    # cstart[b, loc] (flat: b * 65 + loc): the points before block b's cell loc, i.e. the
+    # first point at or after it in key order (the block's end at loc 64)
+    cstart = np.empty((nb, 65), np.int64)
+    flat = cstart.reshape(-1)
+    block_keys = np.empty(nb, np.int64)
+    b = -1
+    t = 0
+    for j in range(n):
+        k = keys[order[j]]
+        bk = k >> 6
+        if j == 0 or bk != prev:
+            b += 1
+            prev = bk
+            block_keys[b] = (((bk >> 38) & 0x7FFFF) << 42) | (((bk >> 19) & 0x7FFFF) << 21) | (bk & 0x7FFFF)
+        f = b * 65 + (k & 63)
+        while t <= f:
+            flat[t] = j
+            t += 1
+    while t < nb * 65:
+        flat[t] = n
+        t += 1
+    return pts, count, only, cstart, block_keys
+
+
 _MIN_PIECE = 32 * _CHUNK  # queries per thread at least
+#: build the grid's layout with the compiled kernels (False: the numpy reference, same arrays)
+_BUILD_KERNELS = True
 _POOL: list = []  # [(pid, executor or None)]
 
 
@@ -234,6 +306,39 @@ def _pool():
         n = n_threads()
         _POOL[:] = [(os.getpid(), ThreadPoolExecutor(max_workers=n, thread_name_prefix="radiusgrid") if n > 1 else None)]
     return _POOL[0][1]
+
+
+def _layout_numpy(P, radius, cnt, onl):
+    """``(order, points, count, only, cstart, block_keys)`` of a grid (the reference of
+    :func:`_cell_keys` + :func:`_layout`)."""
+    n = len(P)
+    g = np.floor(P / radius).astype(np.int64) + _OFF
+    if n and (g.min() < 0 or g.max() >= _LIM):
+        raise ValueError("RadiusGrid: points span more than 2^21 cells per axis; use a larger radius")
+    # sort key: the cell's 4x4x4 block (19 bits per axis), then the cell's place in it
+    b = g >> 2
+    keys = (((b[:, 0] << 38) | (b[:, 1] << 19) | b[:, 2]) << 6) | ((g[:, 0] & 3) << 4) | ((g[:, 1] & 3) << 2) | (g[:, 2] & 3)
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    pts = np.ascontiguousarray(P[order])
+    count = np.ascontiguousarray(cnt[order])
+    only = np.ascontiguousarray(onl[order])
+    bkeys = keys >> 6
+    if n:
+        first = np.flatnonzero(np.r_[True, bkeys[1:] != bkeys[:-1]])
+        ub = bkeys[first]
+        bid = np.repeat(np.arange(len(first)), np.diff(np.r_[first, n]))
+        # cstart[block, loc]: first point of the block's cell loc (or of the next non-empty one)
+        flat = bid * 65 + (keys & 63)
+        cs = np.zeros(len(first) * 65, np.int64)
+        np.cumsum(np.bincount(flat, minlength=len(first) * 65)[:-1], out=cs[1:])
+        cstart = cs.reshape(len(first), 65)  # [b, 64]: the block's end
+        bx, by, bz = (ub >> 38) & 0x7FFFF, (ub >> 19) & 0x7FFFF, ub & 0x7FFFF
+        block_keys = (bx << 42) | (by << 21) | bz
+    else:
+        cstart = np.zeros((0, 65), np.int64)
+        block_keys = np.zeros(0, np.int64)
+    return order, pts, count, only, cstart, block_keys
 
 
 class RadiusGrid:
@@ -265,33 +370,15 @@ class RadiusGrid:
             self._pts, self._count, self._only = P, cnt, onl
             self._tree = cKDTree(P) if self.n else None
             return
-        g = np.floor(P / self.radius).astype(np.int64) + _OFF
-        if self.n and (g.min() < 0 or g.max() >= _LIM):
-            raise ValueError("RadiusGrid: points span more than 2^21 cells per axis; use a larger radius")
-        # sort key: the cell's 4x4x4 block (19 bits per axis), then the cell's place in it
-        b = g >> 2
-        keys = (((b[:, 0] << 38) | (b[:, 1] << 19) | b[:, 2]) << 6) | ((g[:, 0] & 3) << 4) | ((g[:, 1] & 3) << 2) | (g[:, 2] & 3)
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        self.order = order
-        self._pts = np.ascontiguousarray(P[order])
-        self._count = np.ascontiguousarray(cnt[order])
-        self._only = np.ascontiguousarray(onl[order])
-        bkeys = keys >> 6
-        if self.n:
-            first = np.flatnonzero(np.r_[True, bkeys[1:] != bkeys[:-1]])
-            ub = bkeys[first]
-            bid = np.repeat(np.arange(len(first)), np.diff(np.r_[first, self.n]))
-            # cstart[block, loc]: first point of the block's cell loc (or of the next non-empty one)
-            flat = bid * 65 + (keys & 63)
-            cs = np.zeros(len(first) * 65, np.int64)
-            np.cumsum(np.bincount(flat, minlength=len(first) * 65)[:-1], out=cs[1:])
-            self._cstart = cs.reshape(len(first), 65)  # [b, 64]: the block's end
-            bx, by, bz = (ub >> 38) & 0x7FFFF, (ub >> 19) & 0x7FFFF, ub & 0x7FFFF
-            block_keys = (bx << 42) | (by << 21) | bz
+        if _BUILD_KERNELS:
+            keys, bad = _cell_keys(P, self.radius)
+            if bad:
+                raise ValueError("RadiusGrid: points span more than 2^21 cells per axis; use a larger radius")
+            self.order = np.argsort(keys, kind="stable")
+            self._pts, self._count, self._only, self._cstart, block_keys = _layout(
+                keys, self.order, P, np.ascontiguousarray(cnt), np.ascontiguousarray(onl))
         else:
-            self._cstart = np.zeros((0, 65), np.int64)
-            block_keys = np.zeros(0, np.int64)
+            self.order, self._pts, self._count, self._only, self._cstart, block_keys = _layout_numpy(P, self.radius, cnt, onl)
         size = 1 << max(4, int(2 * len(block_keys)).bit_length())
         self._tab = _build_table(block_keys, size)
 

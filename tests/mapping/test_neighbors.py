@@ -184,3 +184,40 @@ def test_forked_child_gets_its_own_query_pool():
         os.waitpid(pid, 0)
         pytest.fail("the forked child's query hung")
     assert os.read(r, 1) == b"1"
+
+
+@pytest.mark.parametrize("r", [0.01, 0.07, 0.5])
+def test_grid_layout_kernels_equal_numpy(r, monkeypatch):
+    """The compiled grid build (cell keys, layout, cell starts, block keys) gives the numpy
+    reference's arrays exactly, and so the same table; points outside the cell range raise."""
+    import mapping.neighbors as N
+
+    if not N.HAVE_NUMBA:
+        pytest.skip("numba not installed")
+    rng = np.random.default_rng(3)
+    P = _cloud(rng)
+    P[:30] = P[30:60]  # exact duplicates: the stable order keeps them in input order
+    P[-5:] = [0.0, 0.0, 0.0]
+    P[100:110] = -P[100:110] * 3  # negative cells and blocks
+    count = rng.integers(1, 4, len(P))
+    only = np.where(count == 1, rng.integers(0, 9, len(P)), -1)
+    grids = {}
+    for k in (True, False):
+        monkeypatch.setattr(N, "_BUILD_KERNELS", k)
+        grids[k] = RadiusGrid(P, r, count, only)
+    a, b = grids[True], grids[False]
+    for name in ("order", "_pts", "_count", "_only", "_cstart", "_tab"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+        assert getattr(a, name).dtype == getattr(b, name).dtype, name
+    nb = len(b._cstart)
+    assert nb > 10 and b._cstart[-1, 64] == len(P) and (np.diff(b._cstart.reshape(-1)) >= 0).all()
+    Q = P[::7] + 0.3 * r * rng.normal(size=(len(P[::7]), 3))
+    np.testing.assert_array_equal(a.nearest(Q), b.nearest(Q))
+    for k in (True, False):
+        monkeypatch.setattr(N, "_BUILD_KERNELS", k)
+        assert RadiusGrid(np.zeros((0, 3)), r).nearest(Q[:4]).tolist() == [-1] * 4
+        for bad in (np.nan, np.inf, 1e9):
+            Pb = P.copy()
+            Pb[7, 1] = bad
+            with pytest.raises(ValueError, match="2\\^21 cells"):
+                RadiusGrid(Pb, r)
