@@ -1378,6 +1378,9 @@ class ObjectIds(NamedTuple):
     scores: dict  #: id -> vote share
     source_ids: dict  #: id -> track id (consistent masks) or None
     meta: dict  #: id -> extra record
+    #: (E,) the points in the map's packed order: objects by id (stable), then the unassigned
+    #: ones in point order (``InstanceMap.from_points``' order)
+    order: np.ndarray | None = None
 
 
 def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.ndarray, track_ids: np.ndarray,
@@ -1437,7 +1440,27 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
         object_meta[o] = meta
     srep["per_label"] = {str(int(oid_of_group[g - 1])) if g - 1 < n_groups and oid_of_group[g - 1] > 0 else f"dissolved:{g - 1}": v
                          for g, v in srep["per_label"].items()}
-    return ObjectIds(instance, final, object_frames, object_scores, source_ids, object_meta)
+    order = np.concatenate([srt, np.flatnonzero(instance < 0)])
+    return ObjectIds(instance, final, object_frames, object_scores, source_ids, object_meta, order)
+
+
+def _map_rows(order: np.ndarray, pts: MapPoints, instance: np.ndarray, acc: "VoxelVotes"):
+    """The map's point arrays in the packed ``order`` (:class:`ObjectIds`): ``(xyz float32 (E, 3),
+    rgb uint8 (E, 3), instance, score float32, n_obs int32, conf float32, voxel int64)``, each
+    point at the centroid of its sums with their mean colour, its voxel's mean confidence. With
+    numba: :func:`mapping.kernels.map_rows` (same bits, one pass)."""
+    n_vox = acc.n
+    if acc.kernel == "numba":
+        return _kernels().map_rows(order, pts.sums, pts.score, pts.vox, instance, acc.sum_conf[:n_vox], acc.count[:n_vox])
+    e_sum = pts.sums[:, order]
+    n_e = np.maximum(e_sum[6], 1.0)
+    # C-ordered (N, 3) rows as from_points keeps them (a transposed astype is F-ordered: copied there)
+    xyz = np.ascontiguousarray((e_sum[0:3] / n_e).T, dtype=np.float32)
+    rgb = np.ascontiguousarray(np.clip(np.rint(e_sum[3:6] / n_e), 0, 255).T, dtype=np.uint8)
+    vconf = acc.sum_conf[:n_vox] / np.maximum(acc.count[:n_vox], 1)
+    vox = pts.vox[order]
+    return (xyz, rgb, instance[order], pts.score[order].astype(np.float32), np.rint(e_sum[6]).astype(np.int32),
+            vconf[vox].astype(np.float32), vox.astype(np.int64))
 
 
 def _masked_report(acc: "VoxelVotes", pts: MapPoints, instance: np.ndarray, frep: dict) -> None:
@@ -1528,20 +1551,16 @@ def fuse_points(
     frep["unassigned_points"] = int((ids.instance < 0).sum())
     frep["time_stream_s"] = t_stream
     frep["time_total_s"] = time.perf_counter() - t0
-    e_sum = pts.sums
-    n_e = np.maximum(e_sum[6], 1.0)
-    # C-ordered (N, 3) rows as from_points keeps them (a transposed astype is F-ordered: copied there)
-    xyz = np.ascontiguousarray((e_sum[0:3] / n_e).T, dtype=np.float32)
-    rgb = np.ascontiguousarray(np.clip(np.rint(e_sum[3:6] / n_e), 0, 255).T, dtype=np.uint8)
-    vconf = acc.sum_conf[:n_vox] / np.maximum(acc.count[:n_vox], 1)
+    # the points in the map's packed order already (from_points then gathers nothing)
+    xyz, rgb, instance, score, n_obs, conf, vox = _map_rows(ids.order, pts, ids.instance, acc)
     m = InstanceMap.from_points(
-        xyz, rgb, ids.instance, pts.score.astype(np.float32), voxel_size,
+        xyz, rgb, instance, score, voxel_size,
         cameras=cameras, frame_names=frame_names, object_frames=ids.frames,
         object_scores=ids.scores, source_ids=ids.source_ids, object_meta=ids.meta,
-        point_attrs={"n_obs": np.rint(e_sum[6]).astype(np.int32), "conf": vconf[pts.vox].astype(np.float32),
-                     "voxel": pts.vox.astype(np.int64)},
+        point_attrs={"n_obs": n_obs, "conf": conf, "voxel": vox},
         meta={"metric": bool(metric), "units": "m" if metric else "arbitrary", "lift": lrep, "fuse": frep,
               "fuse_config": cfg.to_dict(), "consistent_ids": bool(consistent)},
+        packed=True,
     )
     log.info("fused %d points from %d frames into %d voxels (%d map points), %d objects", acc.n_points, acc.n_frames,
              n_vox, len(pts.vox), len(ids.final))

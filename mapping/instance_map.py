@@ -180,6 +180,13 @@ def stable_order(key: np.ndarray) -> np.ndarray:
     return np.argsort(key, kind="stable")
 
 
+def _is_packed(inst: np.ndarray) -> bool:
+    """Whether instance ids ``inst`` (ids > 0 or -1) are in the packed order: the ids > 0 first,
+    non-decreasing, then the unassigned ones."""
+    n = int(np.count_nonzero(inst > 0))
+    return bool((inst[n:] <= 0).all() and (inst[1:n] >= inst[: n - 1]).all()) if n else True
+
+
 def _sorted_runs(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``np.unique(x, return_index=True, return_counts=True)`` of a sorted 1-D array (no sort)."""
     if not len(x):
@@ -462,6 +469,7 @@ class InstanceMap:
         object_meta: dict | None = None,
         point_attrs: dict | None = None,
         meta: dict | None = None,
+        packed: bool = False,
     ) -> "InstanceMap":
         """Build the packed map from points in any order.
 
@@ -473,6 +481,10 @@ class InstanceMap:
         object_frames, object_scores, source_ids, object_meta : dict id -> value, optional
             Per-object ``frames`` dicts, scores (default: mean point score), source ids, meta.
         point_attrs : dict name -> (M,) array, optional
+        packed : bool
+            The points may already be in the packed order (objects by id, unassigned last):
+            checked, and then kept as they are (the map holds the given arrays where their
+            dtypes match, no copies); else sorted as always.
         """
         xyz = np.ascontiguousarray(xyz, dtype=np.float32)
         check_shape("xyz", xyz, (None, 3))
@@ -489,16 +501,18 @@ class InstanceMap:
             score = (inst > 0).astype(np.float32)
         score = np.asarray(score, dtype=np.float32)
         check_shape("score", score, (M,))
-        # packed order: objects by id, unassigned last (stable inside each group)
-        order = stable_order(np.where(inst > 0, inst, np.iinfo(np.int64).max))
-        # (N, 3) rows gathered with np.take: fancy indexing of 2-D arrays is ~3x slower
-        xyz, rgb, inst, score = np.take(xyz, order, axis=0), np.take(rgb, order, axis=0), inst[order], score[order]
+        # packed order: objects by id, unassigned last (stable inside each group); points that
+        # are in it already keep it (a stable sort of sorted keys is the identity)
+        order = None if packed and _is_packed(inst) else stable_order(np.where(inst > 0, inst, np.iinfo(np.int64).max))
+        if order is not None:
+            # (N, 3) rows gathered with np.take: fancy indexing of 2-D arrays is ~3x slower
+            xyz, rgb, inst, score = np.take(xyz, order, axis=0), np.take(rgb, order, axis=0), inst[order], score[order]
         attrs = {}
         for k, a in (point_attrs or {}).items():
             a = np.asarray(a)
             if len(a) != M:
                 raise ValueError(f"point_attrs[{k!r}] has {len(a)} entries, expected {M}")
-            attrs[k] = a[order]
+            attrs[k] = a if order is None else a[order]
         ids, starts, counts = _sorted_runs(inst[: int(np.count_nonzero(inst > 0))])  # objects first, sorted
         offsets = np.concatenate([starts, [int(counts.sum())]]).astype(np.int64) if len(ids) else np.zeros(1, np.int64)
         objects = []

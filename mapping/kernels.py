@@ -2236,3 +2236,53 @@ def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, r
 
     in_threads(emit, idx)
     return vox, grp, sums, score, ww, den
+
+
+# --------------------------------------------------------------------------------------------
+# the map's point arrays in packed order (mapping.fuse._map_rows)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _map_rows(order, sums, score, vox, instance, sum_conf, count, a, b, xyz, rgb, inst, sc, n_obs, conf, voxel):
+    # entries a..b of the packed order: point order[i]'s centroid and colour from its sums (x y z
+    # r g b points), float64 divisions and casts as numpy's (the colour rounded half to even and
+    # clipped), its voxel's mean confidence (float32 sum / int32 count, in float64)
+    for i in range(a, b):
+        p = order[i]
+        n = sums[6, p]
+        if n < 1.0:  # np.maximum(n, 1.0)
+            n = 1.0
+        for j in range(3):
+            xyz[i, j] = np.float32(sums[j, p] / n)
+            c = np.rint(sums[3 + j, p] / n)
+            if c < 0.0:
+                c = 0.0
+            elif c > 255.0:
+                c = 255.0
+            rgb[i, j] = np.uint8(c)
+        v = vox[p]
+        cn = count[v]
+        if cn < 1:
+            cn = 1
+        conf[i] = np.float32(np.float64(sum_conf[v]) / np.float64(cn))
+        inst[i] = instance[p]
+        sc[i] = np.float32(score[p])
+        n_obs[i] = np.int32(np.rint(sums[6, p]))
+        voxel[i] = v
+
+
+def map_rows(order, sums, score, vox, instance, sum_conf, count):
+    """``mapping.fuse._map_rows`` (same bits) in one pass over the points in ``order``: ``(xyz
+    float32 (E, 3), rgb uint8 (E, 3), instance int64, score float32, n_obs int32, conf float32,
+    voxel int64)``; pieces on the worker threads (each entry depends on its own point only)."""
+    c = np.ascontiguousarray
+    order, sums, score, vox = c(order, np.int64), c(sums, np.float64), c(score, np.float64), c(vox, np.int64)
+    instance, sum_conf, count = c(instance, np.int64), c(sum_conf, np.float32), c(count, np.int32)
+    E = len(order)
+    xyz, rgb = np.empty((E, 3), np.float32), np.empty((E, 3), np.uint8)
+    inst, sc, n_obs = np.empty(E, np.int64), np.empty(E, np.float32), np.empty(E, np.int32)
+    conf, voxel = np.empty(E, np.float32), np.empty(E, np.int64)
+    in_threads(lambda a, b: _map_rows(order, sums, score, vox, instance, sum_conf, count, a, b, xyz, rgb, inst, sc,
+                                      n_obs, conf, voxel), pieces(E))
+    return xyz, rgb, inst, sc, n_obs, conf, voxel

@@ -707,3 +707,74 @@ def test_frame_pass_out_of_range_voxels_raise_as_numpy():
     for fn in (lambda: reduce_batch(px.points(), 5e-7, True, 1.0, "numpy"), lambda: reduce_frame(px, 5e-7, True, 1.0, "numba")):
         with pytest.raises(ValueError, match="exceed"):
             fn()
+
+
+def _map_rows_case(rng, E=5000, V=1200):
+    from mapping.fuse import MapPoints
+
+    vox = rng.integers(0, V, E)
+    sums = np.abs(rng.normal(size=(7, E))) * [[4.0], [4.0], [4.0], [300.0], [300.0], [300.0], [1.0]]
+    sums[6] = rng.integers(0, 9, E)  # 0 points: divided by 1 (np.maximum)
+    sums[3:6, :50] *= 40  # colours past 255 (clipped)
+    sums[3, 50:60] = -3.0  # below 0 (clipped)
+    sums[6, 60:80] = 2.0
+    sums[4, 60:80] = 2 * np.arange(20) + 1.0  # exact halves: rounded to even
+    inst = np.where(rng.random(E) < 0.3, -1, rng.integers(1, 30, E))
+    pts = MapPoints(vox, inst - 1, sums, rng.random(E), rng.random(E), rng.random(E))
+    order = np.r_[np.flatnonzero(inst > 0)[np.argsort(inst[inst > 0], kind="stable")], np.flatnonzero(inst < 0)]
+
+    class Acc:  # the VoxelVotes fields _map_rows reads
+        n = V
+        sum_conf = (rng.random(V + 7) * 9).astype(np.float32)
+        count = rng.integers(0, 6, V + 7).astype(np.int32)
+
+    return order, pts, inst, Acc
+
+
+@needs_numba
+def test_map_rows_kernel_matches_numpy():
+    """fuse_points' map arrays in packed order (mapping.fuse._map_rows): compiled == numpy's bits."""
+    from mapping.fuse import _map_rows
+
+    order, pts, inst, Acc = _map_rows_case(np.random.default_rng(11))
+    Acc.kernel = "numpy"
+    a = _map_rows(order, pts, inst, Acc)
+    Acc.kernel = "numba"
+    b = _map_rows(order, pts, inst, Acc)
+    assert (a[1] == 255).sum() > 50 and (a[1] == 0).sum() >= 10 and (a[4] == 0).sum() > 300
+    half = np.isin(order, np.arange(60, 80))
+    np.testing.assert_array_equal(np.sort(a[1][half, 1]), 2 * ((np.arange(20) + 1) // 2))  # 0.5 -> 0, 1.5 -> 2, ...
+    for x, y in zip(a, b):
+        assert x.dtype == y.dtype and x.flags.c_contiguous and y.flags.c_contiguous
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a[2], inst[order])
+    np.testing.assert_array_equal(a[6], pts.vox[order])
+
+
+def test_from_points_packed_input_gives_the_sorted_map():
+    """InstanceMap.from_points(packed=True) on points in the packed order is the map of the same
+    points in any order; on points not in that order it sorts them as always."""
+    from mapping.instance_map import InstanceMap
+
+    rng = np.random.default_rng(12)
+    M = 4000
+    xyz = rng.normal(size=(M, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, (M, 3)).astype(np.uint8)
+    inst = np.where(rng.random(M) < 0.3, -1, rng.integers(1, 12, M))
+    score = rng.random(M).astype(np.float32)
+    attrs = {"n_obs": rng.integers(0, 9, M).astype(np.int32), "voxel": np.arange(M)}
+    ref = InstanceMap.from_points(xyz, rgb, inst, score, 0.01, point_attrs=attrs)
+    o = np.r_[np.flatnonzero(inst > 0)[np.argsort(inst[inst > 0], kind="stable")], np.flatnonzero(inst < 0)]
+    packed = InstanceMap.from_points(xyz[o], rgb[o], inst[o], score[o], 0.01, point_attrs={k: v[o] for k, v in attrs.items()},
+                                     packed=True)
+    shuffled = InstanceMap.from_points(xyz, rgb, inst, score, 0.01, point_attrs=attrs, packed=True)  # not packed: sorted
+    for m in (packed, shuffled):
+        for name in ("xyz", "rgb", "instance", "score", "offsets"):
+            np.testing.assert_array_equal(getattr(m, name), getattr(ref, name), err_msg=name)
+        for k in attrs:
+            np.testing.assert_array_equal(m.point_attrs[k], ref.point_attrs[k])
+        assert [ob.id for ob in m.objects] == [ob.id for ob in ref.objects] == list(range(1, 12))
+        for a, b in zip(m.objects, ref.objects):
+            np.testing.assert_array_equal(a.obb.center, b.obb.center)
+            np.testing.assert_array_equal(a.centroid, b.centroid)
+    np.testing.assert_array_equal(ref.point_attrs["voxel"], o)  # the sort moved the points
