@@ -1316,20 +1316,10 @@ class PairTable:
     def rows(self, n_vox: int, split: bool):
         """The consolidated table sorted by (voxel, code): split -> instance rows (vox, code,
         (9, R) payload) and background rows (vox, signature, weight); else all rows (vox, code,
-        (9, R)) and three empty arrays. Voxel ranges on the worker threads (:func:`_pt_emit`)."""
+        (9, R)) and three empty arrays: :func:`table_rows` (the slots in slot order; the same arrays
+        as the per-voxel list walk :func:`_pt_emit`, which reads the slots at random)."""
         self._reserve(int(n_vox), 0)
-        rng = pieces(int(n_vox))
-        sp = bool(split)
-        cnt = in_threads(lambda a, b: _pt_count(self.key, self.head, self.nxt, a, b, sp), rng)
-        ia = np.cumsum([0] + [x for x, _ in cnt])
-        ba = np.cumsum([0] + [y for _, y in cnt])
-        ni, nb = int(ia[-1]), int(ba[-1])
-        iv, ic, iW = np.empty(ni, np.int64), np.empty(ni, np.int64), np.empty((9, ni))
-        bv, bs, bw = np.empty(nb, np.int64), np.empty(nb, np.int64), np.empty(nb)
-        idx = [(i, i) for i in range(len(rng))]
-        in_threads(lambda i, _: _pt_emit(self.key, self.T, self.head, self.nxt, rng[i][0], rng[i][1], sp, int(ia[i]),
-                                         int(ba[i]), iv, ic, iW, bv, bs, bw), idx)
-        return iv, ic, iW, bv, bs, bw
+        return table_rows(self.key, self.T, self.n, int(n_vox), split)
 
 
 # --------------------------------------------------------------------------------------------
@@ -2286,3 +2276,94 @@ def map_rows(order, sums, score, vox, instance, sum_conf, count):
     in_threads(lambda a, b: _map_rows(order, sums, score, vox, instance, sum_conf, count, a, b, xyz, rgb, inst, sc,
                                       n_obs, conf, voxel), pieces(E))
     return xyz, rgb, inst, sc, n_obs, conf, voxel
+
+
+# --------------------------------------------------------------------------------------------
+# the vote table read out (PairTable.rows): slots in slot order, not per-voxel list walks
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _ptr_count(key, n, split, ci, cb):
+    # rows per voxel v into ci[v + 1] (instance rows, or all rows without split) and cb[v + 1]
+    # (background rows), in one pass over the slots in slot order (freed slots: key -1)
+    for p in range(n):
+        k = key[p]
+        if k >= 0:
+            if split and (k & _CODE_MASK) >= _BG_FLAG:
+                cb[(k >> _CODE_BITS) + 1] += 1
+            else:
+                ci[(k >> _CODE_BITS) + 1] += 1
+
+
+@_njit
+def _ptr_place(key, n, split, cur_i, cur_b, perm_i, perm_b):
+    # each live slot at its voxel's next free entry (cur_*: the runs' starts, advanced): the runs
+    # of slots per voxel, in slot order within a run
+    for p in range(n):
+        k = key[p]
+        if k >= 0:
+            v = k >> _CODE_BITS
+            if split and (k & _CODE_MASK) >= _BG_FLAG:
+                perm_b[cur_b[v]] = p
+                cur_b[v] += 1
+            else:
+                perm_i[cur_i[v]] = p
+                cur_i[v] += 1
+
+
+@_njit
+def _ptr_sort_run(key, perm, a, b):
+    # a voxel's slots perm[a:b] sorted by key (= by code; insertion sort: a voxel has few rows)
+    for i in range(a + 1, b):
+        x = perm[i]
+        kx = key[x]
+        j = i
+        while j > a and key[perm[j - 1]] > kx:
+            perm[j] = perm[j - 1]
+            j -= 1
+        perm[j] = x
+
+
+@_njit
+def _ptr_gather(key, T, si, perm_i, sb, perm_b, v0, v1, iv, ic, iW, bv, bs, bw):
+    # voxels v0..v1: their runs sorted by code, then their rows written (instance rows: vox,
+    # code, (9, R) payload; background rows: vox, signature, weight)
+    for v in range(v0, v1):
+        a, b = si[v], si[v + 1]
+        if b - a > 1:
+            _ptr_sort_run(key, perm_i, a, b)
+        for i in range(a, b):
+            p = perm_i[i]
+            iv[i] = v
+            ic[i] = key[p] & _CODE_MASK
+            for c in range(9):
+                iW[c, i] = T[p, c]
+        a, b = sb[v], sb[v + 1]
+        if b - a > 1:
+            _ptr_sort_run(key, perm_b, a, b)
+        for i in range(a, b):
+            p = perm_b[i]
+            bv[i] = v
+            bs[i] = (key[p] & _CODE_MASK) - _BG_FLAG
+            bw[i] = T[p, 0]
+
+
+def table_rows(key: np.ndarray, T: np.ndarray, n: int, n_vox: int, split: bool):
+    """:class:`PairTable`'s rows sorted by (voxel, code) from its slots ``key[:n]`` (-1 freed) and
+    sums ``T``: split -> instance rows ``(vox, code, (9, R) payload)`` and background rows ``(vox,
+    signature, weight)``; else all rows and three empty arrays. Two passes over the slots in slot
+    order (the runs of each voxel), then per voxel its run sorted by code and gathered (voxel
+    ranges on the worker threads). The same arrays as the per-voxel list walk (:func:`_pt_emit`):
+    the order of unique keys is unique."""
+    sp = bool(split)
+    ci, cb = np.zeros(n_vox + 1, np.int64), np.zeros(n_vox + 1, np.int64)
+    _ptr_count(key, int(n), sp, ci, cb)
+    si, sb = np.cumsum(ci), np.cumsum(cb)
+    ni, nb = int(si[-1]), int(sb[-1])
+    perm_i, perm_b = np.empty(ni, np.int64), np.empty(nb, np.int64)
+    _ptr_place(key, int(n), sp, si[:-1].copy(), sb[:-1].copy(), perm_i, perm_b)
+    iv, ic, iW = np.empty(ni, np.int64), np.empty(ni, np.int64), np.empty((9, ni))
+    bv, bs, bw = np.empty(nb, np.int64), np.empty(nb, np.int64), np.empty(nb)
+    in_threads(lambda a, b: _ptr_gather(key, T, si, perm_i, sb, perm_b, a, b, iv, ic, iW, bv, bs, bw), pieces(int(n_vox)))
+    return iv, ic, iW, bv, bs, bw

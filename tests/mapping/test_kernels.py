@@ -778,3 +778,55 @@ def test_from_points_packed_input_gives_the_sorted_map():
             np.testing.assert_array_equal(a.obb.center, b.obb.center)
             np.testing.assert_array_equal(a.centroid, b.centroid)
     np.testing.assert_array_equal(ref.point_attrs["voxel"], o)  # the sort moved the points
+
+
+def _walk_rows(t, n_vox, split):
+    # PairTable's rows by the per-voxel list walk (kernels._pt_count / _pt_emit over all voxels)
+    ni, nb = kernels._pt_count(t.key, t.head, t.nxt, 0, n_vox, split)
+    iv, ic, iW = np.empty(ni, np.int64), np.empty(ni, np.int64), np.empty((9, ni))
+    bv, bs, bw = np.empty(nb, np.int64), np.empty(nb, np.int64), np.empty(nb)
+    kernels._pt_emit(t.key, t.T, t.head, t.nxt, 0, n_vox, split, 0, 0, iv, ic, iW, bv, bs, bw)
+    return iv, ic, iW, bv, bs, bw
+
+
+@needs_numba
+@pytest.mark.parametrize("threads", ["1", "3"])
+def test_table_rows_in_slot_order_match_the_list_walk(monkeypatch, threads):
+    """PairTable.rows (kernels.table_rows: the slots in slot order, each voxel's run sorted by
+    code) == the per-voxel list walk, split or not, with freed slots and runs out of code order,
+    on 1 and 3 threads with tiny voxel ranges."""
+    from mapping.fuse import BG_FLAG, _CODE_BITS, VoxelVotes, reduce_batch
+
+    monkeypatch.setenv("SAMV3D_THREADS", threads)
+    monkeypatch.setattr(kernels, "_POOL", [])
+    monkeypatch.setattr(kernels, "MIN_PIECE", 37)
+    rng = np.random.default_rng(8)
+    acc = VoxelVotes(0.01, True, 0.5, kernel="numba")
+    acc.flush_rows = 300
+    for f in range(20):
+        pts = _random_batch(rng, 600, 5, 1, f % 3 == 0)
+        pts.frame[:] = f
+        pts.xyz[:] = pts.xyz[rng.permutation(len(pts))] * 0.5
+        drop = ((f >> np.arange(5)) & 1).astype(bool)
+        ent = np.repeat(np.arange(len(pts)), np.diff(pts.mask_ptr))
+        keep = ~drop[pts.mask_track]
+        pts.mask_track, pts.mask_score = pts.mask_track[keep], pts.mask_score[keep]
+        pts.mask_ptr = np.r_[0, np.cumsum(np.bincount(ent[keep], minlength=len(pts)))].astype(np.int64)
+        acc.add_reduced(reduce_batch(pts, 0.01, True, 0.5, "numpy"))
+    acc._consolidate(collapse=False)
+    t = acc.pairs
+    live = t.key[: t.n][t.key[: t.n] >= 0]
+    assert (t.key[: t.n] < 0).any()  # freed slots (collapsed) left in the table
+    runs = live[np.argsort(live >> _CODE_BITS, kind="stable")]  # each voxel's slots in slot order
+    same_voxel = (runs[1:] >> _CODE_BITS) == (runs[:-1] >> _CODE_BITS)
+    assert (same_voxel & (runs[1:] < runs[:-1])).sum() > 20  # runs out of code order: the sort is needed
+    for split in (True, False):
+        a = _walk_rows(t, acc.n, split)
+        b = t.rows(acc.n, split)
+        assert len(a[0]) > 1000 and (len(a[3]) > 500) == split
+        for x, y in zip(a, b):
+            assert x.dtype == y.dtype
+            np.testing.assert_array_equal(x, y)
+        assert (np.diff((b[0] << _CODE_BITS) | b[1]) > 0).all()  # sorted by (voxel, code)
+        if split:
+            assert (b[1] < BG_FLAG).all() and (b[4] < BG_FLAG).all()
