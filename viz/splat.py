@@ -253,6 +253,10 @@ def fill_pinholes(index: np.ndarray, z: np.ndarray, min_neighbours: int = 6, tol
         count = cv2.boxFilter(drawn, cv2.CV_16U, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT) - drawn
         vy, vx = np.nonzero(empty & (count >= min_neighbours))
     else:
+        if _KERNELS and _kernels.available() and min_neighbours >= 1 and index.dtype == np.int64:
+            out, changed = _kernels.see_through_fill(index, zz, min_neighbours, tol)
+            if out is not None:
+                return out if changed else index
         D = np.where(empty, np.inf, zz[np.maximum(index, 0)]).astype(np.float32)
         Dp = np.pad(D, 1, constant_values=np.inf)
         count = np.zeros((H, W), np.uint8)
@@ -306,6 +310,10 @@ def _enclosed(cand: np.ndarray, D: np.ndarray, tol: float, max_area: int) -> np.
     ok[0] = False
     if not ok.any():
         return np.zeros((H, W), dtype=bool)
+    if _KERNELS and _kernels.available():
+        tot, near = _kernels.outline_counts(lab, cand, D, tol, n)
+        ok &= (tot > 0) & (near >= 0.9 * np.maximum(tot, 1))
+        return ok[lab]
     near = np.zeros(n, np.int64)
     tot = np.zeros(n, np.int64)
     for a, b in (((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
@@ -371,6 +379,8 @@ def close_holes(index: np.ndarray, z: np.ndarray, tol: float, max_area: int) -> 
         return index
     # nearest pixel outside the holes (distance transform labels index the zero pixels)
     _, nl = cv2.distanceTransformWithLabels(fill.astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+    if _KERNELS and _kernels.available() and index.dtype == np.int64:
+        return _kernels.fill_from_labels(index, fill, nl)
     zy, zx = np.nonzero(~fill)
     src = np.zeros(int(nl.max()) + 1, np.int64)
     src[nl[zy, zx]] = index[zy, zx]

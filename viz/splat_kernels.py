@@ -18,7 +18,8 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "project_cull", "splat_keys", "landing_pixels", "compose", "edge_takes"]
+__all__ = ["available", "project_cull", "splat_keys", "landing_pixels", "compose", "edge_takes", "see_through_fill",
+           "outline_counts", "fill_from_labels"]
 
 
 def available() -> bool:
@@ -304,3 +305,122 @@ def edge_takes(index: np.ndarray, D: np.ndarray, tol: float) -> tuple[np.ndarray
     take = np.full((H, W), -1, np.int64)
     return _edge_takes(np.ascontiguousarray(index, dtype=np.int64), np.ascontiguousarray(D, dtype=np.float32), float(tol),
                        edge, take)
+
+
+@_njit
+def _see_through(index, zz, min_nb, tol, out):
+    H, W = index.shape
+    M = zz.shape[0]
+    inf32 = np.float32(np.inf)
+    n = 0
+    for y in range(H):
+        for x in range(W):
+            i = index[y, x]
+            if i >= M:
+                return -1
+            d = inf32 if i < 0 else np.float32(zz[i])
+            thr = d - tol
+            c = 0
+            for k in range(8):
+                yy = y + (k // 3 if k < 4 else (k + 1) // 3) - 1
+                xx = x + (k % 3 if k < 4 else (k + 1) % 3) - 1
+                if yy >= 0 and yy < H and xx >= 0 and xx < W:
+                    j = index[yy, xx]
+                    if j >= M:
+                        return -1
+                    nd = inf32 if j < 0 else np.float32(zz[j])
+                    if nd < thr:
+                        c += 1
+            if c < min_nb:
+                continue
+            # np.argmin over the 8 neighbours' float64 depths (inf: empty or outside), raster
+            # order: the first minimum, or the first NaN
+            best = np.int64(-1)
+            bz = np.inf
+            for k in range(8):
+                yy = y + (k // 3 if k < 4 else (k + 1) // 3) - 1
+                xx = x + (k % 3 if k < 4 else (k + 1) % 3) - 1
+                j = index[yy, xx] if (yy >= 0 and yy < H and xx >= 0 and xx < W) else np.int64(-1)
+                v = zz[j] if j >= 0 else np.inf
+                if k == 0:
+                    best = j
+                    bz = v
+                    if np.isnan(v):
+                        break
+                elif np.isnan(v):
+                    best = j
+                    break
+                elif v < bz:
+                    best = j
+                    bz = v
+            out[y, x] = best
+            n += 1
+    return n
+
+
+def see_through_fill(index: np.ndarray, z: np.ndarray, min_neighbours: int, tol: float):
+    """:func:`viz.splat.fill_pinholes` with ``tol`` in one pass: ``(out, changed)``, ``out`` the
+    filled copy of ``index`` (``changed`` pixels taken), or ``(None, 0)`` when an index lies past
+    ``z`` (the numpy path raises for it)."""
+    idx = np.ascontiguousarray(index, dtype=np.int64)
+    out = idx.copy()
+    n = _see_through(idx, np.ascontiguousarray(z, dtype=np.float64), int(min_neighbours), np.float32(tol), out)
+    return (None, 0) if n < 0 else (out, int(n))
+
+
+@_njit
+def _outline(lab, cand, D, tol, tot, near):
+    H, W = lab.shape
+    for y in range(H):
+        for x in range(W):
+            lp = lab[y, x]
+            if lp <= 0:
+                continue
+            thr = D[y, x] - tol
+            for k in range(4):
+                yy = y + (-1 if k == 0 else (1 if k == 1 else 0))
+                xx = x + (0 if k < 2 else (-1 if k == 2 else 1))
+                if yy < 0 or yy >= H or xx < 0 or xx >= W or cand[yy, xx]:
+                    continue
+                tot[lp] += 1
+                if D[yy, xx] < thr:
+                    near[lp] += 1
+    return tot, near
+
+
+def outline_counts(lab: np.ndarray, cand: np.ndarray, D: np.ndarray, tol: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(tot, near)`` of :func:`viz.splat._enclosed`: per component of ``lab`` (int, 0 = none),
+    its outline pairs (a pixel and a 4-neighbour off ``cand``) and those whose outside pixel is
+    nearer (``D`` float32) by more than ``float32(tol)``."""
+    tot = np.zeros(n, np.int64)
+    near = np.zeros(n, np.int64)
+    return _outline(np.ascontiguousarray(lab), np.ascontiguousarray(cand, dtype=np.bool_),
+                    np.ascontiguousarray(D, dtype=np.float32), np.float32(tol), tot, near)
+
+
+@_njit
+def _fill_from(index, fill, nl, out):
+    H, W = index.shape
+    m = 0
+    for y in range(H):
+        for x in range(W):
+            if nl[y, x] > m:
+                m = nl[y, x]
+    src = np.zeros(m + 1, np.int64)
+    for y in range(H):
+        for x in range(W):
+            if not fill[y, x]:
+                src[nl[y, x]] = index[y, x]
+    for y in range(H):
+        for x in range(W):
+            if fill[y, x]:
+                out[y, x] = src[nl[y, x]]
+    return out
+
+
+def fill_from_labels(index: np.ndarray, fill: np.ndarray, nl: np.ndarray) -> np.ndarray:
+    """:func:`viz.splat.close_holes`' last step: a copy of ``index`` whose ``fill`` pixels take
+    the point of the pixel off ``fill`` that shares their label in ``nl`` (the distance
+    transform's nearest-zero-pixel labels)."""
+    idx = np.ascontiguousarray(index, dtype=np.int64)
+    return _fill_from(idx, np.ascontiguousarray(fill, dtype=np.bool_), np.ascontiguousarray(nl), idx.copy())

@@ -205,3 +205,42 @@ def test_render_points_only_uses_the_subsets_index_bits(monkeypatch):
         got = S.render_points(xyz, cams, 0, ids=ids, point_size=1, fill_holes=False, only=only)
         for x, y in zip(got, ref):
             np.testing.assert_array_equal(x, y)
+
+
+def _index_image(rng, H=60, W=80, M=4000):
+    """A splat-like index image: patches of near and far points, empty pixels, pinholes."""
+    z = np.where(rng.random(M) < 0.5, rng.uniform(1.0, 1.05, M), rng.uniform(2.0, 2.1, M))
+    z[::211] = np.nan
+    index = np.full((H, W), -1, np.int64)
+    for _ in range(40):
+        y, x = rng.integers(0, H), rng.integers(0, W)
+        h, w = rng.integers(2, 15, 2)
+        index[y : y + h, x : x + w] = rng.integers(0, M, (min(h, H - y), min(w, W - x)))
+    index[rng.random((H, W)) < 0.08] = -1  # pinholes
+    far = rng.random((H, W)) < 0.05
+    index[far] = np.flatnonzero(z > 1.5)[rng.integers(0, 100, far.sum())]  # far points through near ones
+    return index, z
+
+
+@pytest.mark.parametrize("seed", [8, 9, 10])
+def test_hole_kernels_equal_numpy(seed, monkeypatch):
+    """fill_pinholes (with tol), close_holes and _enclosed: the kernels give the numpy bits."""
+    rng = np.random.default_rng(seed)
+    index, z = _index_image(rng)
+    got = {}
+    for k in (True, False):
+        monkeypatch.setattr(S, "_KERNELS", k)
+        hit = index >= 0
+        D = np.where(hit, z[np.maximum(index, 0)], np.inf).astype(np.float32)
+        got[k] = ([S.fill_pinholes(index, z, mn, tol) for mn, tol in ((6, 0.1), (3, 0.1), (6, 0.0), (1, 5.0))]
+                  + [S.close_holes(index, z, tol, a) for tol, a in ((0.1, 25), (0.1, 4), (0.5, 100))]
+                  + [S._enclosed(~hit, D, 0.1, 30), S._enclosed(~hit | (D > 1.5), D, 0.1, 200)])
+    for i, (a, b) in enumerate(zip(got[True], got[False])):
+        assert a.dtype == b.dtype, i
+        np.testing.assert_array_equal(a, b, err_msg=str(i))
+    # the cases change pixels (so the comparison means something)
+    assert (got[False][0] != index).sum() > 20 and (got[False][4] != index).sum() > 20 and got[False][7].sum() > 5
+    # an image nothing changes comes back as is
+    monkeypatch.setattr(S, "_KERNELS", True)
+    full = np.zeros((10, 10), np.int64)
+    assert S.fill_pinholes(full, np.ones(1), 6, 0.1) is full
