@@ -443,6 +443,16 @@ def reduce_pairs(key, w, xyz, rgb, conf, rp, prim, cb: int, F: int):
 
 
 @_njit
+def _column_products(R, xn):
+    # (W, 3) R[i, 0] * xn[u]: the world point's column terms (_frame_group)
+    ax = np.empty((len(xn), 3))
+    for u in range(len(xn)):
+        for i in range(3):
+            ax[u, i] = R[i, 0] * xn[u]
+    return ax
+
+
+@_njit
 def _frame_group(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, rgb, conf, weight, scores, use_conf, bgw,
                  ht, us, uk, ug, S, ckey, cgc, cj, counts, near_seen, lo, hi):
     # one pass over the kept pixels (raster order = lifting's point order): the world point
@@ -476,13 +486,8 @@ def _frame_group(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, rgb, conf, 
     j = 0
     pk = np.int64(-1)
     pg = np.int64(-1)
-    # the products with the column's and the row's ray coordinate made once (the same float64
-    # products, added in the same order: same bits), rows and columns looped (no division per pixel)
-    ax = np.empty((W, 3))
-    for u in range(W):
-        ax[u, 0] = R[0, 0] * xn[u]
-        ax[u, 1] = R[1, 0] * xn[u]
-        ax[u, 2] = R[2, 0] * xn[u]
+    # the ray products made once per column / row (same products, same order): no division per pixel
+    ax = _column_products(R, xn)
     r02, r12, r22 = R[0, 2], R[1, 2], R[2, 2]
     t0, t1, t2 = t[0], t[1], t[2]
     for v in range(len(keep) // W):
@@ -560,14 +565,8 @@ def _frame_group(keep, d, xn, yn, R, t, vs, trk, all_lab, lab, near, rgb, conf, 
             S[j, 1] += np.float64(x0)
             S[j, 2] += np.float64(x1)
             S[j, 3] += np.float64(x2)
-            if has_rgb:
-                S[j, 4] += np.float64(rgb[p, 0])
-                S[j, 5] += np.float64(rgb[p, 1])
-                S[j, 6] += np.float64(rgb[p, 2])
-            else:
-                S[j, 4] += 128.0
-                S[j, 5] += 128.0
-                S[j, 6] += 128.0
+            for c in range(3):  # (grey without colour)
+                S[j, 4 + c] += np.float64(rgb[p, c]) if has_rgb else 128.0
             S[j, 7] += np.float64(cf)
             S[j, 8] += 1.0
     lo[0], lo[1], lo[2] = l0, l1, l2
