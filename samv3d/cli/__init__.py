@@ -174,6 +174,9 @@ def main(argv: list[str] | None = None) -> int:
     verbose = getattr(args, "verbose", 0)
     quiet = getattr(args, "quiet", False)
     _setup_logging(verbose, quiet)
+    from samv3d.allocator import keep_freed_memory
+
+    keep_freed_memory()  # the command owns its process: freed blocks are reused, not faulted in again
     try:
         with _signals_as_interrupts():
             return int(args.func(args) or 0)
