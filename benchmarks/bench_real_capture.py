@@ -21,7 +21,9 @@ the TSDF of the same frames, and right after it ``benchmarks/tsdf_pipeline.py`` 
 pipeline a user would run instead: import, the same loader, integration, extraction, writing a
 PLY) in a fresh process too, with one OpenBLAS thread as ``samv3d map`` sets it; it prints
 ``samv3d map`` / TSDF pipeline (both end to end) next to ``samv3d map`` / TSDF integration
-(warm, best of ``--repeat``). ``--profile FILE`` also writes a
+(warm, best of ``--repeat``), and the map's own fuse stage (its one call in the fresh process,
+``meta.json``) / TSDF integration. This process keeps freed memory for reuse as ``samv3d map``
+does (``samv3d.allocator``), for both in-process timings. ``--profile FILE`` also writes a
 cProfile of one ``fuse`` call (``python -m pstats FILE``), ``--top N`` prints its top functions.
 
 Usage::
@@ -96,6 +98,10 @@ def main() -> None:
     ap.add_argument("--map", action="store_true", help="also time the whole default `samv3d map` (end to end)")
     a = ap.parse_args()
     e2e = _end_to_end(a) if a.map else None  # first, from a small process (peak RSS is inherited)
+    from samv3d.allocator import keep_freed_memory
+
+    # malloc as the `samv3d map` process has it (freed blocks reused), for both timings below
+    print(f"freed memory kept for reuse (samv3d.allocator): {keep_freed_memory()}")
 
     import samv3d
     from mapping.config import FuseConfig, LiftConfig
@@ -155,6 +161,8 @@ def main() -> None:
             ratios.append(f"samv3d map / TSDF pipeline (both end to end, fresh processes) = {e2e[0] / e2e[2]:.2f}")
         if np.isfinite(best_t) and np.isfinite(e2e[0]):
             ratios.append(f"samv3d map / TSDF integration (warm, best of {a.repeat}) = {e2e[0] / best_t:.2f}")
+            ratios.append(f"samv3d map's fuse stage (its one call, in the fresh process) / TSDF integration = "
+                          f"{e2e[4] / best_t:.2f}")
         if ratios:
             print("ratio " + "; ".join(ratios))
     if a.profile or a.top:
@@ -171,9 +179,10 @@ def main() -> None:
             pstats.Stats(pr).sort_stats("cumulative").print_stats(a.top)
 
 
-def _end_to_end(a) -> tuple[float, str, float, str]:
+def _end_to_end(a) -> tuple[float, str, float, str, float]:
     """Wall seconds of a default ``samv3d map`` of the capture (a fresh process) and a line, then
-    the same of ``benchmarks/tsdf_pipeline.py`` on the same frames (a fresh process, right after)."""
+    the same of ``benchmarks/tsdf_pipeline.py`` on the same frames (a fresh process, right after),
+    then the seconds of the map's fuse stage (``meta.json``)."""
     import json
     import resource
     import subprocess
@@ -190,11 +199,13 @@ def _end_to_end(a) -> tuple[float, str, float, str]:
         t, c = time.perf_counter(), child_cpu()
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp)
         dt, dc = time.perf_counter() - t, child_cpu() - c
+        fuse_s = np.inf
         if r.returncode != 0:
             dt, line = np.inf, f"samv3d map failed ({r.returncode}):\n{r.stderr[-2000:]}"
         else:
             meta = json.loads((Path(tmp) / "scene.map" / "meta.json").read_text())
             st = meta.get("stages", {})
+            fuse_s = st.get("fuse", {}).get("seconds", np.inf)
             stages = ", ".join(f"{k} {v['seconds']:.1f}" for k, v in st.items())
             peak = max((v.get("peak_rss_mb", 0) for v in st.values()), default=0)
             line = (f"samv3d map (end to end, fresh process, run first): {dt:.1f} s wall, {dc:.1f} s CPU, "
@@ -205,13 +216,13 @@ def _end_to_end(a) -> tuple[float, str, float, str]:
         r = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp)
         dt2, dc2 = time.perf_counter() - t, child_cpu() - c
     if r.returncode != 0:
-        return dt, line, np.inf, f"tsdf_pipeline.py failed ({r.returncode}):\n{r.stderr[-2000:]}"
+        return dt, line, np.inf, f"tsdf_pipeline.py failed ({r.returncode}):\n{r.stderr[-2000:]}", fuse_s
     rec = json.loads(r.stdout.strip().splitlines()[-1])
     steps = ", ".join(f"{k} {v:.2f}" for k, v in rec["seconds"].items() if k != "total")
     line2 = (f"Open3D TSDF pipeline (benchmarks/tsdf_pipeline.py, end to end, fresh process, right after): {dt2:.1f} s "
              f"wall, {dc2:.1f} s CPU, peak RSS {rec['peak_rss_mb']} MB, {rec['points']} points; steps (s): {steps}; "
              f"load average after it {os.getloadavg()}")
-    return dt, line, dt2, line2
+    return dt, line, dt2, line2, fuse_s
 
 
 if __name__ == "__main__":
