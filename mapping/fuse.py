@@ -834,9 +834,14 @@ _OFFS26 = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for d
 
 
 def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
-    """(len(vox), 26) voxel ids of the 26 grid neighbours of voxels ``vox`` (-1: not observed)."""
+    """(len(vox), 26) voxel ids of the 26 grid neighbours of voxels ``vox`` (-1: not observed).
+    With numba: from the voxels in dense blocks (:class:`mapping.kernels.VoxelBlocks`, made once
+    per voxel count and kept on ``acc``; the answers of :func:`mapping.kernels.neighbour_ids`)."""
     if acc.hash is not None:
-        return _kernels().neighbour_ids(acc.hash, acc.vkey[vox])
+        blocks = getattr(acc, "_blocks", None)
+        if blocks is None or blocks.n != acc.n:
+            blocks = acc._blocks = _kernels().VoxelBlocks(acc.vkey[: acc.n])
+        return blocks.neighbours(acc.vkey[vox])
     g = unpack_keys(acc.vkey[vox])
     out = np.full((len(vox), 26), -1, np.int64)
     n = len(acc.keys)

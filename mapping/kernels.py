@@ -2366,3 +2366,131 @@ def table_rows(key: np.ndarray, T: np.ndarray, n: int, n_vox: int, split: bool):
     bv, bs, bw = np.empty(nb, np.int64), np.empty(nb, np.int64), np.empty(nb)
     in_threads(lambda a, b: _ptr_gather(key, T, si, perm_i, sb, perm_b, a, b, iv, ic, iW, bv, bs, bw), pieces(int(n_vox)))
     return iv, ic, iW, bv, bs, bw
+
+
+# --------------------------------------------------------------------------------------------
+# the labelling's neighbour look-ups: voxel ids in dense 4x4x4 blocks (neighbour_ids' answers)
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _blk_key(x, y, z):
+    return ((x >> 2) << 42) | ((y >> 2) << 21) | (z >> 2)
+
+
+@_njit
+def _blk_find(tb, shift, b):
+    # slot of block key b in the open-addressing table tb (-1 empty): its own or the empty one
+    mask = len(tb) - 1
+    h = np.int64((np.uint64(b) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(shift))
+    while True:
+        t = tb[h]
+        if t == -1 or t == b:
+            return h
+        h = (h + 1) & mask
+
+
+@_njit
+def _blk_build(vkeys, tb, ti, shift, bidx):
+    # the block of every voxel (ids 0..n-1, keys vkeys): block indices in order of first voxel;
+    # -1 when the table gets over half full (the caller doubles it)
+    nb = 0
+    last = -1
+    li = -1
+    for i in range(len(vkeys)):
+        k = vkeys[i]
+        b = _blk_key((k >> 42) & 0x1FFFFF, (k >> 21) & 0x1FFFFF, k & 0x1FFFFF)
+        if b != last:
+            h = _blk_find(tb, shift, b)
+            if tb[h] == -1:
+                if 2 * (nb + 1) > len(tb):
+                    return -1
+                tb[h] = b
+                ti[h] = nb
+                nb += 1
+            last = b
+            li = ti[h]
+        bidx[i] = li
+    return nb
+
+
+@_njit
+def _blk_fill(vkeys, bidx, dense):
+    for i in range(len(vkeys)):
+        k = vkeys[i]
+        dense[bidx[i], (((k >> 42) & 3) << 4) | (((k >> 21) & 3) << 2) | (k & 3)] = i
+
+
+@_njit
+def _blk_lookup(tb, ti, shift, x, y, z):
+    if x < 0 or y < 0 or z < 0 or x > 0x1FFFFF or y > 0x1FFFFF or z > 0x1FFFFF:
+        return -1
+    h = _blk_find(tb, shift, _blk_key(x, y, z))
+    return ti[h] if tb[h] != -1 else -1
+
+
+@_njit
+def _blk_neighbours(tb, ti, shift, dense, vkeys, out):
+    # the 26 neighbours of each voxel (order of mapping.fuse._OFFS26: dx, then dy, then dz): the
+    # (up to 8) blocks around it looked up once, then the ids read from the blocks
+    bi = np.empty((2, 2, 2), np.int64)
+    for i in range(len(vkeys)):
+        k = vkeys[i]
+        x = (k >> 42) & 0x1FFFFF
+        y = (k >> 21) & 0x1FFFFF
+        z = k & 0x1FFFFF
+        bx, by, bz = (x - 1) >> 2, (y - 1) >> 2, (z - 1) >> 2  # the lower blocks (-1 off the grid)
+        nx = 2 if ((x + 1) >> 2) != bx else 1
+        ny = 2 if ((y + 1) >> 2) != by else 1
+        nz = 2 if ((z + 1) >> 2) != bz else 1
+        for a in range(nx):
+            for b in range(ny):
+                for c in range(nz):
+                    bi[a, b, c] = _blk_lookup(tb, ti, shift, (bx + a) << 2, (by + b) << 2, (bz + c) << 2)
+        j = 0
+        for dx in range(-1, 2):
+            for dy in range(-1, 2):
+                for dz in range(-1, 2):
+                    if dx == 0 and dy == 0 and dz == 0:
+                        continue
+                    qx, qy, qz = x + dx, y + dy, z + dz
+                    r = -1
+                    if 0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF:
+                        t = bi[(qx >> 2) - bx, (qy >> 2) - by, (qz >> 2) - bz]
+                        if t >= 0:
+                            r = dense[t, ((qx & 3) << 4) | ((qy & 3) << 2) | (qz & 3)]
+                    out[i, j] = r
+                    j += 1
+
+
+class VoxelBlocks:
+    """The voxel ids of voxels ``0..n-1`` (packed keys ``vkeys``) in dense 4x4x4 blocks, found
+    through a small hash of block keys: :meth:`neighbours` gives :func:`neighbour_ids`' answers
+    (the same ids) reading a voxel's 26 neighbours from the few blocks around it instead of
+    probing the voxel hash 26 times (on a real capture ~6 probes each, many ending in a miss).
+    Built in two passes over the voxels."""
+
+    def __init__(self, vkeys: np.ndarray) -> None:
+        vkeys = np.ascontiguousarray(vkeys, np.int64)
+        self.n = len(vkeys)
+        bidx = np.empty(self.n, np.int64)
+        cap = 1 << max(6, (max(1, self.n // 8)).bit_length())  # ~20 voxels per block on a surface
+        while True:
+            tb, ti = np.full(cap, -1, np.int64), np.empty(cap, np.int64)
+            shift = 64 - (cap.bit_length() - 1)
+            nb = _blk_build(vkeys, tb, ti, shift, bidx)
+            if nb >= 0:
+                break
+            cap *= 4
+        self.tb, self.ti, self.shift = tb, ti, shift
+        self.dense = np.full((max(nb, 1), 64), -1, np.int32 if self.n < 2**31 else np.int64)
+        _blk_fill(vkeys, bidx, self.dense)
+
+    def neighbours(self, vkeys: np.ndarray) -> np.ndarray:
+        """(C, 26) int64 ids of the 26 grid neighbours of the voxels with keys ``vkeys`` (-1: not
+        observed); pieces on the worker threads."""
+        vkeys = np.ascontiguousarray(vkeys, dtype=np.int64)
+        out = np.empty((len(vkeys), 26), np.int64)
+        in_threads(lambda a, b: _blk_neighbours(self.tb, self.ti, self.shift, self.dense, vkeys[a:b], out[a:b]),
+                   pieces(len(vkeys), MIN_PIECE // 4))
+        return out

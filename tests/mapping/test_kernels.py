@@ -830,3 +830,48 @@ def test_table_rows_in_slot_order_match_the_list_walk(monkeypatch, threads):
         assert (np.diff((b[0] << _CODE_BITS) | b[1]) > 0).all()  # sorted by (voxel, code)
         if split:
             assert (b[1] < BG_FLAG).all() and (b[4] < BG_FLAG).all()
+
+
+@needs_numba
+@pytest.mark.parametrize("threads", ["1", "3"])
+def test_voxel_blocks_neighbours_match_the_hash_and_numpy(monkeypatch, threads):
+    """kernels.VoxelBlocks (voxel ids in dense 4x4x4 blocks) answers the 26-neighbour queries as
+    the voxel hash (kernels.neighbour_ids) and the sorted-key numpy path: blocks full and sparse,
+    voxels at the grid's edges (no neighbour off the grid), block corners, queries of absent
+    voxels; its block table regrows."""
+    from mapping.fuse import _neighbour_ids, _OFF, VoxelVotes, pack_keys
+
+    monkeypatch.setenv("SAMV3D_THREADS", threads)
+    monkeypatch.setattr(kernels, "_POOL", [])
+    monkeypatch.setattr(kernels, "MIN_PIECE", 37)
+    rng = np.random.default_rng(9)
+    g = np.concatenate([
+        rng.integers(-12, 12, (4000, 3)),  # half the cells of a cube: blocks partly full
+        np.stack(np.meshgrid(*[np.arange(8)] * 3, indexing="ij"), -1).reshape(-1, 3) + 100,  # full blocks
+        np.array([[-_OFF, -_OFF, -_OFF], [_OFF - 1, _OFF - 1, _OFF - 1], [-_OFF, _OFF - 1, 0], [-_OFF + 1, -_OFF, 3]]),
+        rng.integers(-_OFF, _OFF, (300, 3)),  # far apart: one voxel per block
+    ])
+    g = np.concatenate([g, g[-304:-300] + [[1, 1, 1], [-1, -1, -1], [1, -1, 0], [-1, 1, 1]]])  # beside the edges
+    keys = np.unique(pack_keys(g))
+    keys = keys[rng.permutation(len(keys))]  # ids not in key order
+    acc = {k: VoxelVotes(0.01, kernel=k) for k in ("numpy", "numba")}
+    for a in acc.values():
+        for part in np.array_split(keys, 5):
+            a._voxel_ids(np.sort(part))
+    assert acc["numba"].n == acc["numpy"].n == len(keys)
+    blocks = kernels.VoxelBlocks(acc["numba"].vkey[: acc["numba"].n])
+    assert len(blocks.dense) > 64 and (blocks.dense >= 0).sum() == len(keys)
+    assert len(blocks.tb) > max(64, 1 << (len(keys) // 8).bit_length())  # regrown (one voxel per far block)
+    vox = np.r_[np.arange(len(keys)), rng.integers(0, len(keys), 500)]
+    ref = _neighbour_ids(acc["numpy"], vox)
+    hash_nb = kernels.neighbour_ids(acc["numba"].hash, acc["numba"].vkey[vox])
+    got = blocks.neighbours(acc["numba"].vkey[vox])
+    np.testing.assert_array_equal(hash_nb, ref)
+    np.testing.assert_array_equal(got, ref)
+    np.testing.assert_array_equal(_neighbour_ids(acc["numba"], vox), ref)  # fuse's look-up (the blocks)
+    assert (ref >= 0).sum() > 30000 and ((ref >= 0).sum(1) == 26).sum() > 100 and ((ref >= 0).sum(1) == 0).sum() > 100
+    # absent voxels' neighbours: keys of voxels not in the map
+    q = pack_keys(np.array([[200, 200, 200], [99, 99, 99], [108, 103, 100]]))
+    nbq = blocks.neighbours(q)
+    assert (nbq[0] == -1).all() and (nbq[1] >= 0).sum() == 1 and (nbq[2] >= 0).sum() == 6  # x 107, y 102-104, z 100-101
+    np.testing.assert_array_equal(nbq, kernels.neighbour_ids(acc["numba"].hash, q))
