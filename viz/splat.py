@@ -548,6 +548,21 @@ def _clean_footprints(index, uv, z, sides, voxel_size: float, fill_holes: bool =
     return index
 
 
+def _ids_and_colors(ids, colors, M: int):
+    """render_points' checked ``ids`` ((M,) or None) and (M, 3) uint8 ``colors`` (default: the
+    palette colours of ``ids``, grey without ids)."""
+    if ids is not None:
+        ids = np.asarray(ids)
+        check_shape("ids", ids, (M,))
+    if colors is None:
+        colors = id_colors(ids) if ids is not None else np.broadcast_to(np.array(UNASSIGNED, np.uint8), (M, 3))
+    colors = np.asarray(colors)
+    check_shape("colors", colors, (M, 3))
+    if colors.dtype != np.uint8:
+        raise ValueError(f"colors must be uint8, got {colors.dtype}")
+    return ids, colors
+
+
 def render_points(
     xyz: np.ndarray,
     camera: Cameras | OrthoCamera,
@@ -606,15 +621,7 @@ def render_points(
     M = len(xyz)
     if mode not in ("flat", "shaded"):
         raise ValueError(f"mode must be 'flat' or 'shaded', got {mode!r}")
-    if ids is not None:
-        ids = np.asarray(ids)
-        check_shape("ids", ids, (M,))
-    if colors is None:
-        colors = id_colors(ids) if ids is not None else np.broadcast_to(np.array(UNASSIGNED, np.uint8), (M, 3))
-    colors = np.asarray(colors)
-    check_shape("colors", colors, (M, 3))
-    if colors.dtype != np.uint8:
-        raise ValueError(f"colors must be uint8, got {colors.dtype}")
+    ids, colors = _ids_and_colors(ids, colors, M)
     cam, (H, W) = camera_at(camera, frame, size)
     # only the points that can touch the image go on (in their order, and with the whole cloud's
     # index bits, so the picture is the whole cloud's bit for bit): in front of the camera and
