@@ -1323,9 +1323,9 @@ def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray
     frac = 0.0 if cfg.part_share is None else cfg.part_share
     if acc.kernel == "numba":  # the points compiled (same bits)
         out = MapPoints(*_kernels().part_points(part, is_win, iv, ic, iP, vsum, row_share, win.score, win.denominator,
-                                                cfg.part_share is not None, frac))
+                                                win.label, win.row, cfg.part_share is not None, frac))  # (and _grown_rest)
         frep["minority_parts"] = int(np.count_nonzero(part) - is_win.sum())
-        return _grown_rest(out, win)
+        return out
     pr = np.flatnonzero(part)
     p_vox, p_grp = iv[pr], ic[pr] - 1
     p_sum = iP[1:8, pr]  # x y z r g b n
@@ -1386,12 +1386,15 @@ class ObjectIds(NamedTuple):
     #: (E,) the points in the map's packed order: objects by id (stable), then the unassigned
     #: ones in point order (``InstanceMap.from_points``' order)
     order: np.ndarray | None = None
+    #: (V,) per voxel its points in objects (``_masked_report``)
+    assigned: np.ndarray | None = None
 
 
 def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.ndarray, track_ids: np.ndarray,
-                consistent: bool, tf: np.ndarray, srep: dict) -> ObjectIds:
+                consistent: bool, tf: np.ndarray, srep: dict, n_vox: int = 0, kernel: str = "numpy") -> ObjectIds:
     """Step 7: object ids (consistent masks keep their track id; per-view groups are numbered by
-    size), per-object frames, scores and provenance."""
+    size), per-object frames, scores and provenance. ``n_vox``: the voxels (for
+    :attr:`ObjectIds.assigned`)."""
     e_grp = pts.group
     K = len(track_ids)
     gsz = np.bincount(e_grp[e_grp >= 0], minlength=n_groups)  # groups are 0..n_groups-1
@@ -1406,7 +1409,7 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
         sz = gsz[final]
         order = final[np.lexsort((final, -sz))]
         oid_of_group[order] = np.arange(1, len(order) + 1)
-    instance = np.where(e_grp >= 0, oid_of_group[np.maximum(e_grp, 0)], -1)
+    instance, order, run_ids, run_off, den_s, ww_s, assigned = _object_runs(e_grp, oid_of_group, final, pts, n_vox, kernel)
 
     track_to_final = np.full(K, -1, np.int64)
     for g in final.tolist():
@@ -1419,16 +1422,13 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
             d = object_frames.setdefault(o, {})
             d[int(f)] = d.get(int(f), 0) + int(c)
     object_scores, source_ids, object_meta = {}, {}, {}
-    # each object's points as one contiguous run, in point order (stable sort by id): the
+    # each object's points as one contiguous run, in point order (:func:`_object_runs`): the
     # per-object np.sum over a run adds the same values in the same (pairwise) order as over
     # the boolean selection ``instance == o``, without a pass over all points per object
-    on = np.flatnonzero(instance > 0)
-    srt = on[stable_order(instance[on])]
-    ids_s = instance[srt]
-    den_s, ww_s = pts.denominator[srt], pts.win_weight[srt]
     for g in final.tolist():
         o = int(oid_of_group[g])
-        s0, s1 = np.searchsorted(ids_s, o, "left"), np.searchsorted(ids_s, o, "right")
+        r = int(np.searchsorted(run_ids, o))
+        s0, s1 = (int(run_off[r]), int(run_off[r + 1])) if r < len(run_ids) and run_ids[r] == o else (0, 0)
         tw = den_s[s0:s1].sum()
         object_scores[o] = float(ww_s[s0:s1].sum() / tw) if tw > 0 else 0.0
         mem = sorted(reps_all[g])
@@ -1445,8 +1445,28 @@ def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.nd
         object_meta[o] = meta
     srep["per_label"] = {str(int(oid_of_group[g - 1])) if g - 1 < n_groups and oid_of_group[g - 1] > 0 else f"dissolved:{g - 1}": v
                          for g, v in srep["per_label"].items()}
-    order = np.concatenate([srt, np.flatnonzero(instance < 0)])
-    return ObjectIds(instance, final, object_frames, object_scores, source_ids, object_meta, order)
+    return ObjectIds(instance, final, object_frames, object_scores, source_ids, object_meta, order, assigned)
+
+
+def _object_runs(e_grp: np.ndarray, oid_of_group: np.ndarray, final: np.ndarray, pts: MapPoints, n_vox: int,
+                 kernel: str = "numpy"):
+    """The object id of every point (``oid_of_group`` of its group, -1 none), the points in the
+    map's packed order (ids > 0 by id, stable, then the others in point order), the sorted ids
+    > 0 with the offsets of their runs in that order, the runs' denominators and vote weights,
+    and per voxel the points with an id > 0. ``final``: the groups with points. With numba:
+    :func:`mapping.kernels.object_runs` (same arrays: a counting sort over the ranks of the ids)."""
+    if kernel == "numba":
+        return _kernels().object_runs(e_grp, oid_of_group, final, pts.vox, pts.sums[6], pts.denominator,
+                                      pts.win_weight, n_vox)
+    instance = np.where(e_grp >= 0, oid_of_group[np.maximum(e_grp, 0)], -1)
+    on = np.flatnonzero(instance > 0)
+    srt = on[stable_order(instance[on])]
+    ids_s = instance[srt]
+    st = np.flatnonzero(np.r_[True, ids_s[1:] != ids_s[:-1]]) if len(ids_s) else np.zeros(0, np.int64)
+    order = np.concatenate([srt, np.flatnonzero(instance <= 0)])  # (ids 0 / < -1: from_points raises)
+    assigned = np.bincount(pts.vox[on], weights=pts.sums[6, on], minlength=n_vox).astype(np.float64, copy=False)
+    return (instance, order, ids_s[st], np.r_[st, len(ids_s)].astype(np.int64), pts.denominator[srt],
+            pts.win_weight[srt], assigned)
 
 
 def _map_rows(order: np.ndarray, pts: MapPoints, instance: np.ndarray, acc: "VoxelVotes"):
@@ -1468,13 +1488,16 @@ def _map_rows(order: np.ndarray, pts: MapPoints, instance: np.ndarray, acc: "Vox
             vconf[vox].astype(np.float32), vox.astype(np.int64))
 
 
-def _masked_report(acc: "VoxelVotes", pts: MapPoints, instance: np.ndarray, frep: dict) -> None:
-    """Masked points that ended up in no object part."""
+def _masked_report(acc: "VoxelVotes", pts: MapPoints, instance: np.ndarray, frep: dict,
+                   assigned: np.ndarray | None = None) -> None:
+    """Masked points that ended up in no object part. ``assigned``: per voxel its points in
+    objects when known (:attr:`ObjectIds.assigned`)."""
     n_vox = acc.n
     masked = acc.masked[:n_vox].astype(np.float64)
     n_masked = float(masked.sum())
-    asg = instance > 0
-    assigned = np.bincount(pts.vox[asg], weights=pts.sums[6, asg], minlength=n_vox)
+    if assigned is None:
+        asg = instance > 0
+        assigned = np.bincount(pts.vox[asg], weights=pts.sums[6, asg], minlength=n_vox)
     frep["masked_points"] = int(n_masked)
     frep["unassigned_masked_fraction"] = float(np.maximum(masked - assigned, 0).sum() / n_masked) if n_masked else 0.0
 
@@ -1550,8 +1573,8 @@ def fuse_points(
     win = _label(acc, inst, bg, merged_into[group_of_track], n_groups, cfg, frep, vsum, nbrs)
     pts = _parts(acc, inst, win, vsum, cfg, frep, nbrs)
     pts, srep = _split(acc, pts, n_groups, cfg, frep)
-    ids = _assign_ids(pts, n_groups, members, merged_into, track_ids, consistent, tf, srep)
-    _masked_report(acc, pts, ids.instance, frep)
+    ids = _assign_ids(pts, n_groups, members, merged_into, track_ids, consistent, tf, srep, n_vox, acc.kernel)
+    _masked_report(acc, pts, ids.instance, frep, ids.assigned)
     frep["objects"] = int(len(ids.final))
     frep["unassigned_points"] = int((ids.instance < 0).sum())
     frep["time_stream_s"] = t_stream

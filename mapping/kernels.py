@@ -2159,10 +2159,11 @@ def _part_used(part, iv, iP, vsum, r0, r1, v0, v1, rest_share, frac, rest_ok):
 
 
 @_njit
-def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_ok, r0, r1, v0, v1, ep, er,
-               vox, grp, sums, score, ww, den):
+def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, win_label, win_row, rest_ok, r0, r1,
+               v0, v1, ep, er, vox, grp, sums, score, ww, den):
     # the part rows r0..r1 from entry ep, the rests of voxels v0..v1 from entry er (elementwise
-    # as the numpy reference)
+    # as the numpy reference); a rest is its voxel's object's where an object was extended over
+    # the voxel (a label, no winning row: mapping.fuse._grown_rest)
     e = ep
     for r in range(r0, r1):
         if part[r]:
@@ -2186,22 +2187,25 @@ def _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, re
         r = _voxel_used(part, iv, iP, r, r1, v, u)
         if rest_ok[v]:
             vox[e] = v
-            grp[e] = -1
+            grp[e] = win_label[v] - 1 if win_row[v] < 0 and win_label[v] > 0 else -1
             for j in range(7):
                 sums[j, e] = vsum[j, v] - u[j]
             score[e] = win_score[v]
             e += 1
 
 
-def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_share: bool, frac: float):
+def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, win_label, win_row, rest_share: bool,
+                frac: float):
     """``mapping.fuse._parts``' map points from the part flags (same bits): the part rows' points
-    in row order, then each voxel's rest as an unassigned point where it is substantial:
+    in row order, then each voxel's rest as an unassigned point where it is substantial (the
+    object's where the object was extended over the voxel: ``mapping.fuse._grown_rest``):
     ``(vox, group, sums (7, E), score, win_weight, denominator)``. ``iv`` sorted; voxel ranges
     on the worker threads (each output entry depends on its own voxel only)."""
     c = np.ascontiguousarray
     part, is_win, iv, ic, iP = c(part, np.bool_), c(is_win, np.bool_), c(iv, np.int64), c(ic, np.int64), c(iP, np.float64)
     vsum, row_share = c(vsum, np.float64), c(row_share, np.float64)
     win_score, win_den = c(win_score, np.float64), c(win_den, np.float64)
+    win_label, win_row = c(win_label, np.int64), c(win_row, np.int64)
     V = vsum.shape[1]
     rest_ok = np.zeros(V, np.bool_)  # (the part rows' per-voxel sums are made twice, per voxel: no (7, V) array)
     rng = [(a, b, int(np.searchsorted(iv, a)), int(np.searchsorted(iv, b))) for a, b in pieces(V)]
@@ -2220,8 +2224,8 @@ def part_points(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, r
 
     def emit(i, _):
         v0, v1, r0, r1 = rng[i]
-        _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, rest_ok, r0, r1, v0, v1,
-                   int(ep[i]), int(er[i]), vox, grp, sums, score, ww, den)
+        _part_emit(part, is_win, iv, ic, iP, vsum, row_share, win_score, win_den, win_label, win_row, rest_ok, r0, r1,
+                   v0, v1, int(ep[i]), int(er[i]), vox, grp, sums, score, ww, den)
 
     in_threads(emit, idx)
     return vox, grp, sums, score, ww, den
@@ -2494,3 +2498,59 @@ class VoxelBlocks:
         in_threads(lambda a, b: _blk_neighbours(self.tb, self.ti, self.shift, self.dense, vkeys[a:b], out[a:b]),
                    pieces(len(vkeys), MIN_PIECE // 4))
         return out
+
+
+# --------------------------------------------------------------------------------------------
+# the objects' points (mapping.fuse._object_runs): ids, the packed order, per-object runs
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _object_runs(grp, oid, rank, n_ids, vox, npts, den, ww, instance, order, off, den_s, ww_s, assigned):
+    # point i of group grp[i] (-1 none) gets id oid[grp[i]] (-1 none); the points with an id > 0
+    # bucketed by the rank of their id (stable: a counting sort), then the others in point
+    # order; per bucket its denominators and vote weights; per voxel the points with an id > 0
+    # (in point order, as np.bincount)
+    E = len(grp)
+    for i in range(E):
+        g = grp[i]
+        if g >= 0 and rank[g] >= 0:
+            off[rank[g] + 1] += 1
+    for r in range(n_ids):
+        off[r + 1] += off[r]
+    cur = off[:n_ids].copy()
+    u = off[n_ids]
+    for i in range(E):
+        g = grp[i]
+        o = oid[g] if g >= 0 else -1
+        instance[i] = o
+        if g >= 0 and rank[g] >= 0:
+            r = rank[g]
+            j = cur[r]
+            cur[r] = j + 1
+            order[j] = i
+            den_s[j] = den[i]
+            ww_s[j] = ww[i]
+            assigned[vox[i]] += npts[i]
+        else:
+            order[u] = i
+            u += 1
+
+
+def object_runs(grp, oid_of_group, final, vox, npts, den, ww, n_vox: int):
+    """``mapping.fuse._object_runs`` (same arrays) in two passes over the points: ``(instance,
+    order, ids, offsets, den_s, ww_s, assigned)``."""
+    c = np.ascontiguousarray
+    grp, oid_of_group, vox = c(grp, np.int64), c(oid_of_group, np.int64), c(vox, np.int64)
+    npts, den, ww = c(npts, np.float64), c(den, np.float64), c(ww, np.float64)
+    fo = oid_of_group[final]
+    ids = np.unique(fo[fo > 0])
+    rank = np.full(len(oid_of_group), -1, np.int64)
+    rank[final] = np.where(fo > 0, np.searchsorted(ids, fo), -1)
+    E = len(grp)
+    instance, order = np.empty(E, np.int64), np.empty(E, np.int64)
+    off = np.zeros(len(ids) + 1, np.int64)
+    den_s, ww_s, assigned = np.empty(E), np.empty(E), np.zeros(n_vox)
+    _object_runs(grp, oid_of_group, rank, len(ids), vox, npts, den, ww, instance, order, off, den_s, ww_s, assigned)
+    n_on = int(off[-1])
+    return instance, order, ids, off, den_s[:n_on], ww_s[:n_on], assigned

@@ -875,3 +875,38 @@ def test_voxel_blocks_neighbours_match_the_hash_and_numpy(monkeypatch, threads):
     nbq = blocks.neighbours(q)
     assert (nbq[0] == -1).all() and (nbq[1] >= 0).sum() == 1 and (nbq[2] >= 0).sum() == 6  # x 107, y 102-104, z 100-101
     np.testing.assert_array_equal(nbq, kernels.neighbour_ids(acc["numba"].hash, q))
+
+
+@needs_numba
+@pytest.mark.parametrize("case", ["ids", "shared", "empty"])
+def test_object_runs_kernel_matches_numpy(case):
+    """_assign_ids' ids, packed order and per-object runs (mapping.fuse._object_runs): the
+    counting sort == numpy's stable sort, with ids not in group order, two groups sharing an id,
+    a group with id 0 (left to from_points to refuse), groups without points."""
+    from mapping.fuse import MapPoints, _object_runs
+
+    rng = np.random.default_rng(13)
+    E, V, G = 6000, 900, 40
+    grp = np.where(rng.random(E) < 0.35, -1, rng.integers(0, G, E)) if case != "empty" else np.full(E, -1)
+    grp[grp == 7] = -1  # a group without points
+    oid = rng.permutation(np.arange(100, 100 + G))  # ids in another order than the groups
+    if case == "shared":
+        oid[3], oid[0] = oid[5], 0
+    pts = MapPoints(rng.integers(0, V, E), grp, np.abs(rng.normal(size=(7, E))) * 5, rng.random(E), rng.random(E),
+                    rng.random(E) * 3)
+    pts.sums[6] = rng.integers(1, 9, E)  # point counts
+    final = np.flatnonzero(np.bincount(grp[grp >= 0], minlength=G))
+    a = _object_runs(grp, oid, final, pts, V, "numpy")
+    b = _object_runs(grp, oid, final, pts, V, "numba")
+    for x, y in zip(a, b):
+        assert x.dtype == y.dtype, (x.dtype, y.dtype)
+        np.testing.assert_array_equal(x, y)
+    instance, order, ids, off = a[:4]
+    assert sorted(order.tolist()) == list(range(E))
+    n_on = int((instance > 0).sum())
+    assert off[-1] == n_on and (np.diff(instance[order[:n_on]]) >= 0).all()
+    if case == "shared":
+        assert ((instance == oid[5]) & (grp == 3)).any() and ((instance == oid[5]) & (grp == 5)).any()
+        assert (instance[order[n_on:]] <= 0).any() and (instance[order[n_on:]] == 0).sum() == (grp == 0).sum()
+    if case != "empty":
+        assert len(ids) >= G - 3 and a[6].sum() == pts.sums[6, instance > 0].sum()
