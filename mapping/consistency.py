@@ -204,7 +204,7 @@ def object_track_index(imap, tracks: Tracks) -> dict[int, int]:
 
 
 def _map_grid(imap, radius: float, labelled_only: bool = False):
-    """(RadiusGrid over the map's points (or its labelled points), their labels)."""
+    """(RadiusGrid over the map's points (or its labelled points), their labels (int64))."""
     from mapping.neighbors import RadiusGrid
 
     xyz = np.asarray(imap.xyz, dtype=np.float64)
@@ -212,7 +212,8 @@ def _map_grid(imap, radius: float, labelled_only: bool = False):
     if labelled_only:
         sel = inst > 0
         xyz, inst = xyz[sel], inst[sel]
-    return RadiusGrid(xyz, radius), np.asarray(inst, dtype=np.int32)
+    # the labels as int64, the type the nearest-label lookup takes (so no frame converts them)
+    return RadiusGrid(xyz, radius), np.asarray(inst, dtype=np.int64)
 
 
 def _nearest_labels(points: np.ndarray, grid, labels: np.ndarray) -> np.ndarray:
@@ -563,17 +564,18 @@ def _frame_record(imap, oid: int, f: int, crop, vis: int, W: int, proj_flat, pro
     """One (object, frame): mask vs the map's projection (IoU, precision, recall), the other
     object its mask overlaps most (swap candidate), and the mask pixels no other view's mask of
     the object supports in 3D (leak; the fused object when no other view masks it)."""
+    from mapping.consistency_kernels import mask_overlap
+
     rec = {"frame": int(f), "mask_px": 0, "visible_px": vis}
+    H = len(proj_flat) // W
     if crop is None:
-        m_idx = np.zeros(0, np.int64)
+        m_area, inter, cnt, pts = 0, 0, None, None
     else:
+        # the mask's pixels: their count, those its own projection covers, per other object
+        # those its projection covers, and their finite lifted points (raster order)
         y0, x0, c = crop
-        vv, uu = np.nonzero(c)
-        m_idx = (vv + y0) * W + (uu + x0)
-    m_area = len(m_idx)
+        m_area, inter, cnt, pts = mask_overlap(pw, proj_flat.reshape(H, W), y0, x0, c, oid, len(proj_area))
     rec["mask_px"] = int(m_area)
-    lab_under = proj_flat[m_idx]
-    inter = int((lab_under == oid).sum())
     union = m_area + vis - inter
     rec["iou"] = float(inter / union) if union else 1.0
     rec["precision"] = float(inter / m_area) if m_area else 0.0
@@ -581,21 +583,17 @@ def _frame_record(imap, oid: int, f: int, crop, vis: int, W: int, proj_flat, pro
     # swap: overlap with other objects' projections
     rec["swap_with"], rec["swap_iou"] = None, 0.0
     if m_area:
-        others = lab_under[(lab_under > 0) & (lab_under != oid)]
-        if len(others):
-            cnt = np.bincount(others)
-            cand = np.nonzero(cnt)[0]
+        cand = np.flatnonzero(cnt)
+        if len(cand):
             ious = cnt[cand] / (m_area + proj_area[cand] - cnt[cand])
             bi = int(np.argmax(ious))
             rec["swap_with"], rec["swap_iou"] = int(cand[bi]), float(ious[bi])
     # leak: mask pixels that no other view's mask of this object supports in 3D
     leak_px = 0
     if m_area:
-        pts = pw.reshape(-1, 3)[m_idx]
-        okp = np.isfinite(pts[:, 0])
         if support.has_other(oid, f):
-            if okp.any():
-                leak_px = int((~support.supported(oid, f, pts[okp], leak_r)).sum())
+            if len(pts):
+                leak_px = int((~support.supported(oid, f, pts, leak_r)).sum())
         else:  # masked in this frame only: compare with the fused object
             if oid not in fused_grids:
                 from mapping.neighbors import RadiusGrid
@@ -606,9 +604,9 @@ def _frame_record(imap, oid: int, f: int, crop, vis: int, W: int, proj_flat, pro
                 fused_grids[oid] = RadiusGrid(np.asarray(imap.xyz)[sel], leak_r)
             g = fused_grids[oid]
             if g.n == 0:
-                leak_px = int(okp.sum())
-            elif okp.any():
-                leak_px = int((g.nearest(pts[okp]) < 0).sum())
+                leak_px = len(pts)
+            elif len(pts):
+                leak_px = int((g.nearest(pts) < 0).sum())
     rec["leak_px"] = leak_px
     rec["leak_fraction"] = float(leak_px / m_area) if m_area else 0.0
     return rec

@@ -5,7 +5,10 @@
   ``Cameras.unproject_depth`` gives (the same float64 operations in the same order:
   ``((R[i, 0] xn + R[i, 1] yn) + R[i, 2]) z + t[i]``), in one pass instead of numpy's dozen;
 - :func:`crop_voxel_keys`: the sorted unique packed voxel keys of a mask crop's lifted pixels
-  (``np.unique(_pack(np.floor(p / voxel)))`` of the finite ones).
+  (``np.unique(_pack(np.floor(p / voxel)))`` of the finite ones);
+- :func:`mask_overlap`: a mask crop against a frame's projection labels: its pixel count, the
+  pixels its own object's projection covers, per other object the pixels its projection covers,
+  and the mask's finite lifted points in raster order, in one pass over the crop.
 
 Each result depends on its inputs alone; nothing here is threaded.
 """
@@ -17,7 +20,7 @@ import numpy as np
 from samv3d.camera import RayTables
 from samv3d.jit import HAVE_NUMBA, njit
 
-__all__ = ["lift_frame", "crop_voxel_keys"]
+__all__ = ["lift_frame", "crop_voxel_keys", "mask_overlap"]
 
 _OFF = 1 << 20
 _LIM = 1 << 21
@@ -104,3 +107,51 @@ def crop_voxel_keys(pw: np.ndarray, y0: int, x0: int, crop: np.ndarray, voxel: f
     if bad:
         raise ValueError("consistency: points span more than 2^21 voxels per axis; use a larger voxel size")
     return keys
+
+
+@njit
+def _overlap(pw, proj, y0, x0, crop, oid, n_lab):
+    h, w = crop.shape
+    cnt = np.zeros(n_lab, np.int64)
+    pts = np.empty((h * w, 3), np.float64)
+    m = 0
+    inter = 0
+    k = 0
+    for v in range(h):
+        for u in range(w):
+            if not crop[v, u]:
+                continue
+            y = y0 + v
+            x = x0 + u
+            m += 1
+            lab = proj[y, x]
+            if lab == oid:
+                inter += 1
+            elif lab > 0:
+                cnt[lab] += 1
+            px = pw[y, x, 0]
+            if np.isfinite(px):
+                pts[k, 0] = px
+                pts[k, 1] = pw[y, x, 1]
+                pts[k, 2] = pw[y, x, 2]
+                k += 1
+    return m, inter, cnt, pts[:k].copy()
+
+
+def mask_overlap(pw: np.ndarray, proj: np.ndarray, y0: int, x0: int, crop: np.ndarray, oid: int, n_lab: int):
+    """``(mask_px, inter, others, points)`` of the mask ``crop`` placed at ``(y0, x0)`` in a frame
+    whose projection labels are ``proj`` (H, W) (values in ``[0, n_lab)``) and lifted points
+    ``pw`` (H, W, 3): its pixel count, its pixels labelled ``oid``, ``others`` (n_lab,) int64
+    the count of its pixels per other label > 0, and its pixels' points whose x is finite, in
+    raster order (what ``np.nonzero`` of the crop indexes)."""
+    if not HAVE_NUMBA:  # the numpy reference
+        h, w = crop.shape
+        vv, uu = np.nonzero(crop)
+        lab = proj[vv + y0, uu + x0]
+        others = lab[(lab > 0) & (lab != oid)]
+        pts = pw[vv + y0, uu + x0]
+        return (len(vv), int((lab == oid).sum()), np.bincount(others, minlength=n_lab).astype(np.int64),
+                pts[np.isfinite(pts[:, 0])])
+    m, inter, cnt, pts = _overlap(pw, np.ascontiguousarray(proj), int(y0), int(x0), np.ascontiguousarray(crop, dtype=np.bool_),
+                                  int(oid), int(n_lab))
+    return int(m), int(inter), cnt, pts

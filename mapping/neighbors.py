@@ -285,6 +285,18 @@ def _layout(keys, order, P, cnt, onl):
     return pts, count, only, cstart, block_keys
 
 
+@_jit
+def _labels_of(j, order, lab):
+    """``max(lab[order[j]], 0)`` where ``j >= 0``, else 0 (``nearest_label`` from the kernel's
+    answers, in one pass)."""
+    out = np.zeros(len(j), np.int64)
+    for i in range(len(j)):
+        if j[i] >= 0:
+            v = lab[order[j[i]]]
+            out[i] = v if v > 0 else 0
+    return out
+
+
 _MIN_PIECE = 32 * _CHUNK  # queries per thread at least
 #: build the grid's layout with the compiled kernels (False: the numpy reference, same arrays)
 _BUILD_KERNELS = True
@@ -439,5 +451,10 @@ class RadiusGrid:
         none; ``labels`` (N,) int per original point."""
         lab = np.asarray(labels, np.int64)
         check_shape("labels", lab, (self.n,))
+        if HAVE_NUMBA and _BUILD_KERNELS and self.n:
+            Q = self._q(q)
+            if len(Q) == 0:
+                return np.zeros(0, np.int64)
+            return _labels_of(self._run(Q, -1, 0), self.order, lab)
         j = self.nearest(q)
         return np.where(j >= 0, np.maximum(lab[np.maximum(j, 0)], 0), 0)

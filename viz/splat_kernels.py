@@ -312,25 +312,22 @@ def _see_through(index, zz, min_nb, tol, out):
     H, W = index.shape
     M = zz.shape[0]
     inf32 = np.float32(np.inf)
-    n = 0
+    # the drawn depths as float32 (inf: empty), padded by one pixel of inf
+    D = np.full((H + 2, W + 2), inf32, np.float32)
     for y in range(H):
         for x in range(W):
             i = index[y, x]
             if i >= M:
                 return -1
-            d = inf32 if i < 0 else np.float32(zz[i])
-            thr = d - tol
-            c = 0
-            for k in range(8):
-                yy = y + (k // 3 if k < 4 else (k + 1) // 3) - 1
-                xx = x + (k % 3 if k < 4 else (k + 1) % 3) - 1
-                if yy >= 0 and yy < H and xx >= 0 and xx < W:
-                    j = index[yy, xx]
-                    if j >= M:
-                        return -1
-                    nd = inf32 if j < 0 else np.float32(zz[j])
-                    if nd < thr:
-                        c += 1
+            if i >= 0:
+                D[y + 1, x + 1] = np.float32(zz[i])
+    n = 0
+    for y in range(H):
+        for x in range(W):
+            thr = D[y + 1, x + 1] - tol
+            c = (np.int64(D[y, x] < thr) + np.int64(D[y, x + 1] < thr) + np.int64(D[y, x + 2] < thr)
+                 + np.int64(D[y + 1, x] < thr) + np.int64(D[y + 1, x + 2] < thr)
+                 + np.int64(D[y + 2, x] < thr) + np.int64(D[y + 2, x + 1] < thr) + np.int64(D[y + 2, x + 2] < thr))
             if c < min_nb:
                 continue
             # np.argmin over the 8 neighbours' float64 depths (inf: empty or outside), raster

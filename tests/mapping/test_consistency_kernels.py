@@ -66,3 +66,36 @@ def test_crop_voxel_keys_equal_the_numpy_reference():
             np.testing.assert_array_equal(got, ref)
     with pytest.raises(ValueError, match="2\\^21"):
         crop_voxel_keys(pw, 0, 0, np.ones((37, 53), bool), 1e-7)
+
+
+def test_mask_overlap_equals_numpy(monkeypatch):
+    """A mask crop against a frame's projection labels: the compiled pass gives the numpy
+    reference's pixel count, own-object overlap, per-object overlaps and finite points (in
+    raster order)."""
+    import mapping.consistency_kernels as CK
+
+    rng = np.random.default_rng(12)
+    H, W, n_lab = 40, 60, 9
+    proj = rng.integers(0, n_lab, (H, W)).astype(np.int32)
+    proj[:, :10] = 0
+    pw = rng.normal(size=(H, W, 3))
+    pw[rng.random((H, W)) < 0.2, 0] = np.nan
+    pw[rng.random((H, W)) < 0.05, 1] = np.nan  # only x decides finiteness
+    cases = [(3, 5, rng.random((20, 30)) < 0.6, 4), (0, 0, np.ones((H, W), bool), 1),
+             (10, 40, np.zeros((5, 5), bool), 2), (39, 59, np.ones((1, 1), bool), 3)]
+    for y0, x0, crop, oid in cases:
+        got = CK.mask_overlap(pw, proj, y0, x0, crop, oid, n_lab)
+        monkeypatch.setattr(CK, "HAVE_NUMBA", False)
+        ref = CK.mask_overlap(pw, proj, y0, x0, crop, oid, n_lab)
+        monkeypatch.setattr(CK, "HAVE_NUMBA", True)
+        assert got[:2] == ref[:2]
+        np.testing.assert_array_equal(got[2], ref[2])
+        np.testing.assert_array_equal(got[3], ref[3])
+        assert got[2].dtype == np.int64 and got[3].dtype == np.float64 and got[3].shape[1:] == (3,)
+    # the first case's numbers, by hand
+    y0, x0, crop, oid = cases[0]
+    lab = proj[y0 : y0 + 20, x0 : x0 + 30][crop]
+    m, inter, others, pts = CK.mask_overlap(pw, proj, y0, x0, crop, oid, n_lab)
+    assert m == crop.sum() > 200 and inter == (lab == oid).sum() > 10
+    assert others[oid] == 0 and others[0] == 0 and others.sum() == ((lab > 0) & (lab != oid)).sum()
+    assert len(pts) == np.isfinite(pw[y0 : y0 + 20, x0 : x0 + 30][crop][:, 0]).sum() < m

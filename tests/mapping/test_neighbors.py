@@ -213,6 +213,15 @@ def test_grid_layout_kernels_equal_numpy(r, monkeypatch):
     assert nb > 10 and b._cstart[-1, 64] == len(P) and (np.diff(b._cstart.reshape(-1)) >= 0).all()
     Q = P[::7] + 0.3 * r * rng.normal(size=(len(P[::7]), 3))
     np.testing.assert_array_equal(a.nearest(Q), b.nearest(Q))
+    # nearest_label: the one-pass kernel gives the numpy lookup's labels (negative ones as 0)
+    lab = rng.integers(-1, 9, len(P))
+    want = np.where(b.nearest(Q) >= 0, np.maximum(lab[np.maximum(b.nearest(Q), 0)], 0), 0)
+    assert (want > 0).sum() > 100 and (want == 0).sum() > 10
+    for k in (True, False):
+        monkeypatch.setattr(N, "_BUILD_KERNELS", k)
+        got = a.nearest_label(Q, lab)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, want)
     for k in (True, False):
         monkeypatch.setattr(N, "_BUILD_KERNELS", k)
         assert RadiusGrid(np.zeros((0, 3)), r).nearest(Q[:4]).tolist() == [-1] * 4
