@@ -86,13 +86,20 @@ def scene_bounds(xyz: np.ndarray, quantile: float = 0.01) -> tuple[np.ndarray, n
 
     Conventions: (M, 3) world points; non-finite points ignored.
     """
-    P = np.asarray(xyz, dtype=np.float64)
+    P = np.asarray(xyz)
+    if P.dtype not in (np.float32, np.float64):
+        P = P.astype(np.float64)
     check_shape("xyz", P, (None, 3))
-    P = P[np.all(np.isfinite(P), axis=1)]
+    # finite in float32 is finite in float64: the points are selected (and sampled) first and
+    # only those converted, the same values as converting all of them first
+    fin = np.all(np.isfinite(P), axis=1)
+    if not fin.all():
+        P = P[fin]
     if len(P) == 0:
         raise ValueError("scene_bounds: no finite points")
     if len(P) > 200_000:  # quantiles of a sample are plenty for framing
         P = P[np.random.default_rng(0).choice(len(P), 200_000, replace=False)]
+    P = np.asarray(P, dtype=np.float64)
     lo = np.quantile(P, quantile, axis=0)
     hi = np.quantile(P, 1 - quantile, axis=0)
     return lo, hi

@@ -73,3 +73,30 @@ def test_shape_errors_name_the_argument():
     assert np.array_equal(draw_labels(img, [], []), img)  # nothing to draw
     with pytest.raises(ValueError, match=r"rgb must have shape \(8, 10, 3\)"):
         shade(img[:, :5], np.ones((8, 10), np.float32), None)
+
+
+def test_scene_bounds_converts_only_the_sample():
+    """scene_bounds selects the finite points and the 200 k sample before converting them to
+    float64: the same bounds as converting every point first (float32 and float64 input,
+    non-finite rows, more points than the sample)."""
+    from viz.camera import scene_bounds
+
+    def reference(xyz, quantile):
+        P = np.asarray(xyz, dtype=np.float64)
+        P = P[np.all(np.isfinite(P), axis=1)]
+        if len(P) > 200_000:
+            P = P[np.random.default_rng(0).choice(len(P), 200_000, replace=False)]
+        return np.quantile(P, quantile, axis=0), np.quantile(P, 1 - quantile, axis=0)
+
+    rng = np.random.default_rng(4)
+    big = rng.normal(size=(250_000, 3)) * [1.0, 2.0, 0.5] + [0.1, 0.2, 0.3]
+    big[::1000, 1] = np.nan
+    big[5, 2] = np.inf
+    for xyz in (big, big.astype(np.float32), big[:5000], big[:5000].astype(np.float32)):
+        for q in (0.002, 0.01):
+            got, want = scene_bounds(xyz, q), reference(xyz, q)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])
+            assert got[0].dtype == np.float64 and np.all(got[1] - got[0] > 0.5)
+    # the sample matters: bounds of all points differ from those of the sample
+    assert not np.array_equal(scene_bounds(big, 0.002)[0], np.nanquantile(np.where(np.isfinite(big), big, np.nan), 0.002, axis=0))
