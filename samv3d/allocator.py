@@ -12,9 +12,12 @@ instead of 0.51-0.53 M page faults), 16.0-16.8 instead of 17.8 s of CPU in all, 
 of 1.52-1.56 instead of 1.36-1.54 GB (2 cores at load 4-5, two runs each; the outputs are the
 same bytes).
 
-The settings are the process's own, so only entry points that own the process call this (the
-``samv3d`` command); importing samv3d as a library changes nothing. Results do not depend on it:
-where memory comes from changes no value. Ground floor: imports nothing of samv3d.
+The settings are the process's own and last as long as it does (the heap is never handed back),
+so only a one-shot command that owns its process sets them: ``samv3d map`` run from the shell (not
+``samv3d.cli.main([...])`` called from Python, not the long-running ``view`` nor ``map-batch``,
+whose scenes report their own peak memory). Importing or calling samv3d as a library changes
+nothing. Results do not depend on it: where memory comes from changes no value. Ground floor:
+imports nothing of samv3d but its errors.
 """
 
 from __future__ import annotations
@@ -39,20 +42,32 @@ TRIM_THRESHOLD = (1 << 31) - 1
 #: the heap grows by at least this much (fewer brk calls)
 TOP_PAD = 64 << 20
 
-_USER_SET = ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_", "MALLOC_TOP_PAD_")
+#: SAMV3D_MALLOC values: "keep" (the default) sets them, "default" keeps glibc's
+_CHOICES = ("keep", "default")
+
+
+def _user_tuned() -> bool:
+    """Whether the user tuned glibc's malloc themselves (any ``MALLOC_*`` variable, e.g.
+    ``MALLOC_ARENA_MAX`` or ``MALLOC_TOP_PAD_``, or a ``glibc.malloc`` tunable)."""
+    return any(k.startswith("MALLOC_") for k in os.environ) or (
+        "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", ""))
 
 
 def keep_freed_memory() -> bool:
     """Set glibc's malloc to keep freed blocks for reuse (see the module docstring).
 
-    Does nothing, and returns False, off Linux / glibc, when ``SAMV3D_MALLOC=default`` is set, or
-    when the user tuned malloc themselves (``MALLOC_MMAP_THRESHOLD_``, ``MALLOC_TRIM_THRESHOLD_``,
-    ``MALLOC_TOP_PAD_`` or a ``glibc.malloc`` entry in ``GLIBC_TUNABLES``: theirs win). Returns
-    True when all three settings were made.
+    Does nothing, and returns False, off Linux / glibc, with ``SAMV3D_MALLOC=default``, or when
+    the user tuned malloc themselves (any ``MALLOC_*`` variable or a ``glibc.malloc`` entry in
+    ``GLIBC_TUNABLES``: theirs win). Returns True when all three settings were made; the first
+    one glibc refuses stops it (the others are then not made). Raises
+    :class:`samv3d.errors.InputError` for another ``SAMV3D_MALLOC`` value.
     """
-    if not sys.platform.startswith("linux") or os.environ.get("SAMV3D_MALLOC", "").strip().lower() == "default":
-        return False
-    if any(v in os.environ for v in _USER_SET) or "glibc.malloc" in os.environ.get("GLIBC_TUNABLES", ""):
+    choice = os.environ.get("SAMV3D_MALLOC", "keep").strip().lower() or "keep"
+    if choice not in _CHOICES:
+        from samv3d.errors import InputError
+
+        raise InputError(f"SAMV3D_MALLOC must be one of {', '.join(_CHOICES)}, got {os.environ['SAMV3D_MALLOC']!r}")
+    if choice == "default" or not sys.platform.startswith("linux") or _user_tuned():
         return False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -61,7 +76,7 @@ def keep_freed_memory() -> bool:
         return False
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    ok = mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD) == 1
-    ok &= mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD) == 1
-    ok &= mallopt(_M_TOP_PAD, TOP_PAD) == 1
-    return bool(ok)
+    for param, value in ((_M_MMAP_THRESHOLD, MMAP_THRESHOLD), (_M_TRIM_THRESHOLD, TRIM_THRESHOLD), (_M_TOP_PAD, TOP_PAD)):
+        if mallopt(param, value) != 1:
+            return False
+    return True

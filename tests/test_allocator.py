@@ -29,9 +29,37 @@ def test_settings_are_taken():
 
 @linux_glibc
 @pytest.mark.parametrize("env", [{"SAMV3D_MALLOC": "default"}, {"MALLOC_TOP_PAD_": "4096"},
-                                 {"MALLOC_MMAP_THRESHOLD_": "131072"}, {"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=1"}])
+                                 {"MALLOC_MMAP_THRESHOLD_": "131072"}, {"MALLOC_ARENA_MAX": "1"},
+                                 {"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=1"}])
 def test_user_settings_win(env):
     assert _child("from samv3d.allocator import keep_freed_memory as k; print(k())", **env) == "False"
+
+
+def test_bad_choice_is_an_input_error(monkeypatch):
+    from samv3d.errors import InputError
+
+    monkeypatch.setenv("SAMV3D_MALLOC", "off")
+    with pytest.raises(InputError, match="SAMV3D_MALLOC must be one of keep, default, got 'off'"):
+        allocator.keep_freed_memory()
+
+
+@linux_glibc
+def test_only_the_shell_map_command_sets_it(tmp_path):
+    # `samv3d map` from the shell sets it (a bad SAMV3D_MALLOC then stops it with exit 2 and one
+    # line); main([...]) called from Python and other commands leave the allocator alone
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
+    env["SAMV3D_MALLOC"] = "off"
+    r = subprocess.run([sys.executable, "-m", "samv3d", "map", str(tmp_path / "none"), "-o", str(tmp_path / "o.ply")],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "samv3d map: error: SAMV3D_MALLOC must be one of keep, default, got 'off'"]
+    code = ("import sys; from samv3d.cli import main; "
+            "rc = main(['map', sys.argv[1], '-o', sys.argv[2]]); print(rc)")
+    r = subprocess.run([sys.executable, "-c", code, str(tmp_path / "none"), str(tmp_path / "o.ply")],
+                       capture_output=True, text=True, env=env)
+    assert r.stdout.strip() == "2" and "SAMV3D_MALLOC" not in r.stderr  # (the missing folder, not the variable)
 
 
 @linux_glibc

@@ -37,6 +37,11 @@ COMMANDS = ["map", "map_batch", "segment", "render", "synth", "eval", "eval_benc
 
 log = logging.getLogger("samv3d")
 
+#: one-shot commands whose process is theirs from the shell: they set the C allocator to keep
+#: freed memory for reuse (samv3d.allocator; not view, a server, nor map-batch, whose scenes
+#: report their own peak memory)
+_OWNS_PROCESS = {"map"}
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with the one-line error of every other bad input (exit 2, no usage block)."""
@@ -174,10 +179,11 @@ def main(argv: list[str] | None = None) -> int:
     verbose = getattr(args, "verbose", 0)
     quiet = getattr(args, "quiet", False)
     _setup_logging(verbose, quiet)
-    from samv3d.allocator import keep_freed_memory
-
-    keep_freed_memory()  # the command owns its process: freed blocks are reused, not faulted in again
     try:
+        if argv is None and args.command in _OWNS_PROCESS:
+            from samv3d.allocator import keep_freed_memory
+
+            keep_freed_memory()  # freed blocks are reused, not faulted in again (samv3d.allocator)
         with _signals_as_interrupts():
             return int(args.func(args) or 0)
     except InputError as e:
