@@ -14,7 +14,7 @@ same bytes).
 
 The settings are the process's own and last as long as it does (the heap is never handed back),
 so only a one-shot command that owns its process sets them: ``samv3d map`` run from the shell (not
-``samv3d.cli.main([...])`` called from Python, not the long-running ``view`` nor ``map-batch``,
+``samv3d.cli.main([...])`` called from Python, not ``view`` nor ``map --view`` (servers) nor ``map-batch``,
 whose scenes report their own peak memory). Importing or calling samv3d as a library changes
 nothing. Results do not depend on it: where memory comes from changes no value. Ground floor:
 imports nothing of samv3d but its errors.

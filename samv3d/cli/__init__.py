@@ -38,8 +38,8 @@ COMMANDS = ["map", "map_batch", "segment", "render", "synth", "eval", "eval_benc
 log = logging.getLogger("samv3d")
 
 #: one-shot commands whose process is theirs from the shell: they set the C allocator to keep
-#: freed memory for reuse (samv3d.allocator; not view, a server, nor map-batch, whose scenes
-#: report their own peak memory)
+#: freed memory for reuse (samv3d.allocator; not view nor map --view, which go on as a server,
+#: nor map-batch, whose scenes report their own peak memory)
 _OWNS_PROCESS = {"map"}
 
 
@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     quiet = getattr(args, "quiet", False)
     _setup_logging(verbose, quiet)
     try:
-        if argv is None and args.command in _OWNS_PROCESS:
+        if argv is None and args.command in _OWNS_PROCESS and not getattr(args, "view", False):
             from samv3d.allocator import keep_freed_memory
 
             keep_freed_memory()  # freed blocks are reused, not faulted in again (samv3d.allocator)
