@@ -1268,16 +1268,10 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
     if cfg.smooth_iterations > 0 and len(inst.vox):
         lab, row, frep["smoothed"] = _mode_filter(acc, inst.vox, inst.code, win.label, win.row,
                                                  int(cfg.smooth_iterations), float(cfg.smooth_majority), neighbours)
-        on = row >= 0
-        r_on = row[on]
-        win.score[on] = win.row_share[r_on]
-        win.weight[on] = inst.weight[r_on]
-        win.denominator[on] = inst.weight[r_on] / np.maximum(win.row_share[r_on], 1e-12)
+        _winner_rows(win, inst, row, acc.kernel)
         win = win._replace(label=lab, row=row)
     if cfg.grow_iterations > 0 and len(inst.vox):
-        opposed = np.zeros(acc.n, bool)
-        opposed[inst.vox] = True  # voted by some view: the winner rule decided it
-        opposed[bg.vox[(bg.sig == n_sig) & (bg.weight > 0)]] = True  # collapsed: against every object
+        opposed = _opposed(acc.n, inst, bg, n_sig, acc.kernel)
         # a near miss of an object's mask is no evidence against extending that object
         member = member.copy()
         for sidx, t in enumerate(acc.signature_near):
@@ -1291,6 +1285,31 @@ def _label(acc: "VoxelVotes", inst: InstanceRows, bg: BackgroundRows, group_of_f
         win.score[grown] = 0.0
         win = win._replace(label=lab)
     return win
+
+
+def _winner_rows(win: Winners, inst: InstanceRows, row: np.ndarray, kernel: str = "numpy") -> None:
+    """The share, weight and share denominator of every voxel with a winning row ``row`` (the
+    majority filter's) from that row, in place in ``win``. With numba:
+    :func:`mapping.kernels.winner_rows` (same bits)."""
+    if kernel == "numba":
+        return _kernels().winner_rows(row, win.row_share, inst.weight, win.score, win.weight, win.denominator)
+    on = row >= 0
+    r_on = row[on]
+    win.score[on] = win.row_share[r_on]
+    win.weight[on] = inst.weight[r_on]
+    win.denominator[on] = inst.weight[r_on] / np.maximum(win.row_share[r_on], 1e-12)
+
+
+def _opposed(n_vox: int, inst: InstanceRows, bg: BackgroundRows, any_sig: int, kernel: str = "numpy") -> np.ndarray:
+    """(V,) bool: the voxels the growth never takes: voted by some view (the winner rule decided
+    them) or with a collapsed background vote (signature ``any_sig``: against every object).
+    With numba: :func:`mapping.kernels.opposed` (the same flags)."""
+    if kernel == "numba":
+        return _kernels().opposed(n_vox, inst.vox, bg.vox, bg.sig, bg.weight, any_sig)
+    opposed = np.zeros(n_vox, bool)
+    opposed[inst.vox] = True
+    opposed[bg.vox[(bg.sig == any_sig) & (bg.weight > 0)]] = True
+    return opposed
 
 
 def _parts(acc: "VoxelVotes", inst: InstanceRows, win: Winners, vsum: np.ndarray, cfg: FuseConfig,

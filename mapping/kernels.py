@@ -2554,3 +2554,44 @@ def object_runs(grp, oid_of_group, final, vox, npts, den, ww, n_vox: int):
     _object_runs(grp, oid_of_group, rank, len(ids), vox, npts, den, ww, instance, order, off, den_s, ww_s, assigned)
     n_on = int(off[-1])
     return instance, order, ids, off, den_s[:n_on], ww_s[:n_on], assigned
+
+
+# --------------------------------------------------------------------------------------------
+# the labelling's bookkeeping (mapping.fuse._label): winners of the filled voxels, opposed voxels
+# --------------------------------------------------------------------------------------------
+
+
+@_njit
+def _winner_rows(row, share, iw, score, weight, den):
+    # every voxel with a winning row r: its share, weight and share denominator from the row
+    # (iw / max(share, 1e-12), NaN kept as np.maximum keeps it)
+    for v in range(len(row)):
+        r = row[v]
+        if r >= 0:
+            s = share[r]
+            score[v] = s
+            weight[v] = iw[r]
+            den[v] = iw[r] / (1e-12 if s < 1e-12 else s)
+
+
+def winner_rows(row, share, iw, score, weight, den) -> None:
+    """``mapping.fuse._winner_rows`` in place (same bits)."""
+    _winner_rows(np.ascontiguousarray(row, np.int64), np.ascontiguousarray(share, np.float64),
+                 np.ascontiguousarray(iw, np.float64), score, weight, den)
+
+
+@_njit
+def _opposed(n, iv, bv, bs, bw, any_sig):
+    out = np.zeros(n, np.bool_)
+    for i in range(len(iv)):
+        out[iv[i]] = True
+    for j in range(len(bv)):
+        if bs[j] == any_sig and bw[j] > 0:
+            out[bv[j]] = True
+    return out
+
+
+def opposed(n: int, iv, bv, bs, bw, any_sig: int) -> np.ndarray:
+    """``mapping.fuse._opposed`` (the same flags) in one pass over the rows."""
+    c = np.ascontiguousarray
+    return _opposed(int(n), c(iv, np.int64), c(bv, np.int64), c(bs, np.int64), c(bw, np.float64), int(any_sig))

@@ -910,3 +910,36 @@ def test_object_runs_kernel_matches_numpy(case):
         assert (instance[order[n_on:]] <= 0).any() and (instance[order[n_on:]] == 0).sum() == (grp == 0).sum()
     if case != "empty":
         assert len(ids) >= G - 3 and a[6].sum() == pts.sums[6, instance > 0].sum()
+
+
+@needs_numba
+def test_label_bookkeeping_kernels_match_numpy():
+    """_label's winners of the filled voxels (fuse._winner_rows: shares down to 0, where the
+    denominator takes 1e-12) and the growth's opposed voxels (fuse._opposed): compiled == numpy."""
+    from mapping.fuse import BackgroundRows, InstanceRows, Winners, _opposed, _winner_rows
+
+    rng = np.random.default_rng(14)
+    V, R, B = 3000, 5000, 2500
+    inst = InstanceRows(np.sort(rng.integers(0, V, R)), rng.integers(1, 9, R), np.abs(rng.normal(size=(9, R))))
+    share = rng.random(R)
+    share[:40] = 0.0
+    share[40:60] = 1e-14
+    row = np.where(rng.random(V) < 0.3, -1, rng.integers(0, R, V))
+    row[:60] = np.arange(60)  # the tiny shares are winners somewhere
+    out = []
+    for k in ("numpy", "numba"):
+        w = Winners(np.zeros(V, np.int64), rng.random(V), np.ones(V), np.full(V, 7.0), row, share)
+        w = w._replace(score=np.full(V, -1.0))
+        _winner_rows(w, inst, row, k)
+        out.append(w)
+    for f in ("score", "weight", "denominator"):
+        np.testing.assert_array_equal(getattr(out[0], f), getattr(out[1], f), err_msg=f)
+    np.testing.assert_array_equal(out[0].denominator[:40], inst.weight[:40] / 1e-12)
+    assert (out[0].score[row < 0] == -1).all() and (out[0].denominator[row < 0] == 7.0).all()
+    any_sig = 11
+    bg = BackgroundRows(np.sort(rng.integers(0, 2 * V, B)), rng.integers(0, 12, B), rng.random(B) * (rng.random(B) < 0.8))
+    a = _opposed(2 * V, inst, bg, any_sig, "numpy")
+    b = _opposed(2 * V, inst, bg, any_sig, "numba")
+    np.testing.assert_array_equal(a, b)
+    only_bg = np.setdiff1d(bg.vox[(bg.sig == any_sig) & (bg.weight > 0)], inst.vox)
+    assert len(only_bg) > 20 and a[only_bg].all() and a.sum() < 2 * V
