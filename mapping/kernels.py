@@ -1810,22 +1810,25 @@ def mode_filter(nb, cand, lab, win_row, iv, ic, n_vox: int, iterations: int, maj
 def _owner_centroids(iv, iP, win_row, vsum, r0, r1, v0, v1, out):
     # mapping.fuse._owner_centroids on voxels v0..v1 (their instance rows r0..r1): the rows'
     # per-voxel sums of x y z and points in row order from 0.0 (np.bincount's), subtracted from
-    # the voxel's sums, or the winning row's sums; / points where more than 0.5, else NaN
-    acc = np.zeros((v1 - v0, 4))
-    for r in range(r0, r1):
-        v = iv[r] - v0
-        acc[v, 0] += iP[1, r]
-        acc[v, 1] += iP[2, r]
-        acc[v, 2] += iP[3, r]
-        acc[v, 3] += iP[7, r]
+    # the voxel's sums, or the winning row's sums; / points where more than 0.5, else NaN. The
+    # rows are sorted by voxel: each voxel's sums made as its rows are passed (no (V, 4) array)
+    r = r0
     for v in range(v0, v1):
         w = win_row[v]
         if w >= 0:
+            while r < r1 and iv[r] == v:
+                r += 1
             x, y, z, n = iP[1, w], iP[2, w], iP[3, w], iP[7, w]
         else:
-            a = v - v0
-            x, y, z = vsum[0, v] - acc[a, 0], vsum[1, v] - acc[a, 1], vsum[2, v] - acc[a, 2]
-            n = vsum[6, v] - acc[a, 3]
+            sx = sy = sz = sn = 0.0
+            while r < r1 and iv[r] == v:
+                sx += iP[1, r]
+                sy += iP[2, r]
+                sz += iP[3, r]
+                sn += iP[7, r]
+                r += 1
+            x, y, z = vsum[0, v] - sx, vsum[1, v] - sy, vsum[2, v] - sz
+            n = vsum[6, v] - sn
         if n > 0.5:
             out[v, 0], out[v, 1], out[v, 2] = x / n, y / n, z / n
         else:
