@@ -1410,7 +1410,7 @@ class ObjectIds(NamedTuple):
 
 
 def _assign_ids(pts: MapPoints, n_groups: int, members: list, merged_into: np.ndarray, track_ids: np.ndarray,
-                consistent: bool, tf: np.ndarray, srep: dict, n_vox: int = 0, kernel: str = "numpy") -> ObjectIds:
+                consistent: bool, tf: np.ndarray, srep: dict, n_vox: int, kernel: str = "numpy") -> ObjectIds:
     """Step 7: object ids (consistent masks keep their track id; per-view groups are numbered by
     size), per-object frames, scores and provenance. ``n_vox``: the voxels (for
     :attr:`ObjectIds.assigned`)."""

@@ -2551,6 +2551,8 @@ def object_runs(grp, oid_of_group, final, vox, npts, den, ww, n_vox: int):
     rank = np.full(len(oid_of_group), -1, np.int64)
     rank[final] = np.where(fo > 0, np.searchsorted(ids, fo), -1)
     E = len(grp)
+    if E and (vox.min() < 0 or vox.max() >= n_vox):  # (the kernel writes assigned[vox] unchecked)
+        raise ValueError(f"object_runs: voxel ids must lie in [0, {n_vox}), got [{vox.min()}, {vox.max()}]")
     instance, order = np.empty(E, np.int64), np.empty(E, np.int64)
     off = np.zeros(len(ids) + 1, np.int64)
     den_s, ww_s, assigned = np.empty(E), np.empty(E), np.zeros(n_vox)

@@ -910,6 +910,8 @@ def test_object_runs_kernel_matches_numpy(case):
         assert (instance[order[n_on:]] <= 0).any() and (instance[order[n_on:]] == 0).sum() == (grp == 0).sum()
     if case != "empty":
         assert len(ids) >= G - 3 and a[6].sum() == pts.sums[6, instance > 0].sum()
+        with pytest.raises(ValueError, match="voxel ids must lie in"):  # (the kernel's writes are unchecked)
+            _object_runs(grp, oid, final, pts, int(pts.vox.max()), "numba")
 
 
 @needs_numba
