@@ -836,7 +836,7 @@ _OFFS26 = np.array([(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for d
 def _neighbour_ids(acc: "VoxelVotes", vox: np.ndarray) -> np.ndarray:
     """(len(vox), 26) voxel ids of the 26 grid neighbours of voxels ``vox`` (-1: not observed).
     With numba: from the voxels in dense blocks (:class:`mapping.kernels.VoxelBlocks`, made once
-    per voxel count and kept on ``acc``; the answers of :func:`mapping.kernels.neighbour_ids`)."""
+    per voxel count and kept on ``acc``; the answers of the sorted-key look-up without numba)."""
     if acc.hash is not None:
         blocks = getattr(acc, "_blocks", None)
         if blocks is None or blocks.n != acc.n:

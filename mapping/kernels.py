@@ -7,7 +7,7 @@ number of threads. ``available()`` says whether numba imports; ``FuseConfig.kern
 
 - :class:`VoxelHash`: open-addressing hash of packed voxel keys -> voxel ids (replaces the
   sorted key array that takes an ``np.insert`` per frame);
-- :func:`neighbour_ids`: the 26 grid neighbours of voxels through the hash;
+- :class:`VoxelBlocks`: the 26 grid neighbours of voxels from dense 4x4x4 blocks;
 - :func:`fold_sums`: per-voxel running sums;
 - :func:`frame_pairs`: one frame's kept depth pixels + track map -> its (voxel, label) pair
   sums in one compiled pass (``mapping.fuse.reduce_frame``; the reference is the frame's
@@ -25,7 +25,7 @@ import numpy as np
 from samv3d.jit import HAVE_NUMBA as _HAVE
 from samv3d.jit import njit as _njit
 
-__all__ = ["available", "VoxelHash", "neighbour_ids", "fold_sums", "reduce_sorted", "frame_pairs"]
+__all__ = ["available", "VoxelHash", "VoxelBlocks", "fold_sums", "reduce_sorted", "frame_pairs"]
 
 
 _AX = (1 << 21) - 1
@@ -161,37 +161,6 @@ def _lookup(tk, tv, shift, keys):
     return out
 
 
-@_njit
-def _neighbours(tk, tv, shift, vkeys, out):
-    mask = len(tk) - 1
-    C = len(vkeys)
-    for i in range(C):
-        k = vkeys[i]
-        x = (k >> 42) & 0x1FFFFF
-        y = (k >> 21) & 0x1FFFFF
-        z = k & 0x1FFFFF
-        j = 0
-        for dx in range(-1, 2):
-            for dy in range(-1, 2):
-                for dz in range(-1, 2):
-                    if dx == 0 and dy == 0 and dz == 0:
-                        continue
-                    qx, qy, qz = x + dx, y + dy, z + dz
-                    if 0 <= qx <= 0x1FFFFF and 0 <= qy <= 0x1FFFFF and 0 <= qz <= 0x1FFFFF:
-                        q = (qx << 42) | (qy << 21) | qz
-                        h = _vslot(q, shift)
-                        while True:
-                            t = tk[h]
-                            if t == -1:
-                                break
-                            if t == q:
-                                out[i, j] = tv[h]
-                                break
-                            h = (h + 1) & mask
-                    j += 1
-    return out
-
-
 class VoxelHash:
     """Packed voxel key -> voxel id, ids ``0, 1, ...`` in order of first insertion.
 
@@ -241,17 +210,6 @@ class VoxelHash:
     def lookup(self, keys: np.ndarray) -> np.ndarray:
         """Ids of ``keys``, -1 where absent."""
         return _lookup(self.tk, self.tv, self.shift, np.ascontiguousarray(keys, dtype=np.int64))
-
-
-def neighbour_ids(h: VoxelHash, vkeys: np.ndarray) -> np.ndarray:
-    """(C, 26) ids of the 26 grid neighbours of the voxels with packed keys ``vkeys`` (-1: not
-    observed), in the order of ``mapping.fuse._OFFS26`` (dx, then dy, then dz); large queries in
-    pieces on the worker threads."""
-    vkeys = np.ascontiguousarray(vkeys, dtype=np.int64)
-    out = np.full((len(vkeys), 26), -1, np.int64)
-    # 26 probes a voxel: worth a piece from 16 k voxels (the labelling asks about 50-100 k)
-    in_threads(lambda a, b: _neighbours(h.tk, h.tv, h.shift, vkeys[a:b], out[a:b]), pieces(len(vkeys), MIN_PIECE // 4))
-    return out
 
 
 @_njit
@@ -2376,7 +2334,7 @@ def table_rows(key: np.ndarray, T: np.ndarray, n: int, n_vox: int, split: bool):
 
 
 # --------------------------------------------------------------------------------------------
-# the labelling's neighbour look-ups: voxel ids in dense 4x4x4 blocks (neighbour_ids' answers)
+# the labelling's neighbour look-ups: voxel ids in dense 4x4x4 blocks
 # --------------------------------------------------------------------------------------------
 
 
@@ -2472,9 +2430,9 @@ def _blk_neighbours(tb, ti, shift, dense, vkeys, out):
 
 class VoxelBlocks:
     """The voxel ids of voxels ``0..n-1`` (packed keys ``vkeys``) in dense 4x4x4 blocks, found
-    through a small hash of block keys: :meth:`neighbours` gives :func:`neighbour_ids`' answers
-    (the same ids) reading a voxel's 26 neighbours from the few blocks around it instead of
-    probing the voxel hash 26 times (on a real capture ~6 probes each, many ending in a miss).
+    through a small hash of block keys: :meth:`neighbours` reads a voxel's 26 neighbours from the
+    few blocks around it instead of probing the voxel hash 26 times (on a real capture ~6 probes
+    each, many ending in a miss).
     Built in two passes over the voxels."""
 
     def __init__(self, vkeys: np.ndarray) -> None:

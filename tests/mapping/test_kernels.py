@@ -78,7 +78,9 @@ def test_hash_ids_and_neighbours_match_sorted_lookup():
     assert (h.lookup(pack_keys(np.array([[500, 500, 500]]))) == -1).all()
     from mapping.fuse import unpack_keys
 
-    nb = kernels.neighbour_ids(h, keys[:50])
+    vkeys = np.empty(h.n, np.int64)
+    vkeys[list(seen.values())] = list(seen)  # keys by id
+    nb = kernels.VoxelBlocks(vkeys).neighbours(keys[:50])
     for r in range(50):
         for j, off in enumerate(_OFFS26):
             q = int(pack_keys(unpack_keys(keys[r : r + 1]) + off)[0])
@@ -834,12 +836,12 @@ def test_table_rows_in_slot_order_match_the_list_walk(monkeypatch, threads):
 
 @needs_numba
 @pytest.mark.parametrize("threads", ["1", "3"])
-def test_voxel_blocks_neighbours_match_the_hash_and_numpy(monkeypatch, threads):
+def test_voxel_blocks_neighbours_match_numpy(monkeypatch, threads):
     """kernels.VoxelBlocks (voxel ids in dense 4x4x4 blocks) answers the 26-neighbour queries as
-    the voxel hash (kernels.neighbour_ids) and the sorted-key numpy path: blocks full and sparse,
-    voxels at the grid's edges (no neighbour off the grid), block corners, queries of absent
-    voxels; its block table regrows."""
-    from mapping.fuse import _neighbour_ids, _OFF, VoxelVotes, pack_keys
+    the sorted-key numpy path: blocks full and sparse, voxels at the grid's edges (no neighbour
+    off the grid), block corners, queries of absent voxels (against the hash's ids of the 26
+    offset keys); its block table regrows."""
+    from mapping.fuse import _OFF, _OFFS26, VoxelVotes, _neighbour_ids, pack_keys, unpack_keys
 
     monkeypatch.setenv("SAMV3D_THREADS", threads)
     monkeypatch.setattr(kernels, "_POOL", [])
@@ -864,9 +866,7 @@ def test_voxel_blocks_neighbours_match_the_hash_and_numpy(monkeypatch, threads):
     assert len(blocks.tb) > max(64, 1 << (len(keys) // 8).bit_length())  # regrown (one voxel per far block)
     vox = np.r_[np.arange(len(keys)), rng.integers(0, len(keys), 500)]
     ref = _neighbour_ids(acc["numpy"], vox)
-    hash_nb = kernels.neighbour_ids(acc["numba"].hash, acc["numba"].vkey[vox])
     got = blocks.neighbours(acc["numba"].vkey[vox])
-    np.testing.assert_array_equal(hash_nb, ref)
     np.testing.assert_array_equal(got, ref)
     np.testing.assert_array_equal(_neighbour_ids(acc["numba"], vox), ref)  # fuse's look-up (the blocks)
     assert (ref >= 0).sum() > 30000 and ((ref >= 0).sum(1) == 26).sum() > 100 and ((ref >= 0).sum(1) == 0).sum() > 100
@@ -874,7 +874,8 @@ def test_voxel_blocks_neighbours_match_the_hash_and_numpy(monkeypatch, threads):
     q = pack_keys(np.array([[200, 200, 200], [99, 99, 99], [108, 103, 100]]))
     nbq = blocks.neighbours(q)
     assert (nbq[0] == -1).all() and (nbq[1] >= 0).sum() == 1 and (nbq[2] >= 0).sum() == 6  # x 107, y 102-104, z 100-101
-    np.testing.assert_array_equal(nbq, kernels.neighbour_ids(acc["numba"].hash, q))
+    want = acc["numba"].hash.lookup(pack_keys((unpack_keys(q)[:, None, :] + _OFFS26[None]).reshape(-1, 3)))
+    np.testing.assert_array_equal(nbq, want.reshape(len(q), 26))  # (the hash's ids of the 26 offset keys)
 
 
 @needs_numba
