@@ -882,11 +882,15 @@ _TOMB = -2
 @_njit
 def _pt_find(ht, shift, k):
     # hash entries ht (H, 2): key (0 empty: code 0 is never used; -2 freed), slot. The table is
-    # zero-initialised (lazily mapped pages: no pass over it). A voxel's rows start at entry
-    # 4 * voxel id (+ 2 bits of the code): the rows of a frame's voxels, whose ids come in runs,
-    # are probed in runs too (no random access per row)
+    # zero-initialised (lazily mapped pages: no pass over it). A voxel's rows start in a group of
+    # 4 entries (one cache line; + 2 bits of the code) at the Fibonacci hash of its id: groups
+    # by voxel id in order (4 * id) made one run of the neighbouring voxels that overflow theirs
+    # (a voxel with more than 4 rows: background rows of many frame mask sets, on long
+    # sequences), so that probes walked thousands of entries (TUM fr1/rpy past ~150 frames:
+    # 5-7 s per frame in this kernel)
     mask = len(ht) - 1
-    h = (((k >> _CODE_BITS) << 2) | (k & 3)) & mask
+    g = np.int64((np.uint64(k >> _CODE_BITS) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(32))
+    h = ((g << 2) | (k & 3)) & mask
     while True:
         t = ht[h, 0]
         if t == 0 or t == k:
